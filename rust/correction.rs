@@ -1,0 +1,925 @@
+//! The optimal correction of the paper's eq. (5) and (13):
+//!
+//!   u* = argmin ||u||^2  s.t.  Phi_S(xi_base + deform(u, index)) = target
+//!
+//! for any subset S of features, by sequential quadratic programming. Each
+//! step linearises Phi_S in u. With equalities only, the step has a closed
+//! form (the least-norm solution of the linearised constraints, a Cholesky
+//! of J J^T); with a bound on ||u|| or the joint limits of the deformed
+//! trajectory, the step is a small QP solved by Clarabel. A backtracking line
+//! search on ||Phi_S - target||^2 keeps far-from-solution steps honest.
+//!
+//! Only the waypoints the deformation moves change with u, so the features of
+//! every other waypoint are summed once, up front.
+
+use crate::deformation::{Deformation, Shape};
+use crate::error::{check_finite, Error, Result};
+use crate::features::{FeatureSet, Workspace};
+use crate::trajectory::Trajectory;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SecondOrderConeT, SolverStatus,
+    SupportedConeT, ZeroConeT,
+};
+use nalgebra::{DMatrix, DVector};
+
+/// How a solve ended. Only `Converged` is an answer; every other status comes
+/// with the best `u` found so that a caller can inspect it, never use it blindly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    /// Constraints met to `tolerance` and the step has vanished (KKT point).
+    Converged,
+    /// No u meets the target (within bounds); `u` is the best least-squares fit.
+    Infeasible,
+    /// The iteration limit was hit before convergence.
+    MaxIterations,
+    /// A feature's gradient vanishes along the moved waypoints while its target
+    /// is not met: no correction at this index can change it.
+    Degenerate,
+}
+
+impl Status {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Status::Converged => "converged",
+            Status::Infeasible => "infeasible",
+            Status::MaxIterations => "max_iterations",
+            Status::Degenerate => "degenerate",
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct CorrectionOptions {
+    pub max_iterations: usize,
+    /// Largest allowed |Phi_S_i - target_i| at a solution.
+    pub tolerance: f64,
+    /// A feature whose gradient norm (w.r.t. u) is below this counts as flat.
+    pub gradient_tolerance: f64,
+    /// Optional bound ||u|| <= u_norm_max (solved with Clarabel).
+    pub u_norm_max: Option<f64>,
+    /// Keep the deformed trajectory inside the robot's joint limits (Clarabel).
+    pub joint_limits: bool,
+}
+
+impl Default for CorrectionOptions {
+    fn default() -> Self {
+        Self {
+            max_iterations: 50,
+            tolerance: 1e-10,
+            gradient_tolerance: 1e-12,
+            u_norm_max: None,
+            joint_limits: false,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Correction {
+    pub u: Vec<f64>,
+    pub status: Status,
+    pub iterations: usize,
+    /// max_i |Phi_S_i(xi_base + deform(u)) - target_i| at the returned u.
+    pub residual: f64,
+}
+
+impl Correction {
+    pub fn converged(&self) -> bool {
+        self.status == Status::Converged
+    }
+    pub fn norm(&self) -> f64 {
+        self.u.iter().map(|v| v * v).sum::<f64>().sqrt()
+    }
+}
+
+/// Phi_S as a function of u for one base trajectory and correction index.
+pub struct CorrectionProblem<'a> {
+    fs: &'a FeatureSet,
+    base: &'a Trajectory,
+    shape: Shape,
+    subset: Vec<usize>,
+    /// Phi_S of the waypoints (and segments) that u does not move.
+    fixed: Vec<f64>,
+    ws: Workspace,
+    q: Vec<f64>,
+    qb: Vec<f64>,
+    grad: Vec<f64>,
+    grad_b: Vec<f64>,
+}
+
+impl<'a> CorrectionProblem<'a> {
+    pub fn new(
+        fs: &'a FeatureSet,
+        base: &'a Trajectory,
+        deformation: &Deformation,
+        index: usize,
+        subset: &[usize],
+    ) -> Result<Self> {
+        fs.check_trajectory(base)?;
+        deformation.check_trajectory(base)?;
+        if subset.is_empty() {
+            return Err(Error::Value {
+                arg: "features",
+                problem: "at least one feature is needed".into(),
+            });
+        }
+        if let Some(&bad) = subset.iter().find(|&&i| i >= fs.len()) {
+            return Err(Error::Value {
+                arg: "features",
+                problem: format!("feature index {bad} out of range for {} features", fs.len()),
+            });
+        }
+        let shape = deformation.shape(index)?;
+        let dof = fs.robot().dof();
+        let m = subset.len();
+        let mut p = Self {
+            fs,
+            base,
+            shape,
+            subset: subset.to_vec(),
+            fixed: vec![0.0; m],
+            ws: fs.new_workspace(),
+            q: vec![0.0; dof],
+            qb: vec![0.0; dof],
+            grad: vec![0.0; m * dof],
+            grad_b: vec![0.0; m * dof],
+        };
+        let moved = p.shape.range();
+        let mut fixed = vec![0.0; m];
+        for (t, q) in base.waypoints().enumerate() {
+            if !moved.contains(&t) {
+                fs.add_waypoint(q, &p.subset, &mut p.ws, &mut fixed, None);
+            }
+        }
+        if fs.has_segment(&p.subset) {
+            for t in 0..base.n_waypoints() - 1 {
+                if !moved.contains(&t) && !moved.contains(&(t + 1)) {
+                    fs.add_segment(
+                        base.waypoint(t),
+                        base.waypoint(t + 1),
+                        &p.subset,
+                        &mut fixed,
+                        None,
+                    );
+                }
+            }
+        }
+        p.fixed = fixed;
+        Ok(p)
+    }
+
+    pub fn n_constraints(&self) -> usize {
+        self.subset.len()
+    }
+
+    pub fn dof(&self) -> usize {
+        self.q.len()
+    }
+
+    /// Deformation weight of waypoint t (0 outside the moved range).
+    fn weight(&self, t: usize) -> f64 {
+        if self.shape.range().contains(&t) {
+            self.shape.weights[t - self.shape.first]
+        } else {
+            0.0
+        }
+    }
+
+    fn deformed(base: &Trajectory, t: usize, w: f64, u: &[f64], out: &mut [f64]) {
+        for ((o, b), du) in out.iter_mut().zip(base.waypoint(t)).zip(u) {
+            *o = b + w * du;
+        }
+    }
+
+    /// Phi_S(xi_base + deform(u)) into `phi` and d Phi_S / d u into `jac`.
+    pub fn evaluate(&mut self, u: &[f64], phi: &mut [f64], jac: &mut DMatrix<f64>) {
+        let dof = self.dof();
+        phi.copy_from_slice(&self.fixed);
+        jac.fill(0.0);
+        for t in self.shape.range() {
+            let w = self.weight(t);
+            Self::deformed(self.base, t, w, u, &mut self.q);
+            self.grad.fill(0.0);
+            self.fs
+                .add_waypoint(&self.q, &self.subset, &mut self.ws, phi, Some(&mut self.grad));
+            for k in 0..self.subset.len() {
+                for j in 0..dof {
+                    jac[(k, j)] += w * self.grad[k * dof + j];
+                }
+            }
+        }
+        if self.fs.has_segment(&self.subset) {
+            let r = self.shape.range();
+            let first = r.start.saturating_sub(1);
+            let last = r.end.min(self.base.n_waypoints() - 1);
+            for t in first..last {
+                let (wa, wb) = (self.weight(t), self.weight(t + 1));
+                Self::deformed(self.base, t, wa, u, &mut self.q);
+                Self::deformed(self.base, t + 1, wb, u, &mut self.qb);
+                self.grad.fill(0.0);
+                self.grad_b.fill(0.0);
+                self.fs.add_segment(
+                    &self.q,
+                    &self.qb,
+                    &self.subset,
+                    phi,
+                    Some((&mut self.grad, &mut self.grad_b)),
+                );
+                for k in 0..self.subset.len() {
+                    for j in 0..dof {
+                        jac[(k, j)] += wa * self.grad[k * dof + j] + wb * self.grad_b[k * dof + j];
+                    }
+                }
+            }
+        }
+    }
+
+    /// 2I + sum_k lambda_k Hess g_k, the Hessian of the Lagrangian, by
+    /// forward differences of the constraint Jacobian (n cheap evaluations:
+    /// only the moved waypoints are recomputed), then shifted until positive
+    /// definite so that every SQP step is a descent direction.
+    fn lagrangian_hessian(
+        &mut self,
+        u: &DVector<f64>,
+        jac: &DMatrix<f64>,
+        active: &[usize],
+        lambda: &DVector<f64>,
+    ) -> DMatrix<f64> {
+        let n = u.len();
+        let m = self.n_constraints();
+        let mut h = DMatrix::identity(n, n).scale(2.0);
+        let mut phi = vec![0.0; m];
+        let mut jp = DMatrix::zeros(m, n);
+        let mut up = u.clone();
+        for j in 0..n {
+            let step = 1e-6 * (1.0 + u[j].abs());
+            up[j] = u[j] + step;
+            self.evaluate(up.as_slice(), &mut phi, &mut jp);
+            up[j] = u[j];
+            for (a, &k) in active.iter().enumerate() {
+                for i in 0..n {
+                    h[(i, j)] += lambda[a] * (jp[(k, i)] - jac[(k, i)]) / step;
+                }
+            }
+        }
+        let h = (&h + h.transpose()) * 0.5;
+        if h.clone().cholesky().is_some() {
+            return h;
+        }
+        // At a constrained minimum the Hessian need only be positive on the
+        // constraints' tangent space: adding sigma J^T J convexifies across
+        // it without bending the steps along it. A shift is the last resort.
+        let ja = jac.select_rows(active);
+        let jtj = ja.transpose() * &ja;
+        let scale = (jtj.trace() / n as f64).max(1e-300);
+        let mut sigma = 1.0 / scale;
+        for _ in 0..12 {
+            let aug = &h + &jtj * sigma;
+            if aug.clone().cholesky().is_some() {
+                return aug;
+            }
+            sigma *= 10.0;
+        }
+        let mut shift = 1e-3;
+        loop {
+            let shifted = &h + DMatrix::identity(n, n).scale(shift);
+            if shifted.clone().cholesky().is_some() {
+                return shifted;
+            }
+            shift *= 10.0;
+        }
+    }
+
+    /// Box bounds on u that keep every moved waypoint inside the joint limits.
+    /// Joint j of waypoint t is base + w_t u_j, so each joint is bounded alone.
+    fn joint_bounds(&self) -> Vec<(f64, f64)> {
+        let limits = self.fs.robot().joint_limits();
+        (0..self.dof())
+            .map(|j| {
+                let (lo, hi) = limits[j];
+                let mut b = (f64::NEG_INFINITY, f64::INFINITY);
+                for t in self.shape.range() {
+                    let w = self.weight(t);
+                    if w.abs() < 1e-300 {
+                        continue;
+                    }
+                    let q = self.base.waypoint(t)[j];
+                    let (a, c) = ((lo - q) / w, (hi - q) / w);
+                    let (a, c) = if w > 0.0 { (a, c) } else { (c, a) };
+                    b.0 = b.0.max(a);
+                    b.1 = b.1.min(c);
+                }
+                b
+            })
+            .collect()
+    }
+
+    /// Solve for u* with the target Phi_S values.
+    pub fn solve(&mut self, target: &[f64], opts: &CorrectionOptions) -> Result<Correction> {
+        let m = self.n_constraints();
+        let n = self.dof();
+        if target.len() != m {
+            return Err(Error::Shape {
+                arg: "target",
+                expected: format!("{m} values (one per selected feature)"),
+                got: format!("{}", target.len()),
+            });
+        }
+        check_finite("target", target)?;
+        validate_options(opts)?;
+        let bounds = opts.joint_limits.then(|| self.joint_bounds());
+        if let Some(b) = &bounds {
+            if let Some(j) = b.iter().position(|(lo, hi)| lo > hi || *lo > 0.0 || *hi < 0.0) {
+                return Err(Error::Value {
+                    arg: "xi_base",
+                    problem: format!("joint {j} is outside its limits on the moved waypoints"),
+                });
+            }
+        }
+        let constrained = bounds.is_some() || opts.u_norm_max.is_some();
+
+        let mut u = DVector::zeros(n);
+        let mut phi = vec![0.0; m];
+        let mut jac = DMatrix::zeros(m, n);
+        self.evaluate(u.as_slice(), &mut phi, &mut jac);
+        let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
+        // Model of the Lagrangian's Hessian; 2I at the start makes the first
+        // step the closed-form least-norm one.
+        let mut hess = DMatrix::identity(n, n).scale(2.0);
+        let mut iterations = 0;
+        let mut try_u = DVector::zeros(n);
+        let mut try_jac = DMatrix::zeros(m, n);
+        let mut try_g = DVector::zeros(m);
+
+        let status = loop {
+            let res = g.amax();
+            let active: Vec<usize> = (0..m)
+                .filter(|&k| jac.row(k).norm() > opts.gradient_tolerance)
+                .collect();
+            let flat_unmet = (0..m).any(|k| !active.contains(&k) && g[k].abs() > opts.tolerance);
+            let met = if flat_unmet {
+                Status::Degenerate
+            } else {
+                Status::Converged
+            };
+            if active.is_empty() {
+                break met;
+            }
+            let ja = jac.select_rows(&active);
+            let ga = g.select_rows(&active);
+            if res <= opts.tolerance && !constrained && in_row_space(&u, &ja) {
+                break met;
+            }
+            let Some((d, lambda)) = (if constrained {
+                qp_step(&ja, &ga, &u, &hess, bounds.as_deref(), opts.u_norm_max)
+            } else {
+                newton_step(&ja, &ga, &u, &hess)
+            }) else {
+                break Status::Infeasible;
+            };
+            let mut d = d;
+            let d_norm = d.norm();
+            // A crude trust region: multipliers from a nearly flat gradient can
+            // propose steps far outside where the linearisation means anything.
+            let cap = 2.0 * (1.0 + u.norm());
+            if d_norm > cap {
+                d *= cap / d_norm;
+            }
+            // With bounds the step itself is the optimality measure; without,
+            // stationarity was tested exactly above.
+            if constrained && res <= opts.tolerance && d_norm <= 1e-10 * (1.0 + u.norm()) {
+                break met;
+            }
+            if iterations >= opts.max_iterations {
+                break Status::MaxIterations;
+            }
+            // l1 merit ||u||^2 + rho ||g||_1 with rho above the current
+            // multipliers. Letting rho fall again matters: a constraint whose
+            // gradient starts near zero (efficiency on a straight line) gives
+            // huge early multipliers that would otherwise freeze the merit.
+            let rho = 1.1 * lambda.amax() + 1e-8;
+            let merit = u.norm_squared() + rho * ga.lp_norm(1);
+            let slope = 2.0 * u.dot(&d) - rho * ga.lp_norm(1);
+            let mut alpha = 1.0;
+            let mut accepted = false;
+            let mut correction: Option<DVector<f64>> = None;
+            for attempt in 0..41 {
+                try_u.copy_from(&u);
+                try_u.axpy(alpha, &d, 1.0);
+                if let Some(c) = correction.take() {
+                    try_u += c;
+                }
+                self.evaluate(try_u.as_slice(), &mut phi, &mut try_jac);
+                for k in 0..m {
+                    try_g[k] = phi[k] - target[k];
+                }
+                let try_ga = try_g.select_rows(&active);
+                let try_merit = try_u.norm_squared() + rho * try_ga.lp_norm(1);
+                let feasible_and_shorter =
+                    try_g.amax() <= opts.tolerance && try_u.norm_squared() <= u.norm_squared() + 1e-14;
+                if feasible_and_shorter || try_merit <= merit + 1e-4 * alpha * slope.min(0.0) {
+                    accepted = true;
+                    break;
+                }
+                if attempt == 0 {
+                    // Second-order correction against the Maratos effect: pull
+                    // the full step back onto the constraints, then retry it.
+                    correction = least_norm_correction(&ja, &try_ga);
+                    if correction.is_some() {
+                        continue;
+                    }
+                }
+                alpha *= 0.5;
+            }
+            iterations += 1;
+            if !accepted {
+                // Nothing along the step improves the merit: a stationary point
+                // of the fit (the target is out of reach) or of ||u||.
+                break if res <= opts.tolerance {
+                    met
+                } else {
+                    Status::Infeasible
+                };
+            }
+            // Damped BFGS (Powell) on the Lagrangian 2u + J^T lambda.
+            let s = &try_u - &u;
+            let try_ja = try_jac.select_rows(&active);
+            let _ = (s, try_ja);
+            std::mem::swap(&mut u, &mut try_u);
+            std::mem::swap(&mut g, &mut try_g);
+            std::mem::swap(&mut jac, &mut try_jac);
+            hess = self.lagrangian_hessian(&u, &jac, &active, &lambda);
+        };
+        Ok(Correction {
+            residual: g.amax(),
+            u: u.iter().copied().collect(),
+            status,
+            iterations,
+        })
+    }
+}
+
+/// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
+fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
+    let Some(chol) = (ja * ja.transpose()).cholesky() else {
+        return false;
+    };
+    let proj = ja.transpose() * chol.solve(&(ja * u));
+    (u - proj).norm() <= 1e-9 * (1.0 + u.norm())
+}
+
+/// -J^T (J J^T)^-1 g: the shortest move that cancels g to first order.
+fn least_norm_correction(ja: &DMatrix<f64>, ga: &DVector<f64>) -> Option<DVector<f64>> {
+    let chol = (ja * ja.transpose()).cholesky()?;
+    Some(-(ja.transpose() * chol.solve(ga)))
+}
+
+/// The SQP step with equalities only, in closed form:
+/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g, returning (d, lambda).
+fn newton_step(
+    ja: &DMatrix<f64>,
+    ga: &DVector<f64>,
+    u: &DVector<f64>,
+    hess: &DMatrix<f64>,
+) -> Option<(DVector<f64>, DVector<f64>)> {
+    let b = hess.clone().cholesky()?;
+    let binv_u = b.solve(u);
+    let binv_jt = b.solve(&ja.transpose());
+    let schur = ja * &binv_jt;
+    let rhs = ga - ja * &binv_u * 2.0;
+    // Parallel gradients make the Schur complement singular: a whisper of
+    // damping then gives the least-squares compromise between constraints.
+    let lambda = match schur.clone().cholesky() {
+        Some(c) => c.solve(&rhs),
+        None => {
+            let damping = 1e-12 * schur.trace().abs().max(1e-300);
+            (schur + DMatrix::identity(ja.nrows(), ja.nrows()).scale(damping))
+                .cholesky()?
+                .solve(&rhs)
+        }
+    };
+    let d = -(binv_u * 2.0) - binv_jt * &lambda;
+    Some((d, lambda))
+}
+
+/// The SQP step with bounds, by Clarabel, over x = u + d:
+/// min 1/2 (x-u)^T B (x-u) + 2 u^T (x-u) s.t. J x = J u - g, box, ||x|| <= r.
+/// When the linearised equalities cannot be met inside the bounds, falls
+/// back to the least-squares fit min ||J x - (J u - g)||^2 inside them.
+fn qp_step(
+    ja: &DMatrix<f64>,
+    ga: &DVector<f64>,
+    u: &DVector<f64>,
+    hess: &DMatrix<f64>,
+    bounds: Option<&[(f64, f64)]>,
+    radius: Option<f64>,
+) -> Option<(DVector<f64>, DVector<f64>)> {
+    let m = ja.nrows();
+    let n = u.len();
+    let rhs = ja * u - ga;
+    // Inequality rows shared by both problems: x_j <= hi_j, -x_j <= -lo_j, SOC.
+    let mut ineq_rows: Vec<Vec<f64>> = Vec::new();
+    let mut ineq_b: Vec<f64> = Vec::new();
+    if let Some(b) = bounds {
+        for (j, (lo, hi)) in b.iter().enumerate() {
+            if hi.is_finite() {
+                let mut r = vec![0.0; n];
+                r[j] = 1.0;
+                ineq_rows.push(r);
+                ineq_b.push(*hi);
+            }
+            if lo.is_finite() {
+                let mut r = vec![0.0; n];
+                r[j] = -1.0;
+                ineq_rows.push(r);
+                ineq_b.push(-lo);
+            }
+        }
+    }
+    let n_box = ineq_rows.len();
+    if let Some(r) = radius {
+        // s = (r, x) in the second-order cone: [0; -I] x + s = [r; 0].
+        ineq_rows.push(vec![0.0; n]);
+        ineq_b.push(r);
+        for j in 0..n {
+            let mut row = vec![0.0; n];
+            row[j] = -1.0;
+            ineq_rows.push(row);
+            ineq_b.push(0.0);
+        }
+    }
+    let mut tail_cones: Vec<SupportedConeT<f64>> = Vec::new();
+    if n_box > 0 {
+        tail_cones.push(NonnegativeConeT(n_box));
+    }
+    if radius.is_some() {
+        tail_cones.push(SecondOrderConeT(n + 1));
+    }
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .max_iter(100)
+        .build()
+        .ok()?;
+
+    let mut a_rows: Vec<Vec<f64>> = (0..m).map(|i| ja.row(i).iter().copied().collect()).collect();
+    a_rows.extend(ineq_rows.iter().cloned());
+    let mut b: Vec<f64> = rhs.iter().copied().collect();
+    b.extend(&ineq_b);
+    let mut cones = vec![ZeroConeT(m)];
+    cones.extend(tail_cones.iter().cloned());
+    let q: Vec<f64> = (u * 2.0 - hess * u).iter().copied().collect();
+    if let Some((x, z)) = clarabel_solve(&dense_upper(hess), &q, &a_rows, &b, &cones, settings.clone()) {
+        let lambda = DVector::from_iterator(m, z.iter().take(m).copied());
+        return Some((DVector::from_vec(x) - u, lambda));
+    }
+    if ineq_rows.is_empty() {
+        return None;
+    }
+    let jtj = ja.transpose() * ja;
+    let eps = 1e-9 * jtj.trace().max(1e-12);
+    let p = dense_upper(&((jtj + DMatrix::identity(n, n).scale(eps)) * 2.0));
+    let q: Vec<f64> = (ja.transpose() * &rhs * -2.0).iter().copied().collect();
+    let (x, _) = clarabel_solve(&p, &q, &ineq_rows, &ineq_b, &tail_cones, settings)?;
+    Some((DVector::from_vec(x) - u, DVector::zeros(m)))
+}
+
+fn clarabel_solve(
+    p: &CscMatrix<f64>,
+    q: &[f64],
+    a_rows: &[Vec<f64>],
+    b: &[f64],
+    cones: &[SupportedConeT<f64>],
+    settings: clarabel::solver::DefaultSettings<f64>,
+) -> Option<(Vec<f64>, Vec<f64>)> {
+    let n = q.len();
+    let a = csc_from_rows(a_rows, n);
+    let mut solver = DefaultSolver::new(p, q, &a, b, cones, settings).ok()?;
+    solver.solve();
+    match solver.solution.status {
+        SolverStatus::Solved | SolverStatus::AlmostSolved => {
+            Some((solver.solution.x.clone(), solver.solution.z.clone()))
+        }
+        _ => None,
+    }
+}
+
+/// Upper triangle of a dense symmetric matrix as CSC (Clarabel wants only that).
+fn dense_upper(m: &DMatrix<f64>) -> CscMatrix<f64> {
+    let n = m.ncols();
+    let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
+    for j in 0..n {
+        for i in 0..=j {
+            if m[(i, j)] != 0.0 {
+                rowval.push(i);
+                nzval.push(m[(i, j)]);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(n, n, colptr, rowval, nzval)
+}
+
+fn csc_from_rows(rows: &[Vec<f64>], n: usize) -> CscMatrix<f64> {
+    let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
+    for j in 0..n {
+        for (i, r) in rows.iter().enumerate() {
+            if r[j] != 0.0 {
+                rowval.push(i);
+                nzval.push(r[j]);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(rows.len(), n, colptr, rowval, nzval)
+}
+
+fn validate_options(opts: &CorrectionOptions) -> Result<()> {
+    let bad = |arg, problem: String| Err(Error::Value { arg, problem });
+    if !(opts.tolerance.is_finite() && opts.tolerance > 0.0) {
+        return bad("tolerance", format!("must be positive, got {}", opts.tolerance));
+    }
+    if !(opts.gradient_tolerance.is_finite() && opts.gradient_tolerance >= 0.0) {
+        return bad(
+            "gradient_tolerance",
+            format!("must be non-negative, got {}", opts.gradient_tolerance),
+        );
+    }
+    if let Some(r) = opts.u_norm_max {
+        if !(r.is_finite() && r > 0.0) {
+            return bad("u_norm_max", format!("must be positive, got {r}"));
+        }
+    }
+    Ok(())
+}
+
+/// One-shot form of [`CorrectionProblem::solve`].
+pub fn optimal_correction(
+    fs: &FeatureSet,
+    xi_base: &Trajectory,
+    target: &[f64],
+    deformation: &Deformation,
+    index: usize,
+    subset: &[usize],
+    opts: &CorrectionOptions,
+) -> Result<Correction> {
+    CorrectionProblem::new(fs, xi_base, deformation, index, subset)?.solve(target, opts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::Feature;
+    use crate::test_support::{panda, PANDA_HOME};
+
+    /// A Panda moving across the table past a laptop and a vase, with a
+    /// far-away object whose feature is flat along the whole trajectory.
+    fn scene() -> (FeatureSet, Trajectory) {
+        let robot = panda();
+        let mut goal = PANDA_HOME;
+        goal[0] += 1.0;
+        goal[1] += 0.3;
+        let xi = Trajectory::straight_line(&PANDA_HOME, &goal, 20).unwrap();
+        let p = robot.ee_pose(xi.waypoint(8)).unwrap().translation.vector;
+        let fs = FeatureSet::new(
+            robot,
+            vec![
+                Feature::proximity("laptop", "laptop", 0.15, false),
+                Feature::proximity("vase", "vase", 0.2, false),
+                Feature::proximity("far", "far", 0.1, false),
+                Feature::efficiency("efficiency", 1.0),
+            ],
+            vec![
+                ("laptop".into(), [p.x + 0.05, p.y - 0.05, p.z - 0.05]),
+                ("vase".into(), [p.x - 0.1, p.y + 0.15, p.z]),
+                ("far".into(), [5.0, 5.0, 5.0]),
+            ],
+        )
+        .unwrap();
+        (fs, xi)
+    }
+
+    fn kkt_check(
+        fs: &FeatureSet,
+        xi: &Trajectory,
+        d: &Deformation,
+        index: usize,
+        subset: &[usize],
+        c: &Correction,
+    ) {
+        let mut p = CorrectionProblem::new(fs, xi, d, index, subset).unwrap();
+        let mut phi = vec![0.0; subset.len()];
+        let mut jac = DMatrix::zeros(subset.len(), fs.robot().dof());
+        p.evaluate(&c.u, &mut phi, &mut jac);
+        // Stationarity of ||u||^2 + lambda^T g: u lies in the row space of J.
+        let u = DVector::from_column_slice(&c.u);
+        let jjt = &jac * jac.transpose();
+        let proj = jac.transpose() * jjt.cholesky().unwrap().solve(&(&jac * &u));
+        let off = (&u - proj).norm();
+        assert!(
+            off < 1e-8 * (1.0 + u.norm()),
+            "u* is {off:e} off the row space of J: {c:?}"
+        );
+    }
+
+    #[test]
+    fn target_already_met_gives_zero() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let target = fs.phi(&xi).unwrap();
+        let c = optimal_correction(
+            &fs,
+            &xi,
+            &target,
+            &d,
+            6,
+            &[0, 1, 2, 3],
+            &CorrectionOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(c.status, Status::Converged);
+        assert_eq!(c.u, vec![0.0; 7]);
+        assert_eq!(c.iterations, 0);
+    }
+
+    #[test]
+    fn explains_a_real_correction_with_no_more_effort_and_meets_kkt() {
+        let (fs, xi) = scene();
+        for d in [
+            Deformation::windowed(20, 0.05, 5).unwrap(),
+            Deformation::whole(20, 0.02).unwrap(),
+        ] {
+            for (subset, u_h) in [
+                (vec![0usize], [1.0, -2.0, 0.5, 1.0, 0.0, 0.5, 0.0]),
+                (vec![1], [-1.0, 1.5, 0.0, -0.5, 1.0, 0.0, 0.3]),
+                (vec![0, 1], [2.0, 1.0, -1.0, 0.0, 0.5, -0.5, 0.0]),
+            ] {
+                let xi_h = d.apply(&xi, &u_h, 6).unwrap();
+                let all = fs.phi(&xi_h).unwrap();
+                let target: Vec<f64> = subset.iter().map(|&i| all[i]).collect();
+                let c = optimal_correction(&fs, &xi, &target, &d, 6, &subset, &CorrectionOptions::default())
+                    .unwrap();
+                assert_eq!(c.status, Status::Converged, "{subset:?}: {c:?}");
+                assert!(c.residual < 1e-8);
+                let u_h_norm = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
+                assert!(
+                    c.norm() <= u_h_norm + 1e-9,
+                    "||u*|| {} > ||u_H|| {u_h_norm}",
+                    c.norm()
+                );
+                // Independent check of the constraint, through the public deformation.
+                let xi_star = d.apply(&xi, &c.u, 6).unwrap();
+                let got = fs.phi(&xi_star).unwrap();
+                for (k, &i) in subset.iter().enumerate() {
+                    assert!((got[i] - target[k]).abs() < 1e-8);
+                }
+                kkt_check(&fs, &xi, &d, 6, &subset, &c);
+            }
+        }
+    }
+
+    /// Efficiency on a straight line has a zero gradient at u = 0, which makes
+    /// subsets that include it hard. Whatever the solver reports must be true.
+    #[test]
+    fn statuses_are_honest_when_efficiency_is_in_the_subset() {
+        let (fs, xi) = scene();
+        for d in [
+            Deformation::windowed(20, 0.05, 5).unwrap(),
+            Deformation::whole(20, 0.02).unwrap(),
+        ] {
+            let u_h = [0.5, 1.0, 0.0, 1.0, -0.5, 0.5, 1.0];
+            let subset = [0usize, 1, 3];
+            let xi_h = d.apply(&xi, &u_h, 6).unwrap();
+            let all = fs.phi(&xi_h).unwrap();
+            let target: Vec<f64> = subset.iter().map(|&i| all[i]).collect();
+            let c =
+                optimal_correction(&fs, &xi, &target, &d, 6, &subset, &CorrectionOptions::default()).unwrap();
+            assert!(c.u.iter().all(|v| v.is_finite()) && c.residual.is_finite());
+            if c.converged() {
+                assert!(c.residual <= 1e-10);
+                kkt_check(&fs, &xi, &d, 6, &subset, &c);
+            } else {
+                assert!(c.residual > 1e-10 || c.iterations == 50, "{c:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn flat_feature_with_met_target_is_zero_and_unmet_is_degenerate() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let phi = fs.phi(&xi).unwrap();
+        // The paper's vase case: the feature is flat and already at its target.
+        let c = optimal_correction(&fs, &xi, &[phi[2]], &d, 6, &[2], &CorrectionOptions::default()).unwrap();
+        assert_eq!(c.status, Status::Converged);
+        assert_eq!(c.norm(), 0.0);
+        // Flat and asked to change: no correction can do it.
+        let c = optimal_correction(
+            &fs,
+            &xi,
+            &[phi[2] + 0.5],
+            &d,
+            6,
+            &[2],
+            &CorrectionOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(c.status, Status::Degenerate);
+        assert!(c.u.iter().all(|v| v.is_finite()));
+        assert!((c.residual - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn unreachable_target_is_flagged_with_a_least_squares_fit() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let phi = fs.phi(&xi).unwrap();
+        // Only five waypoints move and each contributes at most 1.
+        let target = [phi[0] + 10.0];
+        let c = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &CorrectionOptions::default()).unwrap();
+        assert!(
+            matches!(c.status, Status::Infeasible | Status::MaxIterations),
+            "{c:?}"
+        );
+        assert!(c.u.iter().all(|v| v.is_finite()));
+        // The fit did move toward the target: the residual shrank from 10.
+        assert!(c.residual < 10.0 && c.residual > 5.0, "{c:?}");
+    }
+
+    #[test]
+    fn inactive_bounds_agree_with_the_closed_form() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let u_h = [1.0, -1.0, 0.5, 0.5, 0.0, 0.5, 0.0];
+        let xi_h = d.apply(&xi, &u_h, 6).unwrap();
+        let target = [fs.phi(&xi_h).unwrap()[0]];
+        let free = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &CorrectionOptions::default()).unwrap();
+        let opts = CorrectionOptions {
+            u_norm_max: Some(100.0),
+            joint_limits: true,
+            ..Default::default()
+        };
+        let boxed = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &opts).unwrap();
+        assert_eq!(boxed.status, Status::Converged, "{boxed:?}");
+        for (a, b) in free.u.iter().zip(&boxed.u) {
+            assert!((a - b).abs() < 1e-6, "free {:?} vs bounded {:?}", free.u, boxed.u);
+        }
+    }
+
+    #[test]
+    fn a_tight_norm_bound_is_respected_and_flagged() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let u_h = [2.0, -2.0, 1.0, 1.0, 0.0, 1.0, 0.0];
+        let xi_h = d.apply(&xi, &u_h, 6).unwrap();
+        let target = [fs.phi(&xi_h).unwrap()[0]];
+        let free = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &CorrectionOptions::default()).unwrap();
+        let radius = 0.5 * free.norm();
+        let opts = CorrectionOptions {
+            u_norm_max: Some(radius),
+            ..Default::default()
+        };
+        let c = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &opts).unwrap();
+        assert_ne!(c.status, Status::Converged, "{c:?}");
+        assert!(c.norm() <= radius * (1.0 + 1e-6), "{} > {radius}", c.norm());
+    }
+
+    #[test]
+    fn joint_limits_keep_the_deformed_trajectory_inside() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.5, 5).unwrap();
+        let limits = fs.robot().joint_limits().to_vec();
+        let u_h = [3.0, -3.0, 2.0, 2.0, 0.0, 2.0, 1.0];
+        let xi_h = d.apply(&xi, &u_h, 6).unwrap();
+        let target = [fs.phi(&xi_h).unwrap()[0]];
+        let opts = CorrectionOptions {
+            joint_limits: true,
+            ..Default::default()
+        };
+        let c = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &opts).unwrap();
+        let xi_star = d.apply(&xi, &c.u, 6).unwrap();
+        for q in xi_star.waypoints() {
+            for (v, (lo, hi)) in q.iter().zip(&limits) {
+                assert!(*v >= lo - 1e-7 && *v <= hi + 1e-7, "{v} outside [{lo}, {hi}]");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let o = CorrectionOptions::default();
+        assert!(optimal_correction(&fs, &xi, &[0.0, 0.0], &d, 6, &[0], &o).is_err());
+        assert!(optimal_correction(&fs, &xi, &[f64::NAN], &d, 6, &[0], &o).is_err());
+        assert!(optimal_correction(&fs, &xi, &[0.0], &d, 6, &[9], &o).is_err());
+        assert!(optimal_correction(&fs, &xi, &[], &d, 6, &[], &o).is_err());
+        assert!(optimal_correction(&fs, &xi, &[0.0], &d, 19, &[0], &o).is_err());
+        let d10 = Deformation::windowed(10, 0.05, 5).unwrap();
+        assert!(optimal_correction(&fs, &xi, &[0.0], &d10, 1, &[0], &o).is_err());
+        let bad = CorrectionOptions {
+            tolerance: 0.0,
+            ..Default::default()
+        };
+        assert!(optimal_correction(&fs, &xi, &[0.0], &d, 6, &[0], &bad).is_err());
+    }
+}

@@ -1,0 +1,58 @@
+//! One error type for the whole crate. Every fallible public function returns
+//! `Result<T>`; the Python layer maps each variant to a documented exception.
+
+use thiserror::Error;
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum Error {
+    /// The URDF could not be read, parsed, or turned into a serial chain.
+    #[error("URDF: {0}")]
+    Urdf(String),
+    /// A link, joint, object or feature name that does not exist.
+    #[error("unknown {kind} '{name}'{hint}")]
+    UnknownName {
+        kind: &'static str,
+        name: String,
+        hint: String,
+    },
+    /// An argument has the wrong length or shape.
+    #[error("{arg}: expected {expected}, got {got}")]
+    Shape {
+        arg: &'static str,
+        expected: String,
+        got: String,
+    },
+    /// An argument holds NaN or infinity.
+    #[error("{arg}: contains a non-finite value (NaN or infinity)")]
+    NonFinite { arg: &'static str },
+    /// An argument is outside its allowed range.
+    #[error("{arg}: {problem}")]
+    Value { arg: &'static str, problem: String },
+    /// Inverse kinematics did not reach the target within tolerance.
+    #[error("IK: target unreachable ({0})")]
+    Unreachable(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Fail with `Error::NonFinite` if any value is NaN or infinite.
+pub fn check_finite(arg: &'static str, values: &[f64]) -> Result<()> {
+    if values.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(Error::NonFinite { arg })
+    }
+}
+
+/// Fail with `Error::Shape` unless `values` has exactly `expected` entries.
+pub fn check_len(arg: &'static str, values: &[f64], expected: usize) -> Result<()> {
+    if values.len() == expected {
+        Ok(())
+    } else {
+        Err(Error::Shape {
+            arg,
+            expected: format!("{expected} values"),
+            got: format!("{}", values.len()),
+        })
+    }
+}

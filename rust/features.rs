@@ -1,0 +1,688 @@
+//! Features: maps from one waypoint's state (joint configuration, end-effector
+//! pose, object positions) to [0, 1], with the gradient with respect to the
+//! joint configuration by the chain rule through the geometric Jacobian.
+//!
+//! Phi(xi) sums a feature over the waypoints of a trajectory; `efficiency` is
+//! the one trajectory-level feature and sums over consecutive pairs instead.
+
+use crate::error::{check_finite, Error, Result};
+use crate::kinematics::{Frames, Robot};
+use crate::mlp::{Mlp, MlpWorkspace};
+use crate::trajectory::Trajectory;
+use nalgebra::{DMatrix, Matrix6xX, Vector3};
+
+/// What a feature measures. Values are in [0, 1]; larger means "more of it"
+/// (closer, higher, more tilted), so a positive weight makes it a cost.
+#[derive(Debug, Clone)]
+pub enum FeatureKind {
+    /// exp(-d^2 / (2 sigma^2)), d the distance from the end effector to the
+    /// object's centre (in the xy-plane only when `planar`).
+    Proximity {
+        object: String,
+        sigma: f64,
+        planar: bool,
+    },
+    /// (z_ee - table_z) / range, clamped to [0, 1].
+    Height { table_z: f64, range: f64 },
+    /// (1 - a . z) / 2 where a is `axis` (given in the end-effector frame)
+    /// seen in the world: 0 when the cup axis points up, 1 upside down.
+    Upright { axis: Vector3<f64> },
+    /// 1 - exp(-||q_{t+1} - q_t||^2 / scale) per pair of consecutive waypoints.
+    Efficiency { scale: f64 },
+    /// A small network on the raw state [q, p_ee, R_ee (row-major), objects].
+    Learned(Mlp),
+}
+
+#[derive(Debug, Clone)]
+pub struct Feature {
+    pub name: String,
+    pub kind: FeatureKind,
+}
+
+impl Feature {
+    pub fn proximity(name: &str, object: &str, sigma: f64, planar: bool) -> Self {
+        Self::named(
+            name,
+            FeatureKind::Proximity {
+                object: object.into(),
+                sigma,
+                planar,
+            },
+        )
+    }
+    pub fn height(name: &str, table_z: f64, range: f64) -> Self {
+        Self::named(name, FeatureKind::Height { table_z, range })
+    }
+    pub fn upright(name: &str, axis: [f64; 3]) -> Self {
+        Self::named(
+            name,
+            FeatureKind::Upright {
+                axis: Vector3::from(axis),
+            },
+        )
+    }
+    pub fn efficiency(name: &str, scale: f64) -> Self {
+        Self::named(name, FeatureKind::Efficiency { scale })
+    }
+    pub fn learned(name: &str, mlp: Mlp) -> Self {
+        Self::named(name, FeatureKind::Learned(mlp))
+    }
+    fn named(name: &str, kind: FeatureKind) -> Self {
+        Self {
+            name: name.into(),
+            kind,
+        }
+    }
+
+    /// True for features of a pair of consecutive waypoints (efficiency).
+    pub fn is_segment(&self) -> bool {
+        matches!(self.kind, FeatureKind::Efficiency { .. })
+    }
+
+    fn validate(&self) -> Result<()> {
+        let positive = |arg: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(Error::Value {
+                    arg,
+                    problem: format!("feature '{}': must be positive and finite, got {v}", self.name),
+                })
+            }
+        };
+        match &self.kind {
+            FeatureKind::Proximity { sigma, .. } => positive("sigma", *sigma),
+            FeatureKind::Height { table_z, range } => {
+                check_finite("table_z", &[*table_z])?;
+                positive("range", *range)
+            }
+            FeatureKind::Upright { axis } => positive("axis", axis.norm()),
+            FeatureKind::Efficiency { scale } => positive("scale", *scale),
+            FeatureKind::Learned(_) => Ok(()),
+        }
+    }
+}
+
+/// Length of the raw state a learned feature reads.
+pub fn raw_state_dim(dof: usize, n_objects: usize) -> usize {
+    dof + 3 + 9 + 3 * n_objects
+}
+
+/// A robot, its features and the objects they refer to: evaluates Phi and its
+/// Jacobian. Object names are resolved once, here.
+#[derive(Debug, Clone)]
+pub struct FeatureSet {
+    robot: Robot,
+    features: Vec<Feature>,
+    object_names: Vec<String>,
+    objects: Vec<Vector3<f64>>,
+    /// For each feature, the index of its object (proximity only).
+    object_of: Vec<Option<usize>>,
+}
+
+/// Preallocated buffers for evaluation; one per thread.
+pub struct Workspace {
+    frames: Frames,
+    jac: Matrix6xX<f64>,
+    state: Vec<f64>,
+    state_grad: Vec<f64>,
+    mlp: Vec<Option<MlpWorkspace>>,
+}
+
+impl FeatureSet {
+    pub fn new(robot: Robot, features: Vec<Feature>, objects: Vec<(String, [f64; 3])>) -> Result<Self> {
+        let mut object_names = Vec::with_capacity(objects.len());
+        let mut positions = Vec::with_capacity(objects.len());
+        for (name, p) in objects {
+            check_finite("objects", &p)?;
+            if object_names.contains(&name) {
+                return Err(Error::Value {
+                    arg: "objects",
+                    problem: format!("object '{name}' is given twice"),
+                });
+            }
+            object_names.push(name);
+            positions.push(Vector3::from(p));
+        }
+        let mut seen: Vec<&str> = Vec::new();
+        let mut object_of = Vec::with_capacity(features.len());
+        for f in &features {
+            f.validate()?;
+            if seen.contains(&f.name.as_str()) {
+                return Err(Error::Value {
+                    arg: "features",
+                    problem: format!("feature name '{}' is used twice", f.name),
+                });
+            }
+            seen.push(&f.name);
+            object_of.push(match &f.kind {
+                FeatureKind::Proximity { object, .. } => Some(
+                    object_names
+                        .iter()
+                        .position(|n| n == object)
+                        .ok_or_else(|| Error::UnknownName {
+                            kind: "object",
+                            name: object.clone(),
+                            hint: format!(" (feature '{}'; objects: {:?})", f.name, object_names),
+                        })?,
+                ),
+                FeatureKind::Learned(mlp) => {
+                    let want = raw_state_dim(robot.dof(), object_names.len());
+                    if mlp.input_dim() != want {
+                        return Err(Error::Shape {
+                            arg: "features",
+                            expected: format!(
+                                "learned feature '{}' to take the {want}-value raw state",
+                                f.name
+                            ),
+                            got: format!("{} inputs", mlp.input_dim()),
+                        });
+                    }
+                    None
+                }
+                _ => None,
+            });
+        }
+        Ok(Self {
+            robot,
+            features,
+            object_names,
+            objects: positions,
+            object_of,
+        })
+    }
+
+    pub fn robot(&self) -> &Robot {
+        &self.robot
+    }
+    pub fn len(&self) -> usize {
+        self.features.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.features.is_empty()
+    }
+    pub fn features(&self) -> &[Feature] {
+        &self.features
+    }
+    pub fn names(&self) -> Vec<String> {
+        self.features.iter().map(|f| f.name.clone()).collect()
+    }
+    pub fn object_names(&self) -> &[String] {
+        &self.object_names
+    }
+    pub fn objects(&self) -> &[Vector3<f64>] {
+        &self.objects
+    }
+
+    pub fn index_of(&self, name: &str) -> Result<usize> {
+        self.features
+            .iter()
+            .position(|f| f.name == name)
+            .ok_or_else(|| Error::UnknownName {
+                kind: "feature",
+                name: name.into(),
+                hint: format!(" (features: {:?})", self.names()),
+            })
+    }
+
+    /// Move an object (the features that refer to it follow).
+    pub fn set_object(&mut self, name: &str, position: [f64; 3]) -> Result<()> {
+        check_finite("position", &position)?;
+        let i = self
+            .object_names
+            .iter()
+            .position(|n| n == name)
+            .ok_or_else(|| Error::UnknownName {
+                kind: "object",
+                name: name.into(),
+                hint: format!(" (objects: {:?})", self.object_names),
+            })?;
+        self.objects[i] = Vector3::from(position);
+        Ok(())
+    }
+
+    pub fn new_workspace(&self) -> Workspace {
+        let dof = self.robot.dof();
+        let n_state = raw_state_dim(dof, self.objects.len());
+        Workspace {
+            frames: self.robot.new_frames(),
+            jac: Matrix6xX::zeros(dof),
+            state: vec![0.0; n_state],
+            state_grad: vec![0.0; n_state],
+            mlp: self
+                .features
+                .iter()
+                .map(|f| match &f.kind {
+                    FeatureKind::Learned(m) => Some(m.new_workspace()),
+                    _ => None,
+                })
+                .collect(),
+        }
+    }
+
+    /// Fail unless `xi` has one column per joint of the robot.
+    pub fn check_trajectory(&self, xi: &Trajectory) -> Result<()> {
+        if xi.dof() != self.robot.dof() {
+            return Err(Error::Shape {
+                arg: "xi",
+                expected: format!("{} columns (one per joint)", self.robot.dof()),
+                got: format!("{}", xi.dof()),
+            });
+        }
+        Ok(())
+    }
+
+    /// Add the per-waypoint features of `subset` at configuration `q` to
+    /// `phi[k]`; when `grad` is given (|subset| x dof, row-major), overwrite its
+    /// row k with d phi_k / d q. Segment features are skipped here.
+    pub fn add_waypoint(
+        &self,
+        q: &[f64],
+        subset: &[usize],
+        ws: &mut Workspace,
+        phi: &mut [f64],
+        mut grad: Option<&mut [f64]>,
+    ) {
+        let dof = self.robot.dof();
+        if subset.iter().all(|&i| self.features[i].is_segment()) {
+            return;
+        }
+        self.robot.forward(q, &mut ws.frames);
+        let want_grad = grad.is_some();
+        if want_grad {
+            ws.frames.jacobian_into(&self.robot, &mut ws.jac);
+        }
+        let ee = *ws.frames.ee();
+        let p = ee.translation.vector;
+        let rot = ee.rotation.to_rotation_matrix();
+        for (k, &i) in subset.iter().enumerate() {
+            let f = &self.features[i];
+            if f.is_segment() {
+                continue;
+            }
+            let row = grad.as_deref_mut().map(|g| &mut g[k * dof..(k + 1) * dof]);
+            phi[k] += match &f.kind {
+                FeatureKind::Proximity { sigma, planar, .. } => {
+                    let o = self.objects[self.object_of[i].expect("resolved in new")];
+                    let mut d = p - o;
+                    if *planar {
+                        d.z = 0.0;
+                    }
+                    let value = (-d.norm_squared() / (2.0 * sigma * sigma)).exp();
+                    if let Some(row) = row {
+                        // d phi / d p = -phi d / sigma^2, then through the linear Jacobian.
+                        let dp = d * (-value / (sigma * sigma));
+                        linear_chain(&ws.jac, &dp, row);
+                    }
+                    value
+                }
+                FeatureKind::Height { table_z, range } => {
+                    let s = (p.z - table_z) / range;
+                    if let Some(row) = row {
+                        let slope = if (0.0..=1.0).contains(&s) {
+                            1.0 / range
+                        } else {
+                            0.0
+                        };
+                        linear_chain(&ws.jac, &Vector3::new(0.0, 0.0, slope), row);
+                    }
+                    s.clamp(0.0, 1.0)
+                }
+                FeatureKind::Upright { axis } => {
+                    let a = rot * axis.normalize();
+                    if let Some(row) = row {
+                        // d a / d q_j = w_j x a, so d phi / d q_j = -((w_j x a) . z) / 2.
+                        for (j, r) in row.iter_mut().enumerate() {
+                            let w = Vector3::new(ws.jac[(3, j)], ws.jac[(4, j)], ws.jac[(5, j)]);
+                            *r = -0.5 * w.cross(&a).z;
+                        }
+                    }
+                    0.5 * (1.0 - a.z)
+                }
+                FeatureKind::Learned(mlp) => {
+                    let st = &mut ws.state;
+                    st[..dof].copy_from_slice(q);
+                    st[dof..dof + 3].copy_from_slice(p.as_slice());
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            st[dof + 3 + 3 * a + b] = rot[(a, b)];
+                        }
+                    }
+                    for (m, o) in self.objects.iter().enumerate() {
+                        st[dof + 12 + 3 * m..dof + 15 + 3 * m].copy_from_slice(o.as_slice());
+                    }
+                    let mws = ws.mlp[i].as_mut().expect("workspace made for learned feature");
+                    let value = mlp.value_and_grad(&ws.state, &mut ws.state_grad, mws);
+                    if let Some(row) = row {
+                        let g = &ws.state_grad;
+                        let gp = Vector3::new(g[dof], g[dof + 1], g[dof + 2]);
+                        for j in 0..dof {
+                            let lin = ws.jac[(0, j)] * gp.x + ws.jac[(1, j)] * gp.y + ws.jac[(2, j)] * gp.z;
+                            // d R / d q_j = [w_j]x R.
+                            let w = Vector3::new(ws.jac[(3, j)], ws.jac[(4, j)], ws.jac[(5, j)]);
+                            let mut dr = 0.0;
+                            for b in 0..3 {
+                                let col = Vector3::new(rot[(0, b)], rot[(1, b)], rot[(2, b)]);
+                                let dcol = w.cross(&col);
+                                for a in 0..3 {
+                                    dr += g[dof + 3 + 3 * a + b] * dcol[a];
+                                }
+                            }
+                            row[j] = g[j] + lin + dr;
+                        }
+                    }
+                    value
+                }
+                FeatureKind::Efficiency { .. } => unreachable!("skipped above"),
+            };
+        }
+    }
+
+    /// Add the segment features of `subset` for the pair (qa, qb) to `phi[k]`;
+    /// when `grads` is given, overwrite row k of each with d phi_k / d qa and
+    /// d phi_k / d qb. Per-waypoint features are skipped here.
+    pub fn add_segment(
+        &self,
+        qa: &[f64],
+        qb: &[f64],
+        subset: &[usize],
+        phi: &mut [f64],
+        mut grads: Option<(&mut [f64], &mut [f64])>,
+    ) {
+        let dof = self.robot.dof();
+        for (k, &i) in subset.iter().enumerate() {
+            if let FeatureKind::Efficiency { scale } = self.features[i].kind {
+                let sq: f64 = qa.iter().zip(qb).map(|(a, b)| (b - a) * (b - a)).sum();
+                let e = (-sq / scale).exp();
+                phi[k] += 1.0 - e;
+                if let Some((ga, gb)) = grads.as_mut() {
+                    for j in 0..dof {
+                        let g = 2.0 * e * (qb[j] - qa[j]) / scale;
+                        gb[k * dof + j] = g;
+                        ga[k * dof + j] = -g;
+                    }
+                }
+            }
+        }
+    }
+
+    /// True when some feature of `subset` is a segment feature.
+    pub fn has_segment(&self, subset: &[usize]) -> bool {
+        subset.iter().any(|&i| self.features[i].is_segment())
+    }
+
+    /// Phi(xi) for every feature.
+    pub fn phi(&self, xi: &Trajectory) -> Result<Vec<f64>> {
+        let all: Vec<usize> = (0..self.len()).collect();
+        let mut ws = self.new_workspace();
+        let mut phi = vec![0.0; all.len()];
+        self.phi_subset_into(xi, &all, &mut ws, &mut phi, None)?;
+        Ok(phi)
+    }
+
+    /// Phi(xi) and its Jacobian d Phi / d xi (M x T*dof, xi flattened row-major).
+    pub fn phi_and_jacobian(&self, xi: &Trajectory) -> Result<(Vec<f64>, DMatrix<f64>)> {
+        let all: Vec<usize> = (0..self.len()).collect();
+        let mut ws = self.new_workspace();
+        let mut phi = vec![0.0; all.len()];
+        let mut jac = DMatrix::zeros(all.len(), xi.as_slice().len());
+        self.phi_subset_into(xi, &all, &mut ws, &mut phi, Some(&mut jac))?;
+        Ok((phi, jac))
+    }
+
+    /// Phi_S(xi) into `phi` (overwritten) and, if given, its Jacobian into `jac`
+    /// (|S| x T*dof, overwritten).
+    pub fn phi_subset_into(
+        &self,
+        xi: &Trajectory,
+        subset: &[usize],
+        ws: &mut Workspace,
+        phi: &mut [f64],
+        mut jac: Option<&mut DMatrix<f64>>,
+    ) -> Result<()> {
+        self.check_trajectory(xi)?;
+        let dof = self.robot.dof();
+        let m = subset.len();
+        phi.iter_mut().for_each(|v| *v = 0.0);
+        let mut g = vec![0.0; m * dof];
+        let mut gb = vec![0.0; m * dof];
+        if let Some(j) = jac.as_deref_mut() {
+            j.fill(0.0);
+        }
+        for (t, q) in xi.waypoints().enumerate() {
+            let want = jac.is_some();
+            self.add_waypoint(q, subset, ws, phi, want.then_some(&mut g[..]));
+            if let Some(j) = jac.as_deref_mut() {
+                scatter(j, &g, subset, |i| !self.features[i].is_segment(), t, dof);
+            }
+        }
+        if self.has_segment(subset) {
+            for t in 0..xi.n_waypoints() - 1 {
+                let (qa, qb) = (xi.waypoint(t), xi.waypoint(t + 1));
+                match jac.as_deref_mut() {
+                    Some(j) => {
+                        self.add_segment(qa, qb, subset, phi, Some((&mut g, &mut gb)));
+                        let seg = |i: usize| self.features[i].is_segment();
+                        add_scatter(j, &g, subset, seg, t, dof);
+                        add_scatter(j, &gb, subset, seg, t + 1, dof);
+                    }
+                    None => self.add_segment(qa, qb, subset, phi, None),
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// row = Jv^T dp: a Cartesian gradient pulled back to the joints.
+fn linear_chain(jac: &Matrix6xX<f64>, dp: &Vector3<f64>, row: &mut [f64]) {
+    for (j, r) in row.iter_mut().enumerate() {
+        *r = jac[(0, j)] * dp.x + jac[(1, j)] * dp.y + jac[(2, j)] * dp.z;
+    }
+}
+
+/// Write the rows of `g` (|S| x dof) whose feature passes `keep` into the
+/// waypoint-t block of `jac`.
+fn scatter(
+    jac: &mut DMatrix<f64>,
+    g: &[f64],
+    subset: &[usize],
+    keep: impl Fn(usize) -> bool,
+    t: usize,
+    dof: usize,
+) {
+    for (k, &i) in subset.iter().enumerate() {
+        if keep(i) {
+            for j in 0..dof {
+                jac[(k, t * dof + j)] = g[k * dof + j];
+            }
+        }
+    }
+}
+
+fn add_scatter(
+    jac: &mut DMatrix<f64>,
+    g: &[f64],
+    subset: &[usize],
+    keep: impl Fn(usize) -> bool,
+    t: usize,
+    dof: usize,
+) {
+    for (k, &i) in subset.iter().enumerate() {
+        if keep(i) {
+            for j in 0..dof {
+                jac[(k, t * dof + j)] += g[k * dof + j];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{panda, PANDA_HOME};
+
+    fn lcg(seed: &mut u64) -> f64 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+
+    fn random_q(robot: &Robot, seed: &mut u64) -> Vec<f64> {
+        robot
+            .joint_limits()
+            .iter()
+            .map(|(lo, hi)| lo + (hi - lo) * (0.1 + 0.8 * lcg(seed)))
+            .collect()
+    }
+
+    fn all_kinds(robot: &Robot) -> FeatureSet {
+        let dof = robot.dof();
+        let mlp = Mlp::random(&[raw_state_dim(dof, 2), 16, 8, 1], 7);
+        FeatureSet::new(
+            robot.clone(),
+            vec![
+                Feature::proximity("laptop", "laptop", 0.15, false),
+                Feature::proximity("vase_xy", "vase", 0.3, true),
+                Feature::height("table", -0.2, 1.5),
+                Feature::upright("cup", [1.0, 0.0, 0.0]),
+                Feature::efficiency("efficiency", 0.5),
+                Feature::learned("learned", mlp),
+            ],
+            vec![
+                ("laptop".into(), [0.45, 0.1, 0.2]),
+                ("vase".into(), [0.3, -0.3, 0.1]),
+            ],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn proximity_matches_its_closed_form() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let mut ws = fs.new_workspace();
+        let mut phi = [0.0];
+        fs.add_waypoint(&PANDA_HOME, &[0], &mut ws, &mut phi, None);
+        let p = robot.ee_pose(&PANDA_HOME).unwrap().translation.vector;
+        let d2 = (p - Vector3::new(0.45, 0.1, 0.2)).norm_squared();
+        assert!((phi[0] - (-d2 / (2.0 * 0.15 * 0.15)).exp()).abs() < 1e-14);
+        let mut phi = [0.0];
+        fs.add_waypoint(&PANDA_HOME, &[1], &mut ws, &mut phi, None);
+        let dxy = (p.x - 0.3).powi(2) + (p.y + 0.3).powi(2);
+        assert!((phi[0] - (-dxy / (2.0 * 0.09)).exp()).abs() < 1e-14);
+    }
+
+    #[test]
+    fn waypoint_gradients_match_finite_differences() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let per_waypoint: Vec<usize> = (0..fs.len())
+            .filter(|&i| !fs.features()[i].is_segment())
+            .collect();
+        let m = per_waypoint.len();
+        let dof = robot.dof();
+        let mut ws = fs.new_workspace();
+        let mut seed = 3;
+        for _ in 0..50 {
+            let q = random_q(&robot, &mut seed);
+            let mut phi = vec![0.0; m];
+            let mut grad = vec![0.0; m * dof];
+            fs.add_waypoint(&q, &per_waypoint, &mut ws, &mut phi, Some(&mut grad));
+            for (k, v) in phi.iter().enumerate() {
+                assert!((0.0..=1.0).contains(v), "feature {k} = {v} outside [0, 1]");
+            }
+            let h = 1e-6;
+            for j in 0..dof {
+                let (mut qp, mut qm) = (q.clone(), q.clone());
+                qp[j] += h;
+                qm[j] -= h;
+                let (mut fp, mut fm) = (vec![0.0; m], vec![0.0; m]);
+                fs.add_waypoint(&qp, &per_waypoint, &mut ws, &mut fp, None);
+                fs.add_waypoint(&qm, &per_waypoint, &mut ws, &mut fm, None);
+                for k in 0..m {
+                    let fd = (fp[k] - fm[k]) / (2.0 * h);
+                    let an = grad[k * dof + j];
+                    assert!(
+                        (fd - an).abs() < 1e-6 * (1.0 + an.abs()),
+                        "feature {} joint {j}: analytic {an}, finite difference {fd}",
+                        fs.features()[per_waypoint[k]].name
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn phi_jacobian_matches_finite_differences() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let mut seed = 11;
+        let (a, b) = (random_q(&robot, &mut seed), random_q(&robot, &mut seed));
+        let xi = Trajectory::straight_line(&a, &b, 8).unwrap();
+        let (phi, jac) = fs.phi_and_jacobian(&xi).unwrap();
+        assert_eq!(phi, fs.phi(&xi).unwrap());
+        assert_eq!(jac.shape(), (fs.len(), 8 * robot.dof()));
+        let h = 1e-6;
+        for c in 0..xi.as_slice().len() {
+            let (mut xp, mut xm) = (xi.clone(), xi.clone());
+            xp.as_mut_slice()[c] += h;
+            xm.as_mut_slice()[c] -= h;
+            let (fp, fm) = (fs.phi(&xp).unwrap(), fs.phi(&xm).unwrap());
+            for k in 0..fs.len() {
+                let fd = (fp[k] - fm[k]) / (2.0 * h);
+                assert!(
+                    (fd - jac[(k, c)]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "feature {k} entry {c}: analytic {}, fd {fd}",
+                    jac[(k, c)]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn efficiency_is_the_sum_over_segments() {
+        let robot = panda();
+        let fs = FeatureSet::new(robot.clone(), vec![Feature::efficiency("e", 2.0)], vec![]).unwrap();
+        let mut b = PANDA_HOME;
+        b[0] += 0.3;
+        let xi = Trajectory::straight_line(&PANDA_HOME, &b, 4).unwrap();
+        let step2 = 0.1f64 * 0.1;
+        let want = 3.0 * (1.0 - (-step2 / 2.0).exp());
+        assert!((fs.phi(&xi).unwrap()[0] - want).abs() < 1e-14);
+    }
+
+    #[test]
+    fn construction_errors_name_the_problem() {
+        let robot = panda();
+        let unknown = FeatureSet::new(
+            robot.clone(),
+            vec![Feature::proximity("a", "laptop", 0.1, false)],
+            vec![],
+        );
+        assert!(matches!(unknown, Err(Error::UnknownName { kind: "object", .. })));
+        let twice = FeatureSet::new(
+            robot.clone(),
+            vec![Feature::height("a", 0.0, 1.0), Feature::height("a", 0.0, 1.0)],
+            vec![],
+        );
+        assert!(matches!(twice, Err(Error::Value { arg: "features", .. })));
+        let bad_sigma = FeatureSet::new(
+            robot.clone(),
+            vec![Feature::proximity("a", "o", -1.0, false)],
+            vec![("o".into(), [0.0; 3])],
+        );
+        assert!(matches!(bad_sigma, Err(Error::Value { arg: "sigma", .. })));
+        let wrong_dim = FeatureSet::new(
+            robot.clone(),
+            vec![Feature::learned("l", Mlp::random(&[5, 4, 1], 0))],
+            vec![],
+        );
+        assert!(matches!(wrong_dim, Err(Error::Shape { .. })));
+        let fs = FeatureSet::new(robot, vec![Feature::height("h", 0.0, 1.0)], vec![]).unwrap();
+        assert!(matches!(fs.index_of("nope"), Err(Error::UnknownName { .. })));
+        let xi = Trajectory::new(3, 2, vec![0.0; 6]).unwrap();
+        assert!(matches!(fs.phi(&xi), Err(Error::Shape { .. })));
+    }
+}

@@ -1,0 +1,13 @@
+pub mod confidence;
+pub mod correction;
+pub mod deformation;
+pub mod error;
+pub mod features;
+pub mod kinematics;
+pub mod mlp;
+#[cfg(feature = "python")]
+mod python;
+#[cfg(test)]
+mod test_support;
+pub mod trajectory;
+pub mod update;

@@ -1,0 +1,860 @@
+//! Python bindings: a thin layer that converts numpy arrays, validates shapes
+//! and maps crate errors to the exception classes of `corrigible.errors`.
+//! No algorithm lives here.
+
+use crate::confidence::{self, ConfidenceKind, ConfidenceOptions};
+use crate::correction::{self, CorrectionOptions};
+use crate::deformation;
+use crate::error::Error;
+use crate::features::{self, FeatureKind};
+use crate::kinematics::{self, IkOptions};
+use crate::mlp::Mlp;
+use crate::trajectory::Trajectory;
+use crate::update::{self, ChiSquare, RelevanceModel, UpdateOptions};
+use nalgebra::{DMatrix, DVector, Rotation3, Vector3};
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::PyTypeError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+/// Raise the `corrigible.errors` class that matches a crate error.
+fn raise(py: Python<'_>, err: Error) -> PyErr {
+    let class = match &err {
+        Error::Urdf(_) => "UrdfError",
+        Error::UnknownName { .. } => "UnknownNameError",
+        Error::Shape { .. } => "ShapeError",
+        Error::NonFinite { .. } => "NonFiniteError",
+        Error::Value { .. } => "ParameterError",
+        Error::Unreachable(_) => "UnreachableError",
+    };
+    error_class(py, class, err.to_string())
+}
+
+fn error_class(py: Python<'_>, class: &str, msg: String) -> PyErr {
+    match py.import("corrigible.errors").and_then(|m| m.getattr(class)) {
+        Ok(cls) => PyErr::from_type(cls.cast_into().expect("errors are classes"), msg),
+        Err(e) => e,
+    }
+}
+
+trait OrRaise<T> {
+    fn or_raise(self, py: Python<'_>) -> PyResult<T>;
+}
+
+impl<T> OrRaise<T> for crate::error::Result<T> {
+    fn or_raise(self, py: Python<'_>) -> PyResult<T> {
+        self.map_err(|e| raise(py, e))
+    }
+}
+
+/// Any array-like of numbers as a float64 array with `ndim` dimensions
+/// (row-major values and shape).
+fn array(obj: &Bound<'_, PyAny>, arg: &'static str, ndim: usize) -> PyResult<(Vec<f64>, Vec<usize>)> {
+    let py = obj.py();
+    let arr: PyReadonlyArrayDyn<'_, f64> = match obj.extract() {
+        Ok(a) => a,
+        Err(_) => {
+            let np = py.import("numpy")?;
+            let converted = np
+                .call_method1("asarray", (obj, "float64"))
+                .map_err(|e| PyTypeError::new_err(format!("{arg}: not an array of numbers ({e})")))?;
+            converted.extract()?
+        }
+    };
+    if arr.ndim() != ndim {
+        return Err(error_class(
+            py,
+            "ShapeError",
+            format!(
+                "{arg}: expected a {ndim}-D array, got {}-D with shape {:?}",
+                arr.ndim(),
+                arr.shape()
+            ),
+        ));
+    }
+    let shape = arr.shape().to_vec();
+    let values: Vec<f64> = arr.as_array().iter().copied().collect();
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(raise(py, Error::NonFinite { arg }));
+    }
+    Ok((values, shape))
+}
+
+fn vector(obj: &Bound<'_, PyAny>, arg: &'static str, len: Option<usize>) -> PyResult<Vec<f64>> {
+    let (v, shape) = array(obj, arg, 1)?;
+    if let Some(n) = len {
+        if shape[0] != n {
+            return Err(error_class(
+                obj.py(),
+                "ShapeError",
+                format!("{arg}: expected shape ({n},), got ({},)", shape[0]),
+            ));
+        }
+    }
+    Ok(v)
+}
+
+fn trajectory(obj: &Bound<'_, PyAny>, arg: &'static str, dof: usize) -> PyResult<Trajectory> {
+    let (v, shape) = array(obj, arg, 2)?;
+    if shape[1] != dof {
+        return Err(error_class(
+            obj.py(),
+            "ShapeError",
+            format!("{arg}: expected shape (T, {dof}), got {shape:?}"),
+        ));
+    }
+    Trajectory::new(shape[0], shape[1], v).or_raise(obj.py())
+}
+
+fn to_array2<'py>(
+    py: Python<'py>,
+    rows: usize,
+    cols: usize,
+    row_major: Vec<f64>,
+) -> Bound<'py, PyArray2<f64>> {
+    PyArray1::from_vec(py, row_major)
+        .reshape([rows, cols])
+        .expect("length matches shape")
+}
+
+fn matrix_to_array2<'py>(py: Python<'py>, m: &DMatrix<f64>) -> Bound<'py, PyArray2<f64>> {
+    let mut v = Vec::with_capacity(m.len());
+    for i in 0..m.nrows() {
+        v.extend(m.row(i).iter());
+    }
+    to_array2(py, m.nrows(), m.ncols(), v)
+}
+
+// ---------------------------------------------------------------- Robot
+
+type Pose<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>);
+
+/// A serial arm loaded from a URDF: kinematics, Jacobian, inverse kinematics.
+#[pyclass(module = "corrigible", name = "Robot", frozen)]
+pub struct PyRobot {
+    pub inner: kinematics::Robot,
+}
+
+#[pymethods]
+impl PyRobot {
+    /// Load the chain from the URDF root to `ee_link`. A relative path that does
+    /// not exist is looked up in pybullet_data.
+    #[staticmethod]
+    fn from_urdf(py: Python<'_>, path: &Bound<'_, PyAny>, ee_link: &str) -> PyResult<Self> {
+        let resolved: String = py
+            .import("corrigible._paths")?
+            .call_method1("resolve_urdf", (path,))?
+            .extract()?;
+        let inner =
+            kinematics::Robot::from_urdf_file(std::path::Path::new(&resolved), ee_link).or_raise(py)?;
+        Ok(Self { inner })
+    }
+
+    /// Parse a URDF given as a string.
+    #[staticmethod]
+    fn from_urdf_string(py: Python<'_>, xml: &str, ee_link: &str) -> PyResult<Self> {
+        Ok(Self {
+            inner: kinematics::Robot::from_urdf_str(xml, ee_link).or_raise(py)?,
+        })
+    }
+
+    /// Number of movable joints in the chain.
+    #[getter]
+    fn dof(&self) -> usize {
+        self.inner.dof()
+    }
+
+    #[getter]
+    fn joint_names(&self) -> Vec<String> {
+        self.inner.joint_names().to_vec()
+    }
+
+    #[getter]
+    fn link_names(&self) -> Vec<String> {
+        self.inner.link_names().to_vec()
+    }
+
+    /// (dof, 2) array of [lower, upper]; +-inf for continuous joints.
+    fn joint_limits<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let v: Vec<f64> = self
+            .inner
+            .joint_limits()
+            .iter()
+            .flat_map(|(a, b)| [*a, *b])
+            .collect();
+        to_array2(py, self.inner.dof(), 2, v)
+    }
+
+    /// End-effector position (3,).
+    fn fk<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let q = vector(q, "q", Some(self.inner.dof()))?;
+        let pose = self.inner.ee_pose(&q).or_raise(py)?;
+        Ok(PyArray1::from_slice(py, pose.translation.vector.as_slice()))
+    }
+
+    /// End-effector (position (3,), rotation (3, 3)).
+    fn ee_pose<'py>(
+        &self,
+        py: Python<'py>,
+        q: &Bound<'py, PyAny>,
+    ) -> PyResult<Pose<'py>> {
+        let q = vector(q, "q", Some(self.inner.dof()))?;
+        let pose = self.inner.ee_pose(&q).or_raise(py)?;
+        let rot = pose.rotation.to_rotation_matrix().into_inner();
+        Ok((
+            PyArray1::from_slice(py, pose.translation.vector.as_slice()),
+            matrix_to_array2(py, &DMatrix::from_iterator(3, 3, rot.iter().copied())),
+        ))
+    }
+
+    /// World position of every link on the chain (n_links, 3), root first.
+    fn link_positions<'py>(
+        &self,
+        py: Python<'py>,
+        q: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let q = vector(q, "q", Some(self.inner.dof()))?;
+        let p = self.inner.link_positions(&q).or_raise(py)?;
+        let n = p.len();
+        Ok(to_array2(
+            py,
+            n,
+            3,
+            p.iter().flat_map(|v| [v.x, v.y, v.z]).collect(),
+        ))
+    }
+
+    /// Geometric Jacobian (6, dof) of the end-effector origin: linear rows, then angular.
+    fn jacobian<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let q = vector(q, "q", Some(self.inner.dof()))?;
+        let j = self.inner.jacobian(&q).or_raise(py)?;
+        let mut v = Vec::with_capacity(6 * j.ncols());
+        for i in 0..6 {
+            v.extend(j.row(i).iter());
+        }
+        Ok(to_array2(py, 6, j.ncols(), v))
+    }
+
+    /// Joint configuration reaching `position` (and `orientation`, a 3x3
+    /// rotation, if given) from `seed`, within joint limits. Raises
+    /// UnreachableError when it cannot.
+    #[pyo3(signature = (position, seed, orientation=None, max_iterations=None, tolerance=None))]
+    fn ik<'py>(
+        &self,
+        py: Python<'py>,
+        position: &Bound<'py, PyAny>,
+        seed: &Bound<'py, PyAny>,
+        orientation: Option<&Bound<'py, PyAny>>,
+        max_iterations: Option<usize>,
+        tolerance: Option<f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let p = vector(position, "position", Some(3))?;
+        let seed = vector(seed, "seed", Some(self.inner.dof()))?;
+        let rot = match orientation {
+            None => None,
+            Some(o) => {
+                let (v, shape) = array(o, "orientation", 2)?;
+                if shape != [3, 3] {
+                    return Err(error_class(
+                        py,
+                        "ShapeError",
+                        format!("orientation: expected shape (3, 3), got {shape:?}"),
+                    ));
+                }
+                let m = nalgebra::Matrix3::from_row_slice(&v);
+                if (m.transpose() * m - nalgebra::Matrix3::identity()).norm() > 1e-6 || m.determinant() < 0.0
+                {
+                    return Err(error_class(
+                        py,
+                        "ParameterError",
+                        "orientation: not a rotation matrix".into(),
+                    ));
+                }
+                Some(Rotation3::from_matrix_unchecked(m))
+            }
+        };
+        let mut opts = IkOptions::default();
+        if let Some(n) = max_iterations {
+            opts.max_iterations = n;
+        }
+        if let Some(t) = tolerance {
+            opts.position_tolerance = t;
+        }
+        let target = Vector3::new(p[0], p[1], p[2]);
+        let sol = py
+            .detach(|| self.inner.ik(&target, rot.as_ref(), &seed, &opts))
+            .or_raise(py)?;
+        Ok(PyArray1::from_vec(py, sol.q))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Robot(dof={}, ee_link='{}')",
+            self.inner.dof(),
+            self.inner.link_names().last().map(String::as_str).unwrap_or("")
+        )
+    }
+}
+
+// ---------------------------------------------------------------- Deformation
+
+/// xi_H = xi_R + mu A^-1 U_H. `window=None` uses the whole-trajectory form
+/// (A is T x T); an integer uses that many waypoints after the correction.
+#[pyclass(module = "corrigible", name = "Deformation", frozen)]
+pub struct PyDeformation {
+    pub inner: deformation::Deformation,
+}
+
+#[pymethods]
+impl PyDeformation {
+    #[new]
+    #[pyo3(signature = (n_waypoints, mu, window=None))]
+    fn new(py: Python<'_>, n_waypoints: usize, mu: f64, window: Option<usize>) -> PyResult<Self> {
+        let inner = match window {
+            Some(w) => deformation::Deformation::windowed(n_waypoints, mu, w),
+            None => deformation::Deformation::whole(n_waypoints, mu),
+        }
+        .or_raise(py)?;
+        Ok(Self { inner })
+    }
+
+    #[getter]
+    fn n_waypoints(&self) -> usize {
+        self.inner.n_waypoints()
+    }
+    #[getter]
+    fn mu(&self) -> f64 {
+        self.inner.mu()
+    }
+    #[getter]
+    fn window(&self) -> Option<usize> {
+        self.inner.window()
+    }
+    /// The largest correction index accepted.
+    #[getter]
+    fn last_index(&self) -> usize {
+        self.inner.last_index()
+    }
+
+    /// Per-waypoint weights (T,) of a unit correction at `index` (mu included).
+    fn shape<'py>(&self, py: Python<'py>, index: usize) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let s = self.inner.shape(index).or_raise(py)?;
+        let mut w = vec![0.0; self.inner.n_waypoints()];
+        w[s.range()].copy_from_slice(&s.weights);
+        Ok(PyArray1::from_vec(py, w))
+    }
+
+    /// The deformed trajectory xi + mu A^-1 U_H for correction `u` at waypoint `index`.
+    fn apply<'py>(
+        &self,
+        py: Python<'py>,
+        xi: &Bound<'py, PyAny>,
+        u: &Bound<'py, PyAny>,
+        index: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (v, shape) = array(xi, "xi", 2)?;
+        let xi = Trajectory::new(shape[0], shape[1], v).or_raise(py)?;
+        let u = vector(u, "u", Some(shape[1]))?;
+        let out = self.inner.apply(&xi, &u, index).or_raise(py)?;
+        Ok(to_array2(py, shape[0], shape[1], out.into_vec()))
+    }
+
+    fn __repr__(&self) -> String {
+        match self.inner.window() {
+            Some(w) => format!(
+                "Deformation(n_waypoints={}, mu={}, window={w})",
+                self.inner.n_waypoints(),
+                self.inner.mu()
+            ),
+            None => format!(
+                "Deformation(n_waypoints={}, mu={}, window=None)",
+                self.inner.n_waypoints(),
+                self.inner.mu()
+            ),
+        }
+    }
+}
+
+// ---------------------------------------------------------------- Features
+
+/// One feature description; build it with the functions of `corrigible.features`.
+#[pyclass(module = "corrigible", name = "Feature", frozen)]
+#[derive(Clone)]
+pub struct PyFeature {
+    pub inner: features::Feature,
+}
+
+#[pymethods]
+impl PyFeature {
+    #[staticmethod]
+    #[pyo3(signature = (name, object, sigma, planar=false))]
+    fn proximity(name: &str, object: &str, sigma: f64, planar: bool) -> Self {
+        Self {
+            inner: features::Feature::proximity(name, object, sigma, planar),
+        }
+    }
+    #[staticmethod]
+    #[pyo3(signature = (name, table_z=0.0, range=1.0))]
+    fn height(name: &str, table_z: f64, range: f64) -> Self {
+        Self {
+            inner: features::Feature::height(name, table_z, range),
+        }
+    }
+    #[staticmethod]
+    #[pyo3(signature = (name, axis=(0.0, 0.0, 1.0)))]
+    fn upright(name: &str, axis: (f64, f64, f64)) -> Self {
+        Self {
+            inner: features::Feature::upright(name, [axis.0, axis.1, axis.2]),
+        }
+    }
+    #[staticmethod]
+    #[pyo3(signature = (name, scale=1.0))]
+    fn efficiency(name: &str, scale: f64) -> Self {
+        Self {
+            inner: features::Feature::efficiency(name, scale),
+        }
+    }
+    /// A network feature from its layers [(W (out, in), b (out,)), ...]; the
+    /// last layer has one output. Hidden layers use LeakyReLU.
+    #[staticmethod]
+    #[pyo3(signature = (name, layers, leaky_slope=0.01, output_range=(0.0, 1.0)))]
+    fn learned(
+        py: Python<'_>,
+        name: &str,
+        layers: &Bound<'_, PyList>,
+        leaky_slope: f64,
+        output_range: (f64, f64),
+    ) -> PyResult<Self> {
+        let mut weights = Vec::new();
+        for item in layers.iter() {
+            let (w, b): (Bound<'_, PyAny>, Bound<'_, PyAny>) = item.extract()?;
+            let (wv, ws) = array(&w, "layers", 2)?;
+            let bv = vector(&b, "layers", None)?;
+            weights.push((DMatrix::from_row_slice(ws[0], ws[1], &wv), DVector::from_vec(bv)));
+        }
+        let mut mlp = Mlp::new(weights, leaky_slope).or_raise(py)?;
+        mlp.set_normalization(output_range.0, output_range.1)
+            .or_raise(py)?;
+        Ok(Self {
+            inner: features::Feature::learned(name, mlp),
+        })
+    }
+
+    #[getter]
+    fn name(&self) -> String {
+        self.inner.name.clone()
+    }
+
+    #[getter]
+    fn kind(&self) -> &'static str {
+        match self.inner.kind {
+            FeatureKind::Proximity { .. } => "proximity",
+            FeatureKind::Height { .. } => "height",
+            FeatureKind::Upright { .. } => "upright",
+            FeatureKind::Efficiency { .. } => "efficiency",
+            FeatureKind::Learned(_) => "learned",
+        }
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Feature('{}', kind='{}')", self.inner.name, self.kind())
+    }
+}
+
+/// A robot, its features and the object positions they refer to.
+#[pyclass(module = "corrigible", name = "FeatureSet")]
+pub struct PyFeatureSet {
+    pub inner: features::FeatureSet,
+}
+
+fn objects_from_dict(objects: &Bound<'_, PyDict>) -> PyResult<Vec<(String, [f64; 3])>> {
+    let mut out = Vec::new();
+    for (k, v) in objects.iter() {
+        let name: String = k
+            .extract()
+            .map_err(|_| PyTypeError::new_err("objects: keys must be names (str)"))?;
+        let p = vector(&v, "objects", Some(3))?;
+        out.push((name, [p[0], p[1], p[2]]));
+    }
+    Ok(out)
+}
+
+#[pymethods]
+impl PyFeatureSet {
+    #[new]
+    #[pyo3(signature = (robot, features, objects=None))]
+    fn new(
+        py: Python<'_>,
+        robot: &PyRobot,
+        features: Vec<PyRef<'_, PyFeature>>,
+        objects: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let objects = match objects {
+            Some(d) => objects_from_dict(d)?,
+            None => Vec::new(),
+        };
+        let feats = features.iter().map(|f| f.inner.clone()).collect();
+        Ok(Self {
+            inner: features::FeatureSet::new(robot.inner.clone(), feats, objects).or_raise(py)?,
+        })
+    }
+
+    #[getter]
+    fn names(&self) -> Vec<String> {
+        self.inner.names()
+    }
+
+    #[getter]
+    fn robot(&self) -> PyRobot {
+        PyRobot {
+            inner: self.inner.robot().clone(),
+        }
+    }
+
+    /// {name: position (3,)} of the objects the features refer to.
+    #[getter]
+    fn objects<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for (n, p) in self.inner.object_names().iter().zip(self.inner.objects()) {
+            d.set_item(n, PyArray1::from_slice(py, p.as_slice()))?;
+        }
+        Ok(d)
+    }
+
+    fn set_object(&mut self, py: Python<'_>, name: &str, position: &Bound<'_, PyAny>) -> PyResult<()> {
+        let p = vector(position, "position", Some(3))?;
+        self.inner.set_object(name, [p[0], p[1], p[2]]).or_raise(py)
+    }
+
+    fn __len__(&self) -> usize {
+        self.inner.len()
+    }
+
+    /// Phi(xi) (M,): each feature summed over the waypoints of xi (T, dof).
+    fn phi<'py>(&self, py: Python<'py>, xi: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let xi = trajectory(xi, "xi", self.inner.robot().dof())?;
+        Ok(PyArray1::from_vec(py, self.inner.phi(&xi).or_raise(py)?))
+    }
+
+    /// d Phi / d xi (M, T*dof), xi flattened row-major (waypoint after waypoint).
+    fn jacobian<'py>(&self, py: Python<'py>, xi: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let xi = trajectory(xi, "xi", self.inner.robot().dof())?;
+        let (_, j) = self.inner.phi_and_jacobian(&xi).or_raise(py)?;
+        Ok(matrix_to_array2(py, &j))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "FeatureSet({:?}, objects={:?})",
+            self.inner.names(),
+            self.inner.object_names()
+        )
+    }
+}
+
+impl PyFeatureSet {
+    fn subset(&self, py: Python<'_>, names: Option<Vec<String>>) -> PyResult<Vec<usize>> {
+        match names {
+            None => Ok((0..self.inner.len()).collect()),
+            Some(ns) => ns.iter().map(|n| self.inner.index_of(n).or_raise(py)).collect(),
+        }
+    }
+}
+
+// ---------------------------------------------------------------- u*
+
+/// The result of an optimal-correction solve. Only `status == "converged"`
+/// is an answer; `check()` raises ConvergenceError otherwise.
+#[pyclass(module = "corrigible", name = "Correction", frozen)]
+pub struct PyCorrection {
+    inner: correction::Correction,
+}
+
+#[pymethods]
+impl PyCorrection {
+    #[getter]
+    fn u<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.u)
+    }
+    /// "converged", "infeasible", "max_iterations" or "degenerate".
+    #[getter]
+    fn status(&self) -> &'static str {
+        self.inner.status.as_str()
+    }
+    #[getter]
+    fn converged(&self) -> bool {
+        self.inner.converged()
+    }
+    #[getter]
+    fn iterations(&self) -> usize {
+        self.inner.iterations
+    }
+    /// max |Phi_S(xi_base + deform(u)) - target| at the returned u.
+    #[getter]
+    fn residual(&self) -> f64 {
+        self.inner.residual
+    }
+    /// ||u||.
+    #[getter]
+    fn norm(&self) -> f64 {
+        self.inner.norm()
+    }
+    /// Return self if converged, else raise ConvergenceError with the status.
+    fn check(slf: PyRef<'_, Self>, py: Python<'_>) -> PyResult<Py<Self>> {
+        if slf.inner.converged() {
+            Ok(slf.into())
+        } else {
+            Err(error_class(
+                py,
+                "ConvergenceError",
+                format!(
+                    "optimal correction did not converge: status {}, residual {:.3e} after {} iterations",
+                    slf.inner.status.as_str(),
+                    slf.inner.residual,
+                    slf.inner.iterations
+                ),
+            ))
+        }
+    }
+    fn __repr__(&self) -> String {
+        format!(
+            "Correction(status='{}', norm={:.6}, residual={:.3e}, iterations={})",
+            self.inner.status.as_str(),
+            self.inner.norm(),
+            self.inner.residual,
+            self.inner.iterations
+        )
+    }
+}
+
+/// u* = argmin ||u||^2 s.t. Phi_S(xi_base + deform(u, index)) = target, S the
+/// named `features` (all when None). `target` has one value per feature of S.
+#[pyfunction]
+#[pyo3(signature = (feature_set, xi_base, target, deformation, index, features=None, *,
+                    max_iterations=50, tolerance=1e-10, gradient_tolerance=1e-12,
+                    u_norm_max=None, joint_limits=false))]
+#[allow(clippy::too_many_arguments)]
+fn optimal_correction(
+    py: Python<'_>,
+    feature_set: &PyFeatureSet,
+    xi_base: &Bound<'_, PyAny>,
+    target: &Bound<'_, PyAny>,
+    deformation: &PyDeformation,
+    index: usize,
+    features: Option<Vec<String>>,
+    max_iterations: usize,
+    tolerance: f64,
+    gradient_tolerance: f64,
+    u_norm_max: Option<f64>,
+    joint_limits: bool,
+) -> PyResult<PyCorrection> {
+    let fs = &feature_set.inner;
+    let xi = trajectory(xi_base, "xi_base", fs.robot().dof())?;
+    let subset = feature_set.subset(py, features)?;
+    let target = vector(target, "target", Some(subset.len()))?;
+    let opts = CorrectionOptions {
+        max_iterations,
+        tolerance,
+        gradient_tolerance,
+        u_norm_max,
+        joint_limits,
+    };
+    let inner = py
+        .detach(|| {
+            correction::optimal_correction(fs, &xi, &target, &deformation.inner, index, &subset, &opts)
+        })
+        .or_raise(py)?;
+    Ok(PyCorrection { inner })
+}
+
+// ---------------------------------------------------------------- beta and theta
+
+/// beta-hat = k / (2 lam (||u_h||^2 - ||u_star||^2)); k defaults to len(u_h).
+/// Returns (beta, kind): kind "finite", "capped" (u_star explains u_h exactly,
+/// beta = beta_max) or "excess" (||u_star|| > ||u_h||; the magnitude of the gap is used).
+#[pyfunction]
+#[pyo3(signature = (u_h, u_star, lam=1.0, k=None, beta_max=1e6))]
+fn confidence_detail(
+    py: Python<'_>,
+    u_h: &Bound<'_, PyAny>,
+    u_star: &Bound<'_, PyAny>,
+    lam: f64,
+    k: Option<f64>,
+    beta_max: f64,
+) -> PyResult<(f64, &'static str)> {
+    let uh = vector(u_h, "u_h", None)?;
+    let us = vector(u_star, "u_star", None)?;
+    let opts = ConfidenceOptions {
+        lambda: lam,
+        k,
+        beta_max,
+    };
+    let c = confidence::confidence(&uh, &us, &opts).or_raise(py)?;
+    let kind = match c.kind {
+        ConfidenceKind::Finite => "finite",
+        ConfidenceKind::Capped => "capped",
+        ConfidenceKind::Excess => "excess",
+    };
+    Ok((c.beta, kind))
+}
+
+/// P(beta | E) as two chi-square densities (df, loc, scale) and a prior P(E=1).
+#[pyclass(module = "corrigible", name = "RelevanceModel", frozen)]
+#[derive(Clone)]
+pub struct PyRelevanceModel {
+    pub inner: RelevanceModel,
+}
+
+#[pymethods]
+impl PyRelevanceModel {
+    #[new]
+    #[pyo3(signature = (relevant=None, irrelevant=None, prior_relevant=None))]
+    fn new(
+        py: Python<'_>,
+        relevant: Option<(f64, f64, f64)>,
+        irrelevant: Option<(f64, f64, f64)>,
+        prior_relevant: Option<f64>,
+    ) -> PyResult<Self> {
+        let mut m = RelevanceModel::default();
+        let chi = |arg: &'static str, (df, loc, scale): (f64, f64, f64)| {
+            if df > 0.0 && scale > 0.0 && loc.is_finite() && df.is_finite() && scale.is_finite() {
+                Ok(ChiSquare { df, loc, scale })
+            } else {
+                Err(raise(
+                    py,
+                    Error::Value {
+                        arg,
+                        problem: format!(
+                            "(df, loc, scale) needs df > 0 and scale > 0, got ({df}, {loc}, {scale})"
+                        ),
+                    },
+                ))
+            }
+        };
+        if let Some(r) = relevant {
+            m.relevant = chi("relevant", r)?;
+        }
+        if let Some(r) = irrelevant {
+            m.irrelevant = chi("irrelevant", r)?;
+        }
+        if let Some(p) = prior_relevant {
+            if !(p > 0.0 && p < 1.0) {
+                return Err(raise(
+                    py,
+                    Error::Value {
+                        arg: "prior_relevant",
+                        problem: format!("must be in (0, 1), got {p}"),
+                    },
+                ));
+            }
+            m.prior_relevant = p;
+        }
+        Ok(Self { inner: m })
+    }
+
+    #[getter]
+    fn relevant(&self) -> (f64, f64, f64) {
+        let c = &self.inner.relevant;
+        (c.df, c.loc, c.scale)
+    }
+    #[getter]
+    fn irrelevant(&self) -> (f64, f64, f64) {
+        let c = &self.inner.irrelevant;
+        (c.df, c.loc, c.scale)
+    }
+    #[getter]
+    fn prior_relevant(&self) -> f64 {
+        self.inner.prior_relevant
+    }
+
+    /// P(E = 1 | beta): the probability that a correction with this beta is relevant.
+    fn p_relevant(&self, beta: f64) -> f64 {
+        self.inner.p_relevant(beta)
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "RelevanceModel(relevant={:?}, irrelevant={:?}, prior_relevant={})",
+            self.relevant(),
+            self.irrelevant(),
+            self.inner.prior_relevant
+        )
+    }
+}
+
+fn gains(py: Python<'_>, alpha: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
+    if let Ok(a) = alpha.extract::<f64>() {
+        return Ok(vec![a]);
+    }
+    let _ = py;
+    vector(alpha, "alpha", None)
+}
+
+/// One weight update. With `beta=None`, the plain rule
+/// theta - alpha (phi_h - phi_r); with a beta, the confidence-weighted rule of
+/// eq. (10)-(11): the step is scaled by gamma = Gamma_1 / (Gamma_1 + Gamma_0).
+/// Returns (theta_new, gamma); gamma is 1 for the plain rule.
+#[pyfunction]
+#[pyo3(signature = (theta, phi_h, phi_r, *, alpha=None, beta=None, model=None,
+                    theta_min=0.0, theta_max=f64::INFINITY, likelihood_ratio=None))]
+#[allow(clippy::too_many_arguments)]
+fn update_weights<'py>(
+    py: Python<'py>,
+    theta: &Bound<'py, PyAny>,
+    phi_h: &Bound<'py, PyAny>,
+    phi_r: &Bound<'py, PyAny>,
+    alpha: Option<&Bound<'py, PyAny>>,
+    beta: Option<f64>,
+    model: Option<&PyRelevanceModel>,
+    theta_min: f64,
+    theta_max: f64,
+    likelihood_ratio: Option<f64>,
+) -> PyResult<(Bound<'py, PyArray1<f64>>, f64)> {
+    let theta = vector(theta, "theta", None)?;
+    let phi_h = vector(phi_h, "phi_h", Some(theta.len()))?;
+    let phi_r = vector(phi_r, "phi_r", Some(theta.len()))?;
+    let gains = match alpha {
+        Some(a) => gains(py, a)?,
+        None => vec![1.0],
+    };
+    let opts = UpdateOptions {
+        gains,
+        theta_min,
+        theta_max,
+    };
+    match beta {
+        None => {
+            let t = update::plain_update(&theta, &phi_h, &phi_r, &opts).or_raise(py)?;
+            Ok((PyArray1::from_vec(py, t), 1.0))
+        }
+        Some(b) => {
+            let m = model.map(|m| m.inner).unwrap_or_default();
+            let r =
+                update::confidence_weighted_update(&theta, &phi_h, &phi_r, b, &m, &opts, likelihood_ratio)
+                    .or_raise(py)?;
+            Ok((PyArray1::from_vec(py, r.theta), r.gamma))
+        }
+    }
+}
+
+/// Chi-square density exactly as scipy.stats.chi2.pdf(x, df, loc, scale).
+#[pyfunction]
+#[pyo3(signature = (x, df, loc=0.0, scale=1.0))]
+fn chi2_pdf(x: f64, df: f64, loc: f64, scale: f64) -> f64 {
+    ChiSquare { df, loc, scale }.pdf(x)
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyRobot>()?;
+    m.add_class::<PyDeformation>()?;
+    m.add_class::<PyFeature>()?;
+    m.add_class::<PyFeatureSet>()?;
+    m.add_class::<PyCorrection>()?;
+    m.add_class::<PyRelevanceModel>()?;
+    m.add_function(wrap_pyfunction!(optimal_correction, m)?)?;
+    m.add_function(wrap_pyfunction!(confidence_detail, m)?)?;
+    m.add_function(wrap_pyfunction!(update_weights, m)?)?;
+    m.add_function(wrap_pyfunction!(chi2_pdf, m)?)?;
+    Ok(())
+}
