@@ -22,7 +22,9 @@ from ._core import (
 from .errors import Error
 
 
-def confidence(u_h, u_star, lam: float = 1.0, k: float | None = None, beta_max: float = 1e6) -> float:
+def confidence(
+    u_h, u_star, lam: float = 1.0, k: float | None = None, beta_max: float = 1e6
+) -> float:
     """beta-hat = k / (2 lam (||u_h||^2 - ||u_star||^2)), k = len(u_h) by default.
 
     Conventions: when u_star explains u_h exactly (equal norms) the confidence is

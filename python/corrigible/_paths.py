@@ -28,5 +28,7 @@ def resolve_urdf(path: str | os.PathLike) -> str:
     data = pybullet_data_path()
     if not p.is_absolute() and data is not None and (data / p).is_file():
         return str(data / p)
-    where = f" or in pybullet_data ({data})" if data is not None else " (pybullet_data not installed)"
+    where = (
+        f" or in pybullet_data ({data})" if data is not None else " (pybullet_data not installed)"
+    )
     raise UrdfError(f"URDF file not found: '{path}' (looked relative to {Path.cwd()}{where})")

@@ -26,7 +26,9 @@ def main(argv: list[str] | None = None) -> int:
         description="Learn from physical corrections; detect when the robot's features cannot explain them.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    ex = sub.add_parser("example", help="run Algorithm 1's detect-and-update step on the Panda (headless)")
+    ex = sub.add_parser(
+        "example", help="run Algorithm 1's detect-and-update step on the Panda (headless)"
+    )
     ex.add_argument("--json", action="store_true", help="print the results as JSON")
     ex.set_defaults(func=_example)
     args = parser.parse_args(argv)

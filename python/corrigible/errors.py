@@ -41,12 +41,12 @@ class ConvergenceError(Error):
 
 
 __all__ = [
+    "ConvergenceError",
     "Error",
-    "ShapeError",
     "NonFiniteError",
     "ParameterError",
+    "ShapeError",
     "UnknownNameError",
-    "UrdfError",
     "UnreachableError",
-    "ConvergenceError",
+    "UrdfError",
 ]

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import confidence_detail
 from . import features as F
 from ._core import Deformation, FeatureSet, Robot, optimal_correction, update_weights
-from . import confidence_detail
 
 #: The scene: Panda moving a cup across the table, past a laptop and a vase.
 OBJECTS = {"laptop": [0.55, -0.15, 0.10], "vase": [0.48, 0.22, 0.25]}
@@ -78,7 +78,9 @@ def run_case(name: str, robot, xi_r, learner, deform, index: int, force) -> Case
         beta, kind, gamma, theta_after = float("nan"), "unsolved", 0.0, np.ones(len(learner))
     else:
         beta, kind = confidence_detail(u_h, c.u, LAMBDA)
-        theta_after, gamma = update_weights(np.ones(len(learner)), phi_h, phi_r, alpha=ALPHA, beta=beta)
+        theta_after, gamma = update_weights(
+            np.ones(len(learner)), phi_h, phi_r, alpha=ALPHA, beta=beta
+        )
     names = learner.names
     return CaseResult(
         name=name,
@@ -108,10 +110,24 @@ def run() -> list[CaseResult]:
     away[2] = 0.0
     away = 30.0 * away / np.linalg.norm(away)
     return [
-        run_case("away from the vase (a feature the robot has)", robot, xi_r, learner, deform,
-                 i_vase, away),
-        run_case("keep the cup low (a feature the robot lacks)", robot, xi_r, learner, deform,
-                 3, [0.0, 0.0, -30.0]),
+        run_case(
+            "away from the vase (a feature the robot has)",
+            robot,
+            xi_r,
+            learner,
+            deform,
+            i_vase,
+            away,
+        ),
+        run_case(
+            "keep the cup low (a feature the robot lacks)",
+            robot,
+            xi_r,
+            learner,
+            deform,
+            3,
+            [0.0, 0.0, -30.0],
+        ),
     ]
 
 
@@ -122,10 +138,14 @@ def format_report(results: list[CaseResult]) -> str:
         "",
     ]
     for r in results:
-        lines.append(f"push: {r.name}, at waypoint {r.index}, force {np.round(r.force, 2).tolist()} N")
+        lines.append(
+            f"push: {r.name}, at waypoint {r.index}, force {np.round(r.force, 2).tolist()} N"
+        )
         lines.append(f"  ||u_H|| = {r.u_h_norm:.4f}   ||u*|| = {r.u_star_norm:.4f}   u* {r.status}")
         lines.append(f"  beta-hat = {r.beta:.4g} ({r.beta_kind})   Gamma = {r.gamma:.4f}")
-        lines.append(f"  {'feature':<8} {'Phi(xi_R)':>10} {'Phi(xi_H)':>10} {'theta':>7} -> {'theta':<7}")
+        lines.append(
+            f"  {'feature':<8} {'Phi(xi_R)':>10} {'Phi(xi_H)':>10} {'theta':>7} -> {'theta':<7}"
+        )
         for n in r.phi_r:
             lines.append(
                 f"  {n:<8} {r.phi_r[n]:>10.4f} {r.phi_h[n]:>10.4f} {r.theta_before[n]:>7.3f} -> "

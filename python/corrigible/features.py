@@ -7,25 +7,25 @@ an object, higher, more tilted), so a positive weight makes it a cost.
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from collections.abc import Sequence
 
 import numpy as np
 
 from ._core import Feature
 
 
-def Proximity(name: str, object: str, sigma: float, planar: bool = False) -> Feature:  # noqa: N802
+def Proximity(name: str, object: str, sigma: float, planar: bool = False) -> Feature:
     """exp(-d^2 / (2 sigma^2)), d the distance from the end effector to `object`'s
     centre (in the xy-plane only when `planar`)."""
     return Feature.proximity(name, object, float(sigma), bool(planar))
 
 
-def Height(name: str, table_z: float = 0.0, range: float = 1.0) -> Feature:  # noqa: N802, A002
+def Height(name: str, table_z: float = 0.0, range: float = 1.0) -> Feature:
     """(z_ee - table_z) / range, clamped to [0, 1]."""
     return Feature.height(name, float(table_z), float(range))
 
 
-def Upright(name: str, axis: Sequence[float] = (0.0, 0.0, 1.0)) -> Feature:  # noqa: N802
+def Upright(name: str, axis: Sequence[float] = (0.0, 0.0, 1.0)) -> Feature:
     """(1 - a . z) / 2 for the cup axis `a` (given in the end-effector frame):
     0 when it points up, 1 when upside down."""
     ax = tuple(float(v) for v in axis)
@@ -36,22 +36,26 @@ def Upright(name: str, axis: Sequence[float] = (0.0, 0.0, 1.0)) -> Feature:  # n
     return Feature.upright(name, ax)
 
 
-def Efficiency(name: str, scale: float = 1.0) -> Feature:  # noqa: N802
+def Efficiency(name: str, scale: float = 1.0) -> Feature:
     """1 - exp(-||q_{t+1} - q_t||^2 / scale) summed over consecutive waypoints."""
     return Feature.efficiency(name, float(scale))
 
 
-def Learned(  # noqa: N802
+def Learned(
     name: str,
-    layers: Sequence[Tuple[np.ndarray, np.ndarray]],
+    layers: Sequence[tuple[np.ndarray, np.ndarray]],
     leaky_slope: float = 0.01,
-    output_range: Tuple[float, float] = (0.0, 1.0),
+    output_range: tuple[float, float] = (0.0, 1.0),
 ) -> Feature:
     """A small MLP on the raw state [q, p_ee, R_ee (row-major), object positions],
     given its layers [(W (out, in), b (out,)), ...]. Hidden layers are LeakyReLU,
     the last is linear with one output, mapped to [0, 1] by `output_range`."""
-    return Feature.learned(name, [(np.asarray(w, float), np.asarray(b, float)) for w, b in layers],
-                           float(leaky_slope), (float(output_range[0]), float(output_range[1])))
+    return Feature.learned(
+        name,
+        [(np.asarray(w, float), np.asarray(b, float)) for w, b in layers],
+        float(leaky_slope),
+        (float(output_range[0]), float(output_range[1])),
+    )
 
 
 def raw_state_dim(dof: int, n_objects: int) -> int:
@@ -59,4 +63,4 @@ def raw_state_dim(dof: int, n_objects: int) -> int:
     return dof + 3 + 9 + 3 * n_objects
 
 
-__all__ = ["Proximity", "Height", "Upright", "Efficiency", "Learned", "raw_state_dim"]
+__all__ = ["Efficiency", "Height", "Learned", "Proximity", "Upright", "raw_state_dim"]

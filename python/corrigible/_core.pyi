@@ -1,0 +1,166 @@
+"""Type stubs for the native module corrigible._core (Rust, PyO3)."""
+
+from collections.abc import Sequence
+from os import PathLike
+
+import numpy as np
+import numpy.typing as npt
+from typing_extensions import TypeAlias
+
+ArrayLike = npt.ArrayLike
+F64: TypeAlias = npt.NDArray[np.float64]
+
+class Robot:
+    """A serial arm loaded from a URDF: kinematics, Jacobian, inverse kinematics."""
+
+    @staticmethod
+    def from_urdf(path: str | PathLike[str], ee_link: str) -> Robot: ...
+    @staticmethod
+    def from_urdf_string(xml: str, ee_link: str) -> Robot: ...
+    @property
+    def dof(self) -> int: ...
+    @property
+    def joint_names(self) -> list[str]: ...
+    @property
+    def link_names(self) -> list[str]: ...
+    def joint_limits(self) -> F64:
+        """(dof, 2) array of [lower, upper]."""
+    def fk(self, q: ArrayLike) -> F64:
+        """End-effector position (3,)."""
+    def ee_pose(self, q: ArrayLike) -> tuple[F64, F64]:
+        """End-effector (position (3,), rotation (3, 3))."""
+    def link_positions(self, q: ArrayLike) -> F64:
+        """(n_links, 3) world positions of the chain's links, root first."""
+    def jacobian(self, q: ArrayLike) -> F64:
+        """(6, dof) geometric Jacobian: linear rows, then angular."""
+    def ik(
+        self,
+        position: ArrayLike,
+        seed: ArrayLike,
+        orientation: ArrayLike | None = None,
+        max_iterations: int | None = None,
+        tolerance: float | None = None,
+    ) -> F64:
+        """Joint configuration reaching the target; raises UnreachableError."""
+
+class Deformation:
+    """xi_H = xi_R + mu A^-1 U_H (window=None: whole trajectory, A is T x T)."""
+
+    def __init__(self, n_waypoints: int, mu: float, window: int | None = None) -> None: ...
+    @property
+    def n_waypoints(self) -> int: ...
+    @property
+    def mu(self) -> float: ...
+    @property
+    def window(self) -> int | None: ...
+    @property
+    def last_index(self) -> int: ...
+    def shape(self, index: int) -> F64:
+        """(T,) per-waypoint weight of a unit correction at `index` (mu included)."""
+    def apply(self, xi: ArrayLike, u: ArrayLike, index: int) -> F64:
+        """(T, dof) deformed trajectory."""
+
+class Feature:
+    @staticmethod
+    def proximity(name: str, object: str, sigma: float, planar: bool = False) -> Feature: ...
+    @staticmethod
+    def height(name: str, table_z: float = 0.0, range: float = 1.0) -> Feature: ...
+    @staticmethod
+    def upright(name: str, axis: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> Feature: ...
+    @staticmethod
+    def efficiency(name: str, scale: float = 1.0) -> Feature: ...
+    @staticmethod
+    def learned(
+        name: str,
+        layers: Sequence[tuple[ArrayLike, ArrayLike]],
+        leaky_slope: float = 0.01,
+        output_range: tuple[float, float] = (0.0, 1.0),
+    ) -> Feature: ...
+    @property
+    def name(self) -> str: ...
+    @property
+    def kind(self) -> str: ...
+
+class FeatureSet:
+    def __init__(
+        self, robot: Robot, features: Sequence[Feature], objects: dict[str, ArrayLike] | None = None
+    ) -> None: ...
+    @property
+    def names(self) -> list[str]: ...
+    @property
+    def robot(self) -> Robot: ...
+    @property
+    def objects(self) -> dict[str, F64]: ...
+    def set_object(self, name: str, position: ArrayLike) -> None: ...
+    def __len__(self) -> int: ...
+    def phi(self, xi: ArrayLike) -> F64:
+        """(M,) features summed over the waypoints of xi (T, dof)."""
+    def jacobian(self, xi: ArrayLike) -> F64:
+        """(M, T*dof) d Phi / d xi, xi flattened row-major."""
+
+class Correction:
+    @property
+    def u(self) -> F64: ...
+    @property
+    def status(self) -> str:
+        """'converged', 'infeasible', 'max_iterations' or 'degenerate'."""
+    @property
+    def converged(self) -> bool: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def residual(self) -> float: ...
+    @property
+    def norm(self) -> float: ...
+    def check(self) -> Correction:
+        """Self if converged; raises ConvergenceError otherwise."""
+
+class RelevanceModel:
+    def __init__(
+        self,
+        relevant: tuple[float, float, float] | None = None,
+        irrelevant: tuple[float, float, float] | None = None,
+        prior_relevant: float | None = None,
+    ) -> None: ...
+    @property
+    def relevant(self) -> tuple[float, float, float]: ...
+    @property
+    def irrelevant(self) -> tuple[float, float, float]: ...
+    @property
+    def prior_relevant(self) -> float: ...
+    def p_relevant(self, beta: float) -> float: ...
+
+def optimal_correction(
+    feature_set: FeatureSet,
+    xi_base: ArrayLike,
+    target: ArrayLike,
+    deformation: Deformation,
+    index: int,
+    features: Sequence[str] | None = None,
+    *,
+    max_iterations: int = 50,
+    tolerance: float = 1e-10,
+    gradient_tolerance: float = 1e-12,
+    u_norm_max: float | None = None,
+    joint_limits: bool = False,
+) -> Correction: ...
+def confidence_detail(
+    u_h: ArrayLike,
+    u_star: ArrayLike,
+    lam: float = 1.0,
+    k: float | None = None,
+    beta_max: float = 1e6,
+) -> tuple[float, str]: ...
+def update_weights(
+    theta: ArrayLike,
+    phi_h: ArrayLike,
+    phi_r: ArrayLike,
+    *,
+    alpha: float | ArrayLike | None = None,
+    beta: float | None = None,
+    model: RelevanceModel | None = None,
+    theta_min: float = 0.0,
+    theta_max: float = ...,
+    likelihood_ratio: float | None = None,
+) -> tuple[F64, float]: ...
+def chi2_pdf(x: float, df: float, loc: float = 0.0, scale: float = 1.0) -> float: ...
