@@ -3,11 +3,13 @@
 //!   u* = argmin ||u||^2  s.t.  Phi_S(xi_base + deform(u, index)) = target
 //!
 //! for any subset S of features, by sequential quadratic programming. Each
-//! step linearises Phi_S in u. With equalities only, the step has a closed
-//! form (the least-norm solution of the linearised constraints, a Cholesky
-//! of J J^T); with a bound on ||u|| or the joint limits of the deformed
-//! trajectory, the step is a small QP solved by Clarabel. A backtracking line
-//! search on ||Phi_S - target||^2 keeps far-from-solution steps honest.
+//! step linearises Phi_S in u and models the Lagrangian's curvature (2I plus
+//! the constraints' curvature by differences of their Jacobian). With
+//! equalities only, the step has a closed form (a Schur-complement solve; the
+//! first one is the least-norm step J^T (J J^T)^-1 r); with a bound on ||u|| or
+//! the joint limits of the deformed trajectory, the step is a small QP solved
+//! by Clarabel. A backtracking line search on the l1 merit ||u||^2 + rho
+//! ||g||_1, with a second-order correction, globalises it.
 //!
 //! Only the waypoints the deformation moves change with u, so the features of
 //! every other waypoint are summed once, up front.
@@ -441,10 +443,6 @@ impl<'a> CorrectionProblem<'a> {
                     Status::Infeasible
                 };
             }
-            // Damped BFGS (Powell) on the Lagrangian 2u + J^T lambda.
-            let s = &try_u - &u;
-            let try_ja = try_jac.select_rows(&active);
-            let _ = (s, try_ja);
             std::mem::swap(&mut u, &mut try_u);
             std::mem::swap(&mut g, &mut try_g);
             std::mem::swap(&mut jac, &mut try_jac);
