@@ -1,1 +1,308 @@
-fn main() {}
+//! Criterion benchmarks of the hot paths of `corrigible` on the Franka Panda
+//! (end effector `panda_grasptarget`) from pybullet_data.
+//!
+//! Run with `cargo bench --bench core`; see benches/README.md for results.
+//! The Panda URDF is found through $PYBULLET_DATA, else by asking Python for
+//! `pybullet_data.getDataPath()`.
+
+use corrigible::correction::{optimal_correction, Correction, CorrectionOptions, CorrectionProblem};
+use corrigible::deformation::Deformation;
+use corrigible::features::{Feature, FeatureSet};
+use corrigible::kinematics::{IkOptions, Robot};
+use corrigible::trajectory::Trajectory;
+use criterion::{criterion_group, criterion_main, Criterion};
+use nalgebra::{DMatrix, Matrix6xX, Vector3};
+use std::hint::black_box;
+use std::path::PathBuf;
+
+/// Start of the benchmark trajectory: well inside the limits, gripper over the table.
+const Q_A: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8];
+/// Correction index for T = 20; other lengths use the same fraction of the path.
+const INDEX_T20: usize = 6;
+/// Windowed deformation of the correction benchmarks.
+const MU: f64 = 0.05;
+const WINDOW: usize = 5;
+/// Size of the simulated push: a horizontal force at the end effector, in N.
+const PUSH_NEWTONS: f64 = 20.0;
+
+/// End of the trajectory: the base turned by 1 rad and the shoulder by 0.3 rad.
+fn q_b() -> [f64; 7] {
+    let mut q = Q_A;
+    q[0] += 1.0;
+    q[1] += 0.3;
+    q
+}
+
+/// The pybullet_data folder, or a panic saying how to provide it.
+fn pybullet_data() -> PathBuf {
+    if let Ok(p) = std::env::var("PYBULLET_DATA") {
+        return PathBuf::from(p);
+    }
+    let how = "set PYBULLET_DATA to the pybullet_data folder, or install pybullet (pip install pybullet) \
+               so that `python3 -c \"import pybullet_data\"` works";
+    let out = match std::process::Command::new("python3")
+        .args(["-c", "import pybullet_data; print(pybullet_data.getDataPath())"])
+        .output()
+    {
+        Ok(out) => out,
+        Err(e) => {
+            panic!("benchmarks need the Panda URDF from pybullet_data: python3 did not run ({e}); {how}")
+        }
+    };
+    if !out.status.success() {
+        panic!(
+            "benchmarks need the Panda URDF from pybullet_data: python3 could not import it ({}); {how}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    PathBuf::from(String::from_utf8_lossy(&out.stdout).trim())
+}
+
+fn panda() -> Robot {
+    let urdf = pybullet_data().join("franka_panda/panda.urdf");
+    assert!(
+        urdf.is_file(),
+        "no Panda URDF at {} (is PYBULLET_DATA the pybullet_data folder?)",
+        urdf.display()
+    );
+    Robot::from_urdf_file(&urdf, "panda_grasptarget")
+        .unwrap_or_else(|e| panic!("cannot load {}: {e}", urdf.display()))
+}
+
+/// The straight joint-space line from Q_A to q_b() with `t` waypoints.
+fn trajectory(t: usize) -> Trajectory {
+    Trajectory::straight_line(&Q_A, &q_b(), t).expect("valid straight line")
+}
+
+/// `m` proximity features, one per object, the objects a few centimetres
+/// off the end-effector path and spread between 30% and 70% of the way,
+/// where the corrections of these benchmarks land. The scene depends only
+/// on `m`, not on the number of waypoints.
+fn scene(m: usize) -> FeatureSet {
+    let robot = panda();
+    let (qa, qb) = (Q_A, q_b());
+    let mut features = Vec::with_capacity(m);
+    let mut objects = Vec::with_capacity(m);
+    for k in 0..m {
+        let s = if m == 1 {
+            0.5
+        } else {
+            0.3 + 0.4 * k as f64 / (m - 1) as f64
+        };
+        let q: Vec<f64> = qa.iter().zip(&qb).map(|(a, b)| a + s * (b - a)).collect();
+        let p = robot.ee_pose(&q).expect("valid configuration").translation.vector;
+        // Offsets of 6 to 10 cm in directions that turn from object to object.
+        let angle = 2.4 * k as f64;
+        let r = 0.06 + 0.04 * ((k % 3) as f64 / 2.0);
+        let offset = Vector3::new(r * angle.cos(), r * angle.sin(), -0.03 + 0.02 * (k % 4) as f64);
+        let name = format!("object{k}");
+        features.push(Feature::proximity(
+            &name,
+            &name,
+            0.15 + 0.02 * (k % 3) as f64,
+            false,
+        ));
+        objects.push((name, (p + offset).into()));
+    }
+    FeatureSet::new(robot, features, objects).expect("valid feature set")
+}
+
+/// The correction index of a T-waypoint trajectory: waypoint 6 of 20 scaled
+/// to the same fraction of the path.
+fn index_for(t: usize) -> usize {
+    (INDEX_T20 as f64 * (t - 1) as f64 / 19.0).round() as usize
+}
+
+/// A realistic push: tau = J_v^T F for a 20 N horizontal force at the end
+/// effector at waypoint `index`.
+fn push(robot: &Robot, xi: &Trajectory, index: usize) -> Vec<f64> {
+    let jac = robot.jacobian(xi.waypoint(index)).expect("valid configuration");
+    let dir = Vector3::new(1.0, 1.0, 0.0).normalize();
+    let force = dir * PUSH_NEWTONS;
+    (0..robot.dof())
+        .map(|j| jac[(0, j)] * force.x + jac[(1, j)] * force.y + jac[(2, j)] * force.z)
+        .collect()
+}
+
+/// Everything one u* solve needs: Phi_S of the pushed trajectory is the target.
+struct SolveCase {
+    fs: FeatureSet,
+    xi: Trajectory,
+    deformation: Deformation,
+    index: usize,
+    subset: Vec<usize>,
+    target: Vec<f64>,
+}
+
+impl SolveCase {
+    fn new(t: usize, m: usize, subset: Vec<usize>, deformation: Deformation) -> Self {
+        let fs = scene(m);
+        let xi = trajectory(t);
+        let index = index_for(t);
+        let u_h = push(fs.robot(), &xi, index);
+        let xi_h = deformation.apply(&xi, &u_h, index).expect("valid push");
+        let all = fs.phi(&xi_h).expect("valid trajectory");
+        let target = subset.iter().map(|&i| all[i]).collect();
+        Self {
+            fs,
+            xi,
+            deformation,
+            index,
+            subset,
+            target,
+        }
+    }
+
+    fn solve(&self) -> Correction {
+        optimal_correction(
+            &self.fs,
+            &self.xi,
+            &self.target,
+            &self.deformation,
+            self.index,
+            &self.subset,
+            &CorrectionOptions::default(),
+        )
+        .expect("valid problem")
+    }
+
+    /// Solve once and insist on convergence: timing a failed solve says nothing.
+    fn check(&self, label: &str) {
+        let c = self.solve();
+        assert!(c.converged(), "{label}: the u* solve did not converge: {c:?}");
+        assert!(c.residual < 1e-8, "{label}: residual {} too large", c.residual);
+        eprintln!(
+            "{label}: converged in {} SQP iterations, residual {:.1e}, ||u*|| = {:.3}",
+            c.iterations,
+            c.residual,
+            c.norm()
+        );
+    }
+}
+
+fn bench_fk_jacobian(c: &mut Criterion) {
+    let robot = panda();
+    let mut frames = robot.new_frames();
+    let mut jac = Matrix6xX::zeros(robot.dof());
+    c.bench_function("fk_jacobian", |b| {
+        b.iter(|| {
+            robot.forward(black_box(&Q_A), &mut frames);
+            frames.jacobian_into(&robot, &mut jac);
+            black_box(&jac);
+        })
+    });
+}
+
+fn bench_phi_jacobian(c: &mut Criterion) {
+    let mut group = c.benchmark_group("phi_jacobian");
+    for (t, m) in [(20, 2), (50, 2), (100, 2), (20, 5), (20, 10)] {
+        let fs = scene(m);
+        let xi = trajectory(t);
+        let subset: Vec<usize> = (0..m).collect();
+        let mut ws = fs.new_workspace();
+        let mut phi = vec![0.0; m];
+        let mut jac = DMatrix::zeros(m, xi.as_slice().len());
+        // Every feature must matter somewhere on the path.
+        fs.phi_subset_into(&xi, &subset, &mut ws, &mut phi, Some(&mut jac))
+            .expect("valid trajectory");
+        for k in 0..m {
+            assert!(jac.row(k).norm() > 1e-3, "feature {k} is flat along the path");
+        }
+        group.bench_function(format!("T={t},M={m}"), |b| {
+            b.iter(|| {
+                fs.phi_subset_into(black_box(&xi), &subset, &mut ws, &mut phi, Some(&mut jac))
+                    .unwrap();
+                black_box((&phi, &jac));
+            })
+        });
+    }
+    group.finish();
+}
+
+fn bench_u_star(c: &mut Criterion) {
+    let windowed = |t| Deformation::windowed(t, MU, WINDOW).expect("valid deformation");
+    let cases = [
+        ("T=20,M=2", SolveCase::new(20, 2, vec![0, 1], windowed(20))),
+        ("T=20,M=2,subset=1", SolveCase::new(20, 2, vec![0], windowed(20))),
+        ("T=50,M=2", SolveCase::new(50, 2, vec![0, 1], windowed(50))),
+        ("T=100,M=2", SolveCase::new(100, 2, vec![0, 1], windowed(100))),
+        (
+            "T=20,M=2,whole",
+            SolveCase::new(
+                20,
+                2,
+                vec![0, 1],
+                Deformation::whole(20, MU).expect("valid deformation"),
+            ),
+        ),
+    ];
+    let mut group = c.benchmark_group("u_star");
+    for (label, case) in &cases {
+        case.check(&format!("u_star/{label}"));
+        group.bench_function(*label, |b| b.iter(|| black_box(case.solve())));
+    }
+    group.finish();
+
+    // One evaluation of Phi_S(u) and d Phi_S / d u, the unit of work of a solve.
+    let case = &cases[0].1;
+    let mut problem = CorrectionProblem::new(&case.fs, &case.xi, &case.deformation, case.index, &case.subset)
+        .expect("valid problem");
+    let u = push(case.fs.robot(), &case.xi, case.index);
+    let mut phi = vec![0.0; case.subset.len()];
+    let mut jac = DMatrix::zeros(case.subset.len(), case.fs.robot().dof());
+    c.bench_function("u_star_evaluate/T=20,M=2", |b| {
+        b.iter(|| {
+            problem.evaluate(black_box(&u), &mut phi, &mut jac);
+            black_box((&phi, &jac));
+        })
+    });
+}
+
+fn bench_ik(c: &mut Criterion) {
+    let robot = panda();
+    // Target: the end effector of a configuration a few tenths of a radian away.
+    let mut q_goal = Q_A;
+    for (j, d) in [0.25, 0.15, -0.1, 0.2, 0.1, -0.15, 0.1].iter().enumerate() {
+        q_goal[j] += d;
+    }
+    let target = robot
+        .ee_pose(&q_goal)
+        .expect("valid configuration")
+        .translation
+        .vector;
+    let opts = IkOptions::default();
+    let sol = robot.ik(&target, None, &Q_A, &opts).expect("target is reachable");
+    eprintln!(
+        "ik: {} iterations, position error {:.1e} m",
+        sol.iterations, sol.position_error
+    );
+    c.bench_function("ik", |b| {
+        b.iter(|| black_box(robot.ik(black_box(&target), None, &Q_A, &opts).unwrap()))
+    });
+}
+
+fn bench_deformation_apply(c: &mut Criterion) {
+    let xi = trajectory(20);
+    let robot = panda();
+    let u = push(&robot, &xi, INDEX_T20);
+    let mut group = c.benchmark_group("deformation_apply");
+    for (label, d) in [
+        ("windowed,T=20", Deformation::windowed(20, MU, WINDOW).unwrap()),
+        ("whole,T=20", Deformation::whole(20, MU).unwrap()),
+    ] {
+        group.bench_function(label, |b| {
+            b.iter(|| black_box(d.apply(black_box(&xi), &u, INDEX_T20).unwrap()))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(
+    benches,
+    bench_fk_jacobian,
+    bench_phi_jacobian,
+    bench_u_star,
+    bench_ik,
+    bench_deformation_apply
+);
+criterion_main!(benches);

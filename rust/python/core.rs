@@ -1,7 +1,6 @@
-//! Python bindings: a thin layer that converts numpy arrays, validates shapes
-//! and maps crate errors to the exception classes of `corrigible.errors`.
-//! No algorithm lives here.
+//! Bindings of the core: Robot, Deformation, features, u*, confidence, updates.
 
+use super::convert::{array, error_class, matrix_to_array2, raise, to_array2, trajectory, vector, OrRaise};
 use crate::confidence::{self, ConfidenceKind, ConfidenceOptions};
 use crate::correction::{self, CorrectionOptions};
 use crate::deformation;
@@ -12,118 +11,10 @@ use crate::mlp::Mlp;
 use crate::trajectory::Trajectory;
 use crate::update::{self, ChiSquare, RelevanceModel, UpdateOptions};
 use nalgebra::{DMatrix, DVector, Rotation3, Vector3};
-use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-
-/// Raise the `corrigible.errors` class that matches a crate error.
-fn raise(py: Python<'_>, err: Error) -> PyErr {
-    let class = match &err {
-        Error::Urdf(_) => "UrdfError",
-        Error::UnknownName { .. } => "UnknownNameError",
-        Error::Shape { .. } => "ShapeError",
-        Error::NonFinite { .. } => "NonFiniteError",
-        Error::Value { .. } => "ParameterError",
-        Error::Unreachable(_) => "UnreachableError",
-    };
-    error_class(py, class, err.to_string())
-}
-
-fn error_class(py: Python<'_>, class: &str, msg: String) -> PyErr {
-    match py.import("corrigible.errors").and_then(|m| m.getattr(class)) {
-        Ok(cls) => PyErr::from_type(cls.cast_into().expect("errors are classes"), msg),
-        Err(e) => e,
-    }
-}
-
-trait OrRaise<T> {
-    fn or_raise(self, py: Python<'_>) -> PyResult<T>;
-}
-
-impl<T> OrRaise<T> for crate::error::Result<T> {
-    fn or_raise(self, py: Python<'_>) -> PyResult<T> {
-        self.map_err(|e| raise(py, e))
-    }
-}
-
-/// Any array-like of numbers as a float64 array with `ndim` dimensions
-/// (row-major values and shape).
-fn array(obj: &Bound<'_, PyAny>, arg: &'static str, ndim: usize) -> PyResult<(Vec<f64>, Vec<usize>)> {
-    let py = obj.py();
-    let arr: PyReadonlyArrayDyn<'_, f64> = match obj.extract() {
-        Ok(a) => a,
-        Err(_) => {
-            let np = py.import("numpy")?;
-            let converted = np
-                .call_method1("asarray", (obj, "float64"))
-                .map_err(|e| PyTypeError::new_err(format!("{arg}: not an array of numbers ({e})")))?;
-            converted.extract()?
-        }
-    };
-    if arr.ndim() != ndim {
-        return Err(error_class(
-            py,
-            "ShapeError",
-            format!(
-                "{arg}: expected a {ndim}-D array, got {}-D with shape {:?}",
-                arr.ndim(),
-                arr.shape()
-            ),
-        ));
-    }
-    let shape = arr.shape().to_vec();
-    let values: Vec<f64> = arr.as_array().iter().copied().collect();
-    if values.iter().any(|v| !v.is_finite()) {
-        return Err(raise(py, Error::NonFinite { arg }));
-    }
-    Ok((values, shape))
-}
-
-fn vector(obj: &Bound<'_, PyAny>, arg: &'static str, len: Option<usize>) -> PyResult<Vec<f64>> {
-    let (v, shape) = array(obj, arg, 1)?;
-    if let Some(n) = len {
-        if shape[0] != n {
-            return Err(error_class(
-                obj.py(),
-                "ShapeError",
-                format!("{arg}: expected shape ({n},), got ({},)", shape[0]),
-            ));
-        }
-    }
-    Ok(v)
-}
-
-fn trajectory(obj: &Bound<'_, PyAny>, arg: &'static str, dof: usize) -> PyResult<Trajectory> {
-    let (v, shape) = array(obj, arg, 2)?;
-    if shape[1] != dof {
-        return Err(error_class(
-            obj.py(),
-            "ShapeError",
-            format!("{arg}: expected shape (T, {dof}), got {shape:?}"),
-        ));
-    }
-    Trajectory::new(shape[0], shape[1], v).or_raise(obj.py())
-}
-
-fn to_array2<'py>(
-    py: Python<'py>,
-    rows: usize,
-    cols: usize,
-    row_major: Vec<f64>,
-) -> Bound<'py, PyArray2<f64>> {
-    PyArray1::from_vec(py, row_major)
-        .reshape([rows, cols])
-        .expect("length matches shape")
-}
-
-fn matrix_to_array2<'py>(py: Python<'py>, m: &DMatrix<f64>) -> Bound<'py, PyArray2<f64>> {
-    let mut v = Vec::with_capacity(m.len());
-    for i in 0..m.nrows() {
-        v.extend(m.row(i).iter());
-    }
-    to_array2(py, m.nrows(), m.ncols(), v)
-}
 
 // ---------------------------------------------------------------- Robot
 
@@ -193,11 +84,7 @@ impl PyRobot {
     }
 
     /// End-effector (position (3,), rotation (3, 3)).
-    fn ee_pose<'py>(
-        &self,
-        py: Python<'py>,
-        q: &Bound<'py, PyAny>,
-    ) -> PyResult<Pose<'py>> {
+    fn ee_pose<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Pose<'py>> {
         let q = vector(q, "q", Some(self.inner.dof()))?;
         let pose = self.inner.ee_pose(&q).or_raise(py)?;
         let rot = pose.rotation.to_rotation_matrix().into_inner();
@@ -844,8 +731,7 @@ fn chi2_pdf(x: f64, df: f64, loc: f64, scale: f64) -> f64 {
     ChiSquare { df, loc, scale }.pdf(x)
 }
 
-#[pymodule]
-fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyRobot>()?;
     m.add_class::<PyDeformation>()?;
     m.add_class::<PyFeature>()?;

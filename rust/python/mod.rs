@@ -1,0 +1,14 @@
+//! Python bindings (the `python` feature): a thin layer that converts numpy
+//! arrays, validates shapes and maps crate errors to `corrigible.errors`.
+//! No algorithm lives here. One file per area; each registers its names.
+
+mod convert;
+mod core;
+
+use pyo3::prelude::*;
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    core::register(m)?;
+    Ok(())
+}
