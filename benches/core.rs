@@ -132,6 +132,7 @@ struct SolveCase {
     index: usize,
     subset: Vec<usize>,
     target: Vec<f64>,
+    u_h_norm: f64,
 }
 
 impl SolveCase {
@@ -143,6 +144,7 @@ impl SolveCase {
         let xi_h = deformation.apply(&xi, &u_h, index).expect("valid push");
         let all = fs.phi(&xi_h).expect("valid trajectory");
         let target = subset.iter().map(|&i| all[i]).collect();
+        let u_h_norm = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
         Self {
             fs,
             xi,
@@ -150,6 +152,7 @@ impl SolveCase {
             index,
             subset,
             target,
+            u_h_norm,
         }
     }
 
@@ -172,10 +175,11 @@ impl SolveCase {
         assert!(c.converged(), "{label}: the u* solve did not converge: {c:?}");
         assert!(c.residual < 1e-8, "{label}: residual {} too large", c.residual);
         eprintln!(
-            "{label}: converged in {} SQP iterations, residual {:.1e}, ||u*|| = {:.3}",
+            "{label}: converged in {} SQP iterations, residual {:.1e}, ||u*|| = {:.3} (||u_H|| = {:.3})",
             c.iterations,
             c.residual,
-            c.norm()
+            c.norm(),
+            self.u_h_norm
         );
     }
 }

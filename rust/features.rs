@@ -420,6 +420,25 @@ impl FeatureSet {
         Ok(phi)
     }
 
+    /// Per-waypoint values (T x M, row-major) of the per-waypoint features;
+    /// segment features (efficiency) get the segment starting at that
+    /// waypoint (0 at the last one). Row sums are Phi(xi).
+    pub fn waypoint_values(&self, xi: &Trajectory) -> Result<Vec<f64>> {
+        self.check_trajectory(xi)?;
+        let m = self.len();
+        let all: Vec<usize> = (0..m).collect();
+        let mut ws = self.new_workspace();
+        let mut out = vec![0.0; xi.n_waypoints() * m];
+        for (t, q) in xi.waypoints().enumerate() {
+            let row = &mut out[t * m..(t + 1) * m];
+            self.add_waypoint(q, &all, &mut ws, row, None);
+            if t + 1 < xi.n_waypoints() {
+                self.add_segment(q, xi.waypoint(t + 1), &all, row, None);
+            }
+        }
+        Ok(out)
+    }
+
     /// Phi(xi) and its Jacobian d Phi / d xi (M x T*dof, xi flattened row-major).
     pub fn phi_and_jacobian(&self, xi: &Trajectory) -> Result<(Vec<f64>, DMatrix<f64>)> {
         let all: Vec<usize> = (0..self.len()).collect();
@@ -638,6 +657,21 @@ mod tests {
                     jac[(k, c)]
                 );
             }
+        }
+    }
+
+    #[test]
+    fn waypoint_values_sum_to_phi() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let mut b = PANDA_HOME;
+        b[0] += 0.8;
+        let xi = Trajectory::straight_line(&PANDA_HOME, &b, 9).unwrap();
+        let per = fs.waypoint_values(&xi).unwrap();
+        let phi = fs.phi(&xi).unwrap();
+        for (k, total) in phi.iter().enumerate() {
+            let s: f64 = (0..9).map(|t| per[t * fs.len() + k]).sum();
+            assert!((s - total).abs() < 1e-12);
         }
     }
 

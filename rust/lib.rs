@@ -3,8 +3,10 @@ pub mod correction;
 pub mod deformation;
 pub mod error;
 pub mod features;
+pub mod human;
 pub mod kinematics;
 pub mod mlp;
+pub mod planner;
 #[cfg(feature = "python")]
 mod python;
 #[cfg(test)]

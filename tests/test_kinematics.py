@@ -181,21 +181,60 @@ def test_link_positions_match_pybullet(arm: Arm):
 # ---------------------------------------------------------------- Jacobian
 
 
-def pybullet_jacobian(arm: Arm, q) -> np.ndarray:
-    """PyBullet's 6 x dof Jacobian of the EE frame origin, chain columns only."""
+def pybullet_jacobian(arm: Arm, q, link: int | None = None) -> np.ndarray:
+    """PyBullet's 6 x n Jacobian of the origin of `link`'s URDF frame (the EE by
+    default), all movable joints as columns.
+
+    PyBullet documents calculateJacobian's localPosition as measured from the
+    link's centre of mass, but pybullet 3.2.7 measures it from the URDF link
+    frame: localPosition = 0 is the frame origin, and passing the CoM-relative
+    offset R_com^T (p_frame - p_com) is off by the CoM offset (2 cm on the iiwa's
+    link 7). test_pybullet_jacobian_convention pins this down with finite
+    differences of PyBullet's own frames, so the reference is checked too.
+    """
     arm.set_q(q)
-    p_frame, _ = arm.frame(arm.ee_index)
-    p_com, r_com = arm.com_frame(arm.ee_index)
-    local = r_com.T @ (p_frame - p_com)
+    link = arm.ee_index if link is None else link
     # calculateJacobian wants every movable joint (the Panda's fingers too).
     all_q = [p.getJointState(arm.body, j, physicsClientId=arm.client)[0] for j in arm.movable]
     zeros = [0.0] * len(arm.movable)
-    lin, ang = p.calculateJacobian(arm.body, arm.ee_index, local.tolist(), all_q, zeros, zeros,
+    lin, ang = p.calculateJacobian(arm.body, link, [0.0, 0.0, 0.0], all_q, zeros, zeros,
                                    physicsClientId=arm.client)
     full = np.vstack([np.array(lin), np.array(ang)])
     assert full.shape == (6, len(arm.movable))
-    cols = [arm.movable.index(j) for j in arm.joint_index]
-    return full[:, cols]
+    return full
+
+
+def chain_columns(arm: Arm, full: np.ndarray) -> np.ndarray:
+    return full[:, [arm.movable.index(j) for j in arm.joint_index]]
+
+
+def frame_origin_double(arm: Arm, link: int) -> np.ndarray:
+    """The URDF frame origin rebuilt in double precision from the CoM pose and
+    the local inertial frame (getLinkState [4] carries float32 rounding)."""
+    s = p.getLinkState(arm.body, link, computeForwardKinematics=True, physicsClientId=arm.client)
+    r_com, r_inertial = quat_to_matrix(s[1]), quat_to_matrix(s[3])
+    return np.array(s[0]) - r_com @ r_inertial.T @ np.array(s[2])
+
+
+def test_pybullet_jacobian_convention(arm: Arm):
+    """The reference itself: PyBullet's Jacobian with localPosition 0 is the
+    derivative of PyBullet's own link frame origin (not of the CoM)."""
+    h = 1e-6
+    links = sorted({arm.ee_index, arm.joint_index[3], arm.joint_index[-1]})
+    for q in arm.configs[:5]:
+        full_q = np.zeros(len(arm.movable))
+        for j, v in zip(arm.joint_index, q):
+            full_q[arm.movable.index(j)] = v
+        for link in links:
+            jac = pybullet_jacobian(arm, q, link)[:3]
+            fd = np.zeros_like(jac)
+            for col, j in enumerate(arm.movable):
+                for sign in (1.0, -1.0):
+                    p.resetJointState(arm.body, j, full_q[col] + sign * h,
+                                      physicsClientId=arm.client)
+                    fd[:, col] += sign * frame_origin_double(arm, link) / (2 * h)
+                p.resetJointState(arm.body, j, full_q[col], physicsClientId=arm.client)
+            np.testing.assert_allclose(jac, fd, atol=1e-8)
 
 
 def test_jacobian_matches_pybullet(arm: Arm):
@@ -203,7 +242,7 @@ def test_jacobian_matches_pybullet(arm: Arm):
     for q in arm.configs[:N_JACOBIAN]:
         jac = arm.robot.jacobian(q)
         assert jac.shape == (6, arm.robot.dof)
-        ref = pybullet_jacobian(arm, q)
+        ref = chain_columns(arm, pybullet_jacobian(arm, q))
         worst_lin = max(worst_lin, float(np.max(np.abs(jac[:3] - ref[:3]))))
         worst_ang = max(worst_ang, float(np.max(np.abs(jac[3:] - ref[3:]))))
     assert worst_lin < JAC_TOL, f"linear Jacobian error {worst_lin:.3e}"

@@ -95,6 +95,8 @@ class FeatureSet:
     def __len__(self) -> int: ...
     def phi(self, xi: ArrayLike) -> F64:
         """(M,) features summed over the waypoints of xi (T, dof)."""
+    def waypoint_values(self, xi: ArrayLike) -> F64:
+        """(T, M) per-waypoint values; rows sum to phi(xi)."""
     def jacobian(self, xi: ArrayLike) -> F64:
         """(M, T*dof) d Phi / d xi, xi flattened row-major."""
 

@@ -423,6 +423,18 @@ impl PyFeatureSet {
         Ok(PyArray1::from_vec(py, self.inner.phi(&xi).or_raise(py)?))
     }
 
+    /// (T, M) per-waypoint feature values; rows sum to phi(xi). Efficiency
+    /// counts the segment that starts at each waypoint.
+    fn waypoint_values<'py>(
+        &self,
+        py: Python<'py>,
+        xi: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let xi = trajectory(xi, "xi", self.inner.robot().dof())?;
+        let v = self.inner.waypoint_values(&xi).or_raise(py)?;
+        Ok(to_array2(py, xi.n_waypoints(), self.inner.len(), v))
+    }
+
     /// d Phi / d xi (M, T*dof), xi flattened row-major (waypoint after waypoint).
     fn jacobian<'py>(&self, py: Python<'py>, xi: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let xi = trajectory(xi, "xi", self.inner.robot().dof())?;

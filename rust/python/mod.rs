@@ -4,11 +4,15 @@
 
 mod convert;
 mod core;
+mod human;
+mod planner;
 
 use pyo3::prelude::*;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     core::register(m)?;
+    planner::register(m)?;
+    human::register(m)?;
     Ok(())
 }
