@@ -23,7 +23,7 @@ const INDEX_T20: usize = 6;
 const MU: f64 = 0.05;
 const WINDOW: usize = 5;
 /// Size of the simulated push: a horizontal force at the end effector, in N.
-const PUSH_NEWTONS: f64 = 20.0;
+const PUSH_NEWTONS: f64 = 10.0;
 
 /// End of the trajectory: the base turned by 1 rad and the shoulder by 0.3 rad.
 fn q_b() -> [f64; 7] {

@@ -3,10 +3,9 @@ FeatureSet with laptop and vase proximity features placed next to that line."""
 
 from __future__ import annotations
 
+import corrigible
 import numpy as np
 import pytest
-
-import corrigible
 from corrigible import features as F
 
 N_WAYPOINTS = 20

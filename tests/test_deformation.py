@@ -3,10 +3,9 @@ checked against the matrices built here in numpy."""
 
 from __future__ import annotations
 
+import corrigible
 import numpy as np
 import pytest
-
-import corrigible
 
 
 def second_difference(n: int) -> np.ndarray:

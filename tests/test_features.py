@@ -4,10 +4,9 @@ central finite differences of FeatureSet.phi."""
 
 from __future__ import annotations
 
+import corrigible
 import numpy as np
 import pytest
-
-import corrigible
 from corrigible import features as F
 
 DOF = 7

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import corrigible
 import numpy as np
 import pytest
-
-import corrigible
 from corrigible.errors import UnreachableError
 
 p = pytest.importorskip("pybullet")
@@ -73,6 +72,15 @@ def quat_to_matrix(quat) -> np.ndarray:
 def rotation_error(a: np.ndarray, b: np.ndarray) -> float:
     """||a - b||_F / sqrt(2): the angle between two close rotations (rad)."""
     return float(np.linalg.norm(a - b) / np.sqrt(2.0))
+
+
+def frame_double(arm: Arm, link: int):
+    """The URDF frame of `link` (origin, rotation) rebuilt in double precision
+    from the CoM pose and the local inertial frame: getLinkState's [4] and [5]
+    carry float32 rounding (a few 1e-8 m, a few 1e-7 rad)."""
+    s = p.getLinkState(arm.body, link, computeForwardKinematics=True, physicsClientId=arm.client)
+    r_com, r_inertial = quat_to_matrix(s[1]), quat_to_matrix(s[3])
+    return np.array(s[0]) - r_com @ r_inertial.T @ np.array(s[2]), r_com @ r_inertial.T
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +143,7 @@ def test_chain_matches_pybullet_joints(arm: Arm):
 
 def test_fk_and_ee_pose_match_pybullet(arm: Arm):
     robot = arm.robot
-    max_pos = max_pos_pose = max_rot = 0.0
+    max_pos = max_pos_pose = max_rot = max_dbl = 0.0
     for q in arm.configs:
         arm.set_q(q)
         p_ref, r_ref = arm.frame(arm.ee_index)
@@ -145,6 +153,9 @@ def test_fk_and_ee_pose_match_pybullet(arm: Arm):
         max_pos = max(max_pos, float(np.max(np.abs(pos - p_ref))))
         max_pos_pose = max(max_pos_pose, float(np.max(np.abs(pos2 - p_ref))))
         max_rot = max(max_rot, rotation_error(rot, r_ref))
+        p_dbl, r_dbl = frame_double(arm, arm.ee_index)
+        max_dbl = max(max_dbl, float(np.max(np.abs(pos - p_dbl))), rotation_error(rot, r_dbl))
+    assert max_dbl < 1e-12, f"error vs the double-precision PyBullet frame {max_dbl:.3e}"
     assert max_pos < POS_TOL, f"fk position error {max_pos:.3e} m"
     assert max_pos_pose < POS_TOL, f"ee_pose position error {max_pos_pose:.3e} m"
     assert max_rot < ROT_TOL, f"ee_pose rotation error {max_rot:.3e} rad"
@@ -161,7 +172,7 @@ def test_link_positions_match_pybullet(arm: Arm):
     robot = arm.robot
     names = robot.link_names
     indices = [arm.link_index.get(n) for n in names]
-    worst = 0.0
+    worst = worst_dbl = 0.0
     for q in arm.configs:
         arm.set_q(q)
         pos = robot.link_positions(q)
@@ -173,9 +184,11 @@ def test_link_positions_match_pybullet(arm: Arm):
                 continue
             ref, _ = arm.frame(idx)
             worst = max(worst, float(np.max(np.abs(pos[k] - ref))))
+            worst_dbl = max(worst_dbl, float(np.max(np.abs(pos[k] - frame_double(arm, idx)[0]))))
         # The last link is the end effector.
         np.testing.assert_allclose(pos[-1], robot.fk(q), atol=1e-12)
     assert worst < POS_TOL, f"link position error {worst:.3e} m"
+    assert worst_dbl < 1e-12, f"link position error vs double-precision frames {worst_dbl:.3e} m"
 
 
 # ---------------------------------------------------------------- Jacobian
@@ -208,14 +221,6 @@ def chain_columns(arm: Arm, full: np.ndarray) -> np.ndarray:
     return full[:, [arm.movable.index(j) for j in arm.joint_index]]
 
 
-def frame_origin_double(arm: Arm, link: int) -> np.ndarray:
-    """The URDF frame origin rebuilt in double precision from the CoM pose and
-    the local inertial frame (getLinkState [4] carries float32 rounding)."""
-    s = p.getLinkState(arm.body, link, computeForwardKinematics=True, physicsClientId=arm.client)
-    r_com, r_inertial = quat_to_matrix(s[1]), quat_to_matrix(s[3])
-    return np.array(s[0]) - r_com @ r_inertial.T @ np.array(s[2])
-
-
 def test_pybullet_jacobian_convention(arm: Arm):
     """The reference itself: PyBullet's Jacobian with localPosition 0 is the
     derivative of PyBullet's own link frame origin (not of the CoM)."""
@@ -232,7 +237,7 @@ def test_pybullet_jacobian_convention(arm: Arm):
                 for sign in (1.0, -1.0):
                     p.resetJointState(arm.body, j, full_q[col] + sign * h,
                                       physicsClientId=arm.client)
-                    fd[:, col] += sign * frame_origin_double(arm, link) / (2 * h)
+                    fd[:, col] += sign * frame_double(arm, link)[0] / (2 * h)
                 p.resetJointState(arm.body, j, full_q[col], physicsClientId=arm.client)
             np.testing.assert_allclose(jac, fd, atol=1e-8)
 

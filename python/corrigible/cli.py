@@ -8,6 +8,12 @@ import json
 import sys
 
 
+def _progress(quiet: bool):
+    if quiet:
+        return None
+    return lambda msg: print(f"  .. {msg}", file=sys.stderr, flush=True)
+
+
 def _example(args: argparse.Namespace) -> int:
     from . import example
 
@@ -20,17 +26,52 @@ def _example(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenarios(args: argparse.Namespace) -> int:
+    from .scenario import bundled, parse
+
+    for name, text in bundled().items():
+        s = parse(text, name)
+        first = s.description.split(". ")[0].rstrip(".") if s.description else ""
+        print(f"{name:<18} {first}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .runner import format_report, run_scenario
+    from .scenario import load
+
+    scenario = load(args.scenario)
+    say = _progress(args.json)
+    if say:
+        say(f"scenario '{scenario.name}': {'PyBullet GUI' if args.gui else 'headless'}"
+            + ("" if not args.no_sim else ", no simulation (exact pushes)"))
+    result = run_scenario(scenario, simulate=not args.no_sim, gui=args.gui, progress=say)
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+    else:
+        print(format_report(scenario, result))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="corrigible",
-        description="Learn from physical corrections; detect when the robot's features cannot explain them.",
+        description="Learn from physical corrections; detect when the robot's features cannot "
+        "explain them.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    ex = sub.add_parser(
-        "example", help="run Algorithm 1's detect-and-update step on the Panda (headless)"
-    )
+    ex = sub.add_parser("example", help="Algorithm 1's detect-and-update step on the Panda")
     ex.add_argument("--json", action="store_true", help="print the results as JSON")
     ex.set_defaults(func=_example)
+    sc = sub.add_parser("scenarios", help="list the bundled scenarios")
+    sc.set_defaults(func=_scenarios)
+    run = sub.add_parser("run", help="run Algorithm 1 on a scenario (a bundled name or a file)")
+    run.add_argument("scenario", help="bundled scenario name (see `corrigible scenarios`) or path")
+    run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.add_argument("--gui", action="store_true", help="show the PyBullet GUI")
+    run.add_argument("--no-sim", action="store_true",
+                     help="skip PyBullet: use the human's exact push instead of sensed torques")
+    run.set_defaults(func=_run)
     args = parser.parse_args(argv)
     from .errors import Error
 

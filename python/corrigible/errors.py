@@ -36,6 +36,11 @@ class UnreachableError(Error):
     """Inverse kinematics could not reach the target pose."""
 
 
+class ScenarioError(Error, ValueError):
+    """A scenario file is malformed: bad TOML, an unknown field, a missing object,
+    an unknown feature kind, an unreachable pose. The message names the field."""
+
+
 class ConvergenceError(Error):
     """A solver stopped without converging; its result is not an answer."""
 

@@ -1,0 +1,264 @@
+"""Algorithm 1 of the paper: the online correctional-learning loop.
+
+The robot plans with its weights; the human pushes; the robot deforms its plan
+by the push, finds the smallest correction u* its own features could explain
+the same change with, turns the gap into a confidence beta-hat, updates its
+weights in proportion to P(E = 1 | beta-hat), and replans. When beta-hat says
+the correction is probably not explained (P(E = 1 | beta) < 1/2, from the
+relevance model, not a constant here), the `on_low_confidence` hook runs:
+that is where Algorithm 2 (diagnose and repair) plugs in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from ._core import (
+    Correction,
+    Deformation,
+    FeatureSet,
+    RelevanceModel,
+    confidence_detail,
+    optimal_correction,
+    update_weights,
+)
+from .errors import ConvergenceError
+
+
+@dataclass
+class Detection:
+    """What the robot makes of one push (the 'detect misalignment' box of Algorithm 1)."""
+
+    index: int
+    u_h: np.ndarray
+    phi_r: np.ndarray
+    phi_h: np.ndarray
+    u_star: Correction
+    beta: float
+    beta_kind: str
+    p_relevant: float
+
+    @property
+    def explained(self) -> bool:
+        return self.p_relevant >= 0.5
+
+
+@dataclass
+class CorrectionRecord:
+    """One pass of the loop, for reports and JSON."""
+
+    index: int
+    force: Optional[list]
+    u_h_norm: float
+    u_star_norm: float
+    u_star_status: str
+    beta: float
+    beta_kind: str
+    gamma: float
+    phi_r: dict
+    phi_h: dict
+    theta_before: dict
+    theta_after: dict
+    true_cost_before: float
+    true_cost_after: float
+    plan_status: str
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "index": self.index,
+            "force": self.force,
+            "u_h_norm": self.u_h_norm,
+            "u_star_norm": self.u_star_norm,
+            "u_star_status": self.u_star_status,
+            "beta": self.beta,
+            "beta_kind": self.beta_kind,
+            "gamma": self.gamma,
+            "phi_r": self.phi_r,
+            "phi_h": self.phi_h,
+            "theta_before": self.theta_before,
+            "theta_after": self.theta_after,
+            "true_cost_before": self.true_cost_before,
+            "true_cost_after": self.true_cost_after,
+            "plan_status": self.plan_status,
+            **self.extra,
+        }
+
+
+class Learner:
+    """The robot's side: its features, weights, deformation model and update rule."""
+
+    def __init__(
+        self,
+        feature_set: FeatureSet,
+        theta,
+        deformation: Deformation,
+        *,
+        alpha=0.5,
+        effort: float = 1.0,
+        k: float | None = None,
+        relevance: RelevanceModel | None = None,
+        smoothness: float = 1.0,
+        theta_max: float = float("inf"),
+    ):
+        self.feature_set = feature_set
+        self.theta = np.asarray(theta, dtype=float).copy()
+        if self.theta.shape != (len(feature_set),):
+            raise ValueError(f"theta: expected {len(feature_set)} weights, got {self.theta.shape}")
+        self.deformation = deformation
+        self.alpha = alpha
+        self.effort = effort
+        self.k = k
+        self.relevance = relevance or RelevanceModel()
+        self.smoothness = smoothness
+        self.theta_max = theta_max
+
+    @property
+    def names(self) -> list[str]:
+        return self.feature_set.names
+
+    def theta_dict(self, theta=None) -> dict:
+        t = self.theta if theta is None else theta
+        return dict(zip(self.names, map(float, t)))
+
+    def plan(self, start, goal, n_waypoints: int, seed=None):
+        """xi_R = argmin theta^T Phi(xi) + smoothness. Raises ConvergenceError if the
+        optimizer failed outright; a plan that hit its iteration limit is returned
+        with its status (it meets start, goal and limits, it is just not optimal)."""
+        from . import plan as _plan
+
+        p = _plan(self.feature_set, self.theta, start, goal, n_waypoints, seed,
+                  smoothness=self.smoothness)
+        if p.status == "failed":
+            raise ConvergenceError(f"the planner failed: {p!r}")
+        return p
+
+    def detect(self, xi_r: np.ndarray, u_h: np.ndarray, index: int,
+               feature_set: FeatureSet | None = None) -> Detection:
+        """u_H* over all features, beta-hat and P(E = 1 | beta-hat) for one push."""
+        fs = feature_set or self.feature_set
+        xi_h = self.deformation.apply(xi_r, u_h, index)
+        phi_r, phi_h = fs.phi(xi_r), fs.phi(xi_h)
+        c = optimal_correction(fs, xi_r, phi_h, self.deformation, index)
+        if c.converged:
+            beta, kind = confidence_detail(u_h, c.u, self.effort, self.k)
+            p = self.relevance.p_relevant(beta)
+        else:
+            # No u* means no explanation we can vouch for: treat as unexplained.
+            beta, kind, p = 0.0, f"unsolved ({c.status})", 0.0
+        return Detection(index, np.asarray(u_h, float), phi_r, phi_h, c, float(beta), kind, p)
+
+    def update(self, d: Detection) -> tuple[np.ndarray, float]:
+        """The confidence-weighted rule (eq. 10-11); returns (new theta, Gamma)."""
+        if not d.u_star.converged:
+            return self.theta.copy(), 0.0
+        theta, gamma = update_weights(self.theta, d.phi_h, d.phi_r, alpha=self.alpha, beta=d.beta,
+                                      model=self.relevance, theta_max=self.theta_max)
+        return theta, gamma
+
+
+LowConfidenceHook = Callable[[Learner, Detection, dict], Optional[Detection]]
+
+
+@dataclass
+class RunResult:
+    corrections: list[CorrectionRecord]
+    true_cost_before: float
+    true_cost_after: float
+    theta_before: dict
+    theta_after: dict
+    xi_before: np.ndarray
+    xi_after: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "corrections": [c.to_json() for c in self.corrections],
+            "final": {
+                "true_cost_before": self.true_cost_before,
+                "true_cost_after": self.true_cost_after,
+                "theta_before": self.theta_before,
+                "theta_after": self.theta_after,
+            },
+            **self.extra,
+        }
+
+
+def algorithm1(
+    learner: Learner,
+    human,
+    start,
+    goal,
+    n_waypoints: int,
+    corrections: int,
+    *,
+    execute: Callable[[np.ndarray, Any], np.ndarray] | None = None,
+    on_low_confidence: LowConfidenceHook | None = None,
+    progress: Callable[[str], None] | None = None,
+    min_push: float = 1e-3,
+) -> RunResult:
+    """Run the loop for up to `corrections` pushes, or until the human stops.
+
+    `human` is a SimulatedHuman (or anything with `choose_index`, `correct` and
+    `true_cost`). `execute(xi, push)` runs the plan with the push in a simulator and
+    returns the u_H the robot measured; without it, u_H is the human's exact push.
+    """
+    say = progress or (lambda s: None)
+    say("planning xi_R ...")
+    plan = learner.plan(start, goal, n_waypoints)
+    xi = xi0 = plan.xi
+    theta0 = learner.theta_dict()
+    cost0 = float(human.true_cost(xi))
+    records: list[CorrectionRecord] = []
+    for i in range(corrections):
+        index = human.choose_index(xi, learner.deformation)
+        push = human.correct(xi, learner.deformation, index=index)
+        if np.linalg.norm(push.u) < min_push:
+            say(f"correction {i + 1}: the human is satisfied, no push")
+            break
+        u_h = np.asarray(execute(xi, push) if execute is not None else push.u, dtype=float)
+        d = learner.detect(xi, u_h, index)
+        say(f"correction {i + 1}: push at waypoint {index}, ||u_H|| = {np.linalg.norm(u_h):.3f}, "
+            f"beta-hat = {d.beta:.4g}")
+        extra: dict = {}
+        if not d.explained and on_low_confidence is not None:
+            context = {"xi_r": xi, "start": start, "goal": goal, "extra": extra}
+            repaired = on_low_confidence(learner, d, context)
+            if repaired is not None:
+                d = repaired
+        before = learner.theta.copy()
+        learner.theta, gamma = learner.update(d)
+        cost_before = float(human.true_cost(xi))
+        say("replanning ...")
+        plan = learner.plan(start, goal, n_waypoints, seed=xi)
+        xi = plan.xi
+        records.append(CorrectionRecord(
+            index=index,
+            force=None if push.force is None else [float(v) for v in push.force],
+            u_h_norm=float(np.linalg.norm(u_h)),
+            u_star_norm=float(d.u_star.norm),
+            u_star_status=d.u_star.status,
+            beta=d.beta,
+            beta_kind=d.beta_kind,
+            gamma=float(gamma),
+            phi_r=dict(zip(learner.names, map(float, d.phi_r))),
+            phi_h=dict(zip(learner.names, map(float, d.phi_h))),
+            theta_before=learner.theta_dict(before),
+            theta_after=learner.theta_dict(),
+            true_cost_before=cost_before,
+            true_cost_after=float(human.true_cost(xi)),
+            plan_status=plan.status,
+            extra=extra,
+        ))
+    return RunResult(
+        corrections=records,
+        true_cost_before=cost0,
+        true_cost_after=float(human.true_cost(xi)),
+        theta_before=theta0,
+        theta_after=learner.theta_dict(),
+        xi_before=xi0,
+        xi_after=xi,
+    )

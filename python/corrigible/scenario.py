@@ -1,0 +1,396 @@
+"""Scenarios: a TOML file describing one experiment of the paper's kind.
+
+A scenario names the arm and its task (start and goal), the objects with where
+they stood while the robot learned (``train``) and where they stand now
+(``test``), the human's true features and weights, and which of those features
+the robot has. Every field is checked; an unknown field, a missing object, an
+unknown feature kind or an unreachable pose is a :class:`ScenarioError` that
+names it. See ``corrigible scenarios`` for the bundled ones and
+``docs/scenarios.md`` in the repository for every field.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import Error, ScenarioError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python < 3.11 only
+    import tomli as tomllib
+
+FEATURE_KINDS = ("proximity", "height", "upright", "efficiency")
+SHAPES = ("box", "cylinder", "sphere")
+ORIENTATIONS = {
+    # The gripper pointing straight down at the table (Panda's grasp frame).
+    "down": np.diag([1.0, -1.0, -1.0]),
+}
+
+
+@dataclass
+class ObjectSpec:
+    name: str
+    shape: str
+    train: np.ndarray
+    test: np.ndarray
+    size: np.ndarray
+
+    @property
+    def moved(self) -> bool:
+        return bool(np.linalg.norm(self.train - self.test) > 1e-9)
+
+
+@dataclass
+class FeatureSpec:
+    name: str
+    kind: str
+    objects: list[str]
+    params: dict[str, Any]
+
+
+@dataclass
+class Scenario:
+    name: str
+    description: str
+    seed: int
+    urdf: str
+    ee_link: str
+    start: np.ndarray | None  # EE positions (IK) ...
+    goal: np.ndarray | None
+    start_q: np.ndarray | None  # ... or joint configurations
+    goal_q: np.ndarray | None
+    orientation: str | None
+    waypoints: int
+    mu: float
+    window: int | None
+    objects: list[ObjectSpec]
+    features: list[FeatureSpec]
+    learner_features: list[str]
+    learner_model: str
+    learner_theta: dict[str, float]
+    learner_alpha: float
+    learner_effort: float | None
+    human_theta: dict[str, float]
+    human_effort: float
+    human_rationality: float | None
+    human_push: str
+    corrections: int
+    one_feature_at_a_time: bool
+    smoothness: float
+    source: str = "<string>"
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def object(self, name: str) -> ObjectSpec:
+        for o in self.objects:
+            if o.name == name:
+                return o
+        raise ScenarioError(f"{self.source}: no object named '{name}'")
+
+    def positions(self, layout: str) -> dict[str, list[float]]:
+        """Object positions in the 'train' or the 'test' layout."""
+        return {o.name: list(map(float, getattr(o, layout))) for o in self.objects}
+
+    def feature(self, name: str) -> FeatureSpec:
+        for f in self.features:
+            if f.name == name:
+                return f
+        raise ScenarioError(f"{self.source}: no feature named '{name}'")
+
+
+# ---------------------------------------------------------------- parsing
+
+
+class _Table:
+    """A TOML table being read: every key read is ticked off, and whatever is
+    left over at the end is an unknown field."""
+
+    def __init__(self, data: Any, where: str, source: str):
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{source}: [{where}] must be a table, got {type(data).__name__}")
+        self.data, self.where, self.source, self.seen = data, where, source, set()
+
+    def _fail(self, key: str, problem: str) -> ScenarioError:
+        at = f"{self.where}.{key}" if self.where else key
+        return ScenarioError(f"{self.source}: {at}: {problem}")
+
+    def get(self, key: str, kind: type | tuple, default: Any = ..., check=None) -> Any:
+        self.seen.add(key)
+        if key not in self.data:
+            if default is ...:
+                raise self._fail(key, "is required")
+            return default
+        v = self.data[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, kinds) or (isinstance(v, bool) and bool not in kinds):
+            names = " or ".join(k.__name__ for k in kinds)
+            raise self._fail(key, f"must be {names}, got {v!r}")
+        if check is not None:
+            problem = check(v)
+            if problem:
+                raise self._fail(key, problem)
+        return v
+
+    def vector(self, key: str, n: int, default: Any = ...) -> np.ndarray | None:
+        if key not in self.data and default is not ...:
+            self.seen.add(key)
+            return default
+        v = self.get(key, list)
+        if len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise self._fail(key, f"must be a list of {n} numbers, got {v!r}")
+        a = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise self._fail(key, "must be finite")
+        return a
+
+    def table(self, key: str, default: Any = ...) -> _Table:
+        self.seen.add(key)
+        if key not in self.data:
+            if default is ...:
+                raise self._fail(key, "is required")
+            return _Table({}, self._sub(key), self.source)
+        return _Table(self.data[key], self._sub(key), self.source)
+
+    def tables(self, key: str) -> list[_Table]:
+        self.seen.add(key)
+        items = self.data.get(key, [])
+        if not isinstance(items, list):
+            raise self._fail(key, "must be an array of tables ([[...]])")
+        return [_Table(t, f"{self._sub(key)}[{i}]", self.source) for i, t in enumerate(items)]
+
+    def _sub(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def done(self) -> None:
+        unknown = sorted(set(self.data) - self.seen)
+        if unknown:
+            where = f"[{self.where}]" if self.where else "the top level"
+            known = ", ".join(sorted(self.seen))
+            raise ScenarioError(
+                f"{self.source}: unknown field '{unknown[0]}' in {where} (known fields: {known})"
+            )
+
+
+def _positive(v: float) -> str | None:
+    return None if v > 0 else f"must be positive, got {v}"
+
+
+def parse(text: str, source: str = "<string>") -> Scenario:
+    """Parse and validate scenario TOML. Raises ScenarioError naming the problem."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{source}: not valid TOML: {e}") from None
+    top = _Table(data, "", source)
+    name = top.get("name", str)
+    description = top.get("description", str, "")
+    seed = top.get("seed", int, 0)
+
+    robot = top.table("robot")
+    urdf = robot.get("urdf", str, "franka_panda/panda.urdf")
+    ee_link = robot.get("ee_link", str, "panda_grasptarget")
+    start, start_q = robot.vector("start", 3, None), robot.get("start_q", list, None)
+    goal, goal_q = robot.vector("goal", 3, None), robot.get("goal_q", list, None)
+    for a, b, what in ((start, start_q, "start"), (goal, goal_q, "goal")):
+        if (a is None) == (b is None):
+            raise ScenarioError(f"{source}: robot: give exactly one of '{what}' (EE position) "
+                                f"or '{what}_q' (joint configuration)")
+    start_q = None if start_q is None else np.asarray(start_q, dtype=float)
+    goal_q = None if goal_q is None else np.asarray(goal_q, dtype=float)
+    orientation = robot.get("orientation", str, "down",
+                            check=lambda v: None if v in ORIENTATIONS or v == "free"
+                            else f"must be one of {sorted(ORIENTATIONS)} or 'free', got '{v}'")
+    waypoints = robot.get("waypoints", int, 20, check=lambda v: None if v >= 8 else
+                          f"must be at least 8, got {v}")
+    robot.done()
+
+    deform = top.table("deformation", default={})
+    mu = deform.get("mu", float, 0.05, check=_positive)
+    window = deform.get("window", int, 5, check=lambda v: None if v >= 1 else "must be >= 1")
+    if deform.get("form", str, "windowed",
+                  check=lambda v: None if v in ("windowed", "whole") else
+                  f"must be 'windowed' or 'whole', got '{v}'") == "whole":
+        window = None
+    deform.done()
+
+    objects = []
+    for t in top.tables("objects"):
+        oname = t.get("name", str)
+        shape = t.get("shape", str, "box", check=lambda v: None if v in SHAPES else
+                      f"unknown shape '{v}' (known: {', '.join(SHAPES)})")
+        train = t.vector("train", 3)
+        test = t.vector("test", 3, None)
+        size = t.vector("size", 3, None)
+        if size is None:
+            size = np.array([0.15, 0.10, 0.02]) if shape == "box" else np.array([0.04, 0.15, 0.0])
+        t.done()
+        if any(o.name == oname for o in objects):
+            raise ScenarioError(f"{source}: object '{oname}' is listed twice")
+        objects.append(ObjectSpec(oname, shape, train, train.copy() if test is None else test, size))
+    object_names = [o.name for o in objects]
+
+    features = []
+    for t in top.tables("features"):
+        fname = t.get("name", str)
+        kind = t.get("kind", str, check=lambda v: None if v in FEATURE_KINDS else
+                     f"unknown feature kind '{v}' (known: {', '.join(FEATURE_KINDS)})")
+        objs = t.get("objects", list, [])
+        for o in objs:
+            if o not in object_names:
+                raise ScenarioError(f"{source}: feature '{fname}' refers to object '{o}', which is "
+                                    f"not among the objects ({', '.join(object_names) or 'none'})")
+        params: dict[str, Any] = {}
+        if kind == "proximity":
+            if len(objs) != 1:
+                raise ScenarioError(f"{source}: proximity feature '{fname}' needs exactly one "
+                                    f"object, got {objs}")
+            params["sigma"] = t.get("sigma", float, 0.15, check=_positive)
+            params["planar"] = t.get("planar", bool, False)
+        elif kind == "height":
+            params["table_z"] = t.get("table_z", float, 0.0)
+            params["range"] = t.get("range", float, 0.5, check=_positive)
+        elif kind == "upright":
+            params["axis"] = t.vector("axis", 3, np.array([0.0, 0.0, 1.0]))
+        elif kind == "efficiency":
+            params["scale"] = t.get("scale", float, 1.0, check=_positive)
+        t.done()
+        if any(f.name == fname for f in features):
+            raise ScenarioError(f"{source}: feature '{fname}' is listed twice")
+        features.append(FeatureSpec(fname, kind, list(objs), params))
+    feature_names = [f.name for f in features]
+
+    def names_known(what: str, names: list, pool: list) -> list:
+        for n in names:
+            if n not in pool:
+                raise ScenarioError(f"{source}: {what} names feature '{n}', which is not among "
+                                    f"[[features]] ({', '.join(pool) or 'none'})")
+        return names
+
+    learner = top.table("learner", default={})
+    learner_features = names_known("learner.features",
+                                   learner.get("features", list, feature_names), feature_names)
+    model = learner.get("model", str, "frozen", check=lambda v: None if v == "frozen" else
+                        f"'{v}' is not available yet (only 'frozen': analytic copies of the true "
+                        "features in the training layout)")
+    ltheta = learner.get("theta", dict, {})
+    names_known("learner.theta", list(ltheta), learner_features)
+    learner_theta = {n: float(ltheta.get(n, 1.0)) for n in learner_features}
+    alpha = learner.get("alpha", float, 0.5, check=_positive)
+    learner_effort = learner.get("effort", float, None, check=_positive)
+    learner.done()
+
+    human = top.table("human", default={})
+    htheta = human.get("theta", dict, {})
+    names_known("human.theta", list(htheta), feature_names)
+    human_theta = {n: float(htheta.get(n, 0.0)) for n in feature_names}
+    effort = human.get("effort", float, 1.0, check=_positive)
+    rationality = human.get("rationality", float, None, check=_positive)
+    push = human.get("push", str, "force", check=lambda v: None if v in ("force", "torque") else
+                     f"must be 'force' or 'torque', got '{v}'")
+    corrections = human.get("corrections", int, 1, check=lambda v: None if v >= 0 else
+                            "must be >= 0")
+    one_at_a_time = human.get("one_feature_at_a_time", bool, False)
+    human.done()
+
+    planner = top.table("planner", default={})
+    smoothness = planner.get("smoothness", float, 1.0, check=_positive)
+    planner.done()
+    top.done()
+
+    return Scenario(
+        name=name, description=description, seed=seed, urdf=urdf, ee_link=ee_link,
+        start=start, goal=goal, start_q=start_q, goal_q=goal_q, orientation=orientation,
+        waypoints=waypoints, mu=mu, window=window, objects=objects, features=features,
+        learner_features=learner_features, learner_model=model, learner_theta=learner_theta,
+        learner_alpha=alpha, learner_effort=learner_effort, human_theta=human_theta,
+        human_effort=effort, human_rationality=rationality, human_push=push,
+        corrections=corrections, one_feature_at_a_time=one_at_a_time, smoothness=smoothness,
+        source=source, raw=data,
+    )
+
+
+# ---------------------------------------------------------------- bundled files
+
+
+def bundled() -> dict[str, str]:
+    """{name: TOML text} of the scenarios shipped with the package."""
+    out = {}
+    for entry in sorted(resources.files("corrigible").joinpath("scenarios").iterdir(),
+                        key=lambda e: e.name):
+        if entry.name.endswith(".toml"):
+            out[entry.name[: -len(".toml")]] = entry.read_text()
+    return out
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """A scenario from a file path, or a bundled one by name (see `bundled()`)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise ScenarioError(f"cannot read scenario file '{p}': {e.strerror}") from None
+        return parse(text, str(p))
+    shipped = bundled()
+    if str(name_or_path) in shipped:
+        return parse(shipped[str(name_or_path)], f"{name_or_path} (bundled)")
+    raise ScenarioError(f"no scenario file or bundled scenario named '{name_or_path}' "
+                        f"(bundled: {', '.join(shipped)})")
+
+
+# ---------------------------------------------------------------- building
+
+
+def build_features(scenario: Scenario, names: list[str], layout: str, robot):
+    """A FeatureSet of the named features with the objects where `layout` puts them."""
+    from . import features as F
+    from ._core import FeatureSet
+
+    made = []
+    for n in names:
+        spec = scenario.feature(n)
+        if spec.kind == "proximity":
+            made.append(F.Proximity(n, spec.objects[0], spec.params["sigma"], spec.params["planar"]))
+        elif spec.kind == "height":
+            made.append(F.Height(n, spec.params["table_z"], spec.params["range"]))
+        elif spec.kind == "upright":
+            made.append(F.Upright(n, tuple(spec.params["axis"])))
+        elif spec.kind == "efficiency":
+            made.append(F.Efficiency(n, spec.params["scale"]))
+    return FeatureSet(robot, made, scenario.positions(layout))
+
+
+def endpoints(scenario: Scenario, robot) -> tuple[np.ndarray, np.ndarray]:
+    """Start and goal joint configurations (IK for EE positions)."""
+    lo, hi = robot.joint_limits().T
+    rot = None if scenario.orientation in (None, "free") else ORIENTATIONS[scenario.orientation]
+    seed = np.clip(np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])[: robot.dof], lo, hi)
+    if robot.dof != 7:
+        seed = (lo + hi) / 2
+    seed = np.where(np.isfinite(seed), seed, 0.0)
+
+    def one(pos, q, what, seed):
+        if q is not None:
+            if len(q) != robot.dof:
+                raise ScenarioError(f"{scenario.source}: robot.{what}_q has {len(q)} values, the "
+                                    f"arm has {robot.dof} joints")
+            if np.any(q < lo) or np.any(q > hi):
+                raise ScenarioError(f"{scenario.source}: robot.{what}_q is outside the joint limits")
+            return q
+        try:
+            return robot.ik(pos, seed, orientation=rot)
+        except Error as e:
+            raise ScenarioError(f"{scenario.source}: robot.{what} {pos.tolist()} is unreachable "
+                                f"for {scenario.urdf}: {e}") from None
+
+    start = one(scenario.start, scenario.start_q, "start", seed)
+    goal = one(scenario.goal, scenario.goal_q, "goal", start)
+    return start, goal
