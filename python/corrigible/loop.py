@@ -51,7 +51,7 @@ class CorrectionRecord:
     """One pass of the loop, for reports and JSON."""
 
     index: int
-    force: Optional[list]
+    force: list | None
     u_h_norm: float
     u_star_norm: float
     u_star_status: str
