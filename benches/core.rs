@@ -23,7 +23,7 @@ const INDEX_T20: usize = 6;
 const MU: f64 = 0.05;
 const WINDOW: usize = 5;
 /// Size of the simulated push: a horizontal force at the end effector, in N.
-const PUSH_NEWTONS: f64 = 10.0;
+const PUSH_NEWTONS: f64 = 20.0;
 
 /// End of the trajectory: the base turned by 1 rad and the shoulder by 0.3 rad.
 fn q_b() -> [f64; 7] {
@@ -254,12 +254,14 @@ fn bench_u_star(c: &mut Criterion) {
     let u = push(case.fs.robot(), &case.xi, case.index);
     let mut phi = vec![0.0; case.subset.len()];
     let mut jac = DMatrix::zeros(case.subset.len(), case.fs.robot().dof());
-    c.bench_function("u_star_evaluate/T=20,M=2", |b| {
+    let mut group = c.benchmark_group("u_star_evaluate");
+    group.bench_function("T=20,M=2", |b| {
         b.iter(|| {
             problem.evaluate(black_box(&u), &mut phi, &mut jac);
             black_box((&phi, &jac));
         })
     });
+    group.finish();
 }
 
 fn bench_ik(c: &mut Criterion) {

@@ -354,7 +354,6 @@ impl<'a> CorrectionProblem<'a> {
         let mut try_g = DVector::zeros(m);
 
         let status = loop {
-            let res = g.amax();
             let active: Vec<usize> = (0..m)
                 .filter(|&k| jac.row(k).norm() > opts.gradient_tolerance)
                 .collect();
@@ -369,13 +368,16 @@ impl<'a> CorrectionProblem<'a> {
             }
             let ja = jac.select_rows(&active);
             let ga = g.select_rows(&active);
+            // Convergence is judged on the features u can move; flat unmet
+            // ones make the answer `Degenerate`, not a reason to keep going.
+            let res = ga.amax();
             if res <= opts.tolerance && !constrained && in_row_space(&u, &ja) {
                 break met;
             }
-            let Some((d, lambda)) = (if constrained {
+            let Some((d, lambda, restoring)) = (if constrained {
                 qp_step(&ja, &ga, &u, &hess, bounds.as_deref(), opts.u_norm_max)
             } else {
-                newton_step(&ja, &ga, &u, &hess)
+                newton_step(&ja, &ga, &u, &hess).map(|(d, l)| (d, l, false))
             }) else {
                 break Status::Infeasible;
             };
@@ -389,8 +391,13 @@ impl<'a> CorrectionProblem<'a> {
             }
             // With bounds the step itself is the optimality measure; without,
             // stationarity was tested exactly above.
-            if constrained && res <= opts.tolerance && d_norm <= 1e-10 * (1.0 + u.norm()) {
-                break met;
+            if constrained && d_norm <= 1e-10 * (1.0 + u.norm()) {
+                if restoring {
+                    break Status::Infeasible; // the best fit inside the bounds
+                }
+                if res <= opts.tolerance {
+                    break met;
+                }
             }
             if iterations >= opts.max_iterations {
                 break Status::MaxIterations;
@@ -399,9 +406,22 @@ impl<'a> CorrectionProblem<'a> {
             // multipliers. Letting rho fall again matters: a constraint whose
             // gradient starts near zero (efficiency on a straight line) gives
             // huge early multipliers that would otherwise freeze the merit.
+            // When the bounds make the linearised targets unreachable the step
+            // is a least-squares fit inside them, judged by ||g||^2 alone.
             let rho = 1.1 * lambda.amax() + 1e-8;
-            let merit = u.norm_squared() + rho * ga.lp_norm(1);
-            let slope = 2.0 * u.dot(&d) - rho * ga.lp_norm(1);
+            let merit_of = |u: &DVector<f64>, ga: &DVector<f64>| {
+                if restoring {
+                    ga.norm_squared()
+                } else {
+                    u.norm_squared() + rho * ga.lp_norm(1)
+                }
+            };
+            let merit = merit_of(&u, &ga);
+            let slope = if restoring {
+                -1e-12
+            } else {
+                2.0 * u.dot(&d) - rho * ga.lp_norm(1)
+            };
             let mut alpha = 1.0;
             let mut accepted = false;
             let mut correction: Option<DVector<f64>> = None;
@@ -416,16 +436,18 @@ impl<'a> CorrectionProblem<'a> {
                     try_g[k] = phi[k] - target[k];
                 }
                 let try_ga = try_g.select_rows(&active);
-                let try_merit = try_u.norm_squared() + rho * try_ga.lp_norm(1);
-                let feasible_and_shorter =
-                    try_g.amax() <= opts.tolerance && try_u.norm_squared() <= u.norm_squared() + 1e-14;
+                let try_merit = merit_of(&try_u, &try_ga);
+                let feasible_and_shorter = !restoring
+                    && try_ga.amax() <= opts.tolerance
+                    && try_u.norm_squared() <= u.norm_squared() + 1e-14;
                 if feasible_and_shorter || try_merit <= merit + 1e-4 * alpha * slope.min(0.0) {
                     accepted = true;
                     break;
                 }
-                if attempt == 0 {
+                if attempt == 0 && !constrained {
                     // Second-order correction against the Maratos effect: pull
                     // the full step back onto the constraints, then retry it.
+                    // (Not with bounds: the correction could leave them.)
                     correction = least_norm_correction(&ja, &try_ga);
                     if correction.is_some() {
                         continue;
@@ -437,7 +459,7 @@ impl<'a> CorrectionProblem<'a> {
             if !accepted {
                 // Nothing along the step improves the merit: a stationary point
                 // of the fit (the target is out of reach) or of ||u||.
-                break if res <= opts.tolerance {
+                break if res <= opts.tolerance && !restoring {
                     met
                 } else {
                     Status::Infeasible
@@ -511,7 +533,7 @@ fn qp_step(
     hess: &DMatrix<f64>,
     bounds: Option<&[(f64, f64)]>,
     radius: Option<f64>,
-) -> Option<(DVector<f64>, DVector<f64>)> {
+) -> Option<(DVector<f64>, DVector<f64>, bool)> {
     let m = ja.nrows();
     let n = u.len();
     let rhs = ja * u - ga;
@@ -568,7 +590,7 @@ fn qp_step(
     let q: Vec<f64> = (u * 2.0 - hess * u).iter().copied().collect();
     if let Some((x, z)) = clarabel_solve(&dense_upper(hess), &q, &a_rows, &b, &cones, settings.clone()) {
         let lambda = DVector::from_iterator(m, z.iter().take(m).copied());
-        return Some((DVector::from_vec(x) - u, lambda));
+        return Some((DVector::from_vec(x) - u, lambda, false));
     }
     if ineq_rows.is_empty() {
         return None;
@@ -578,7 +600,7 @@ fn qp_step(
     let p = dense_upper(&((jtj + DMatrix::identity(n, n).scale(eps)) * 2.0));
     let q: Vec<f64> = (ja.transpose() * &rhs * -2.0).iter().copied().collect();
     let (x, _) = clarabel_solve(&p, &q, &ineq_rows, &ineq_b, &tail_cones, settings)?;
-    Some((DVector::from_vec(x) - u, DVector::zeros(m)))
+    Some((DVector::from_vec(x) - u, DVector::zeros(m), true))
 }
 
 fn clarabel_solve(

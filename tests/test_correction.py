@@ -199,8 +199,6 @@ def test_flat_unmet_feature_in_a_set_is_not_converged(far_set, xi, deform, u_h):
         c.check()
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: a flat unmet feature next to active ones "
-                   "runs to max_iterations instead of reporting 'degenerate'")
 def test_flat_unmet_feature_in_a_set_is_reported_degenerate(far_set, xi, deform, u_h):
     target = far_set.phi(deform.apply(xi, u_h, INDEX))
     target[2] = 0.3
@@ -302,8 +300,6 @@ def test_joint_limits_are_enforced_when_the_free_solution_breaks_them(panda, xi)
     assert c.norm >= free.norm - 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: a non-converged joint_limits=True solve "
-                   "returns a u whose deformed trajectory leaves the joint limits")
 def test_joint_limits_hold_even_when_the_solve_does_not_converge(panda, xi):
     base = xi.copy()
     base[:, 3] = -0.12
@@ -320,8 +316,6 @@ def test_joint_limits_hold_even_when_the_solve_does_not_converge(panda, xi):
     assert violation(panda, deform.apply(base, c.u, INDEX)) <= 1e-7, c
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: with a tight u_norm_max the 'infeasible' u "
-                   "is not the documented best least-squares fit inside the bound")
 def test_an_infeasible_bounded_solve_returns_the_best_fit_in_the_ball(feature_set, xi, u_h):
     deform = corrigible.Deformation(20, 0.05, window=5)
     target = feature_set.phi(deform.apply(xi, u_h, INDEX))

@@ -1,0 +1,830 @@
+"""PyBullet simulation: an arm that follows plans and feels pushes through its joint torques.
+
+A :class:`Scene` holds a PyBullet world with the arm (fixed base at the origin),
+a table and named objects, plus ``scene.robot``, corrigible's kinematic model of
+the same URDF. The arm is driven under position control; a push is an external
+force on a link, and the arm senses it the way a torque-controlled arm does::
+
+    tau_ext = ID(q, qd, qdd) - tau_motor        (then a per-joint dead band)
+
+because ``tau_motor + tau_ext = M(q) qdd + C(q, qd) + G(q)``. ``ID`` is
+``p.calculateInverseDynamics`` over every movable joint (the Panda's fingers
+included; the chain's entries are kept), ``tau_motor`` is the torque the motor
+applied during the last step (``getJointState()[3]``) and ``qdd`` is the finite
+difference of the joint velocities over that step. The sign convention is that
+of corrigible: ``u_H`` is the joint torque the *human* applies, so a force ``F``
+(N, world frame) at the end effector is sensed as ``J_v(q)^T F``, see
+:func:`jacobian_transpose_force`.
+
+The simulated arm has no joint damping or friction and no link damping (they are
+set to zero on load), so the model behind ``ID`` is the simulated one and the
+estimate's error is the constraint solver's: well under 1 % while holding still,
+a few percent while moving (tests/test_sim.py measures both).
+
+Units are SI (m, rad, N, Nm, s). pybullet is imported lazily, so
+``import corrigible.sim`` works without it; constructing a Scene needs it
+(``pip install corrigible[sim]``).
+
+GUI mode (needs a display)::
+
+    from corrigible.sim import Scene
+    import numpy as np
+    with Scene(gui=True) as scene:
+        q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+        q1 = np.array([0.6, 0.1, 0.0, -1.9, 0.0, 2.0, 0.8])
+        xi = np.linspace(q0, q1, 20)
+        scene.gui_loop(xi, lambda index, u_h: print(index, u_h.round(2)))
+
+then drag the arm with the left mouse button (in PyBullet's viewer, Ctrl/Alt +
+drag moves the camera instead). ``python -m corrigible.sim`` runs that demo.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional, Union
+
+import numpy as np
+
+from ._core import Robot
+from ._paths import pybullet_data_path, resolve_urdf
+from .errors import ParameterError, ShapeError, UnknownNameError, UrdfError
+
+__all__ = [
+    "Execution",
+    "Push",
+    "Scene",
+    "SceneObject",
+    "StepInfo",
+    "jacobian_transpose_force",
+]
+
+SHAPES = ("box", "cylinder", "sphere")
+#: Table: its top at z = table_height, in front of the arm (x from 0.2 m to 1.1 m)
+#: so that it clears the base whatever its height.
+TABLE_X = (0.2, 1.1)
+TABLE_HALF_Y = 0.8
+TABLE_THICKNESS = 0.05
+TABLE_COLOR = (0.55, 0.42, 0.3, 1.0)
+#: Position-control gains (PyBullet's multibody motor: the velocity it aims at
+#: after a step is target_velocity + position_gain * (target - q) / time_step).
+POSITION_GAIN = 0.1
+VELOCITY_GAIN = 1.0
+#: Motor force limit (N or Nm) for joints whose URDF gives no effort limit.
+DEFAULT_MAX_FORCE = 200.0
+
+
+def _pybullet():
+    try:
+        import pybullet
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "corrigible.sim needs pybullet: pip install 'corrigible[sim]'"
+        ) from e
+    return pybullet
+
+
+def jacobian_transpose_force(robot: Robot, q, force) -> np.ndarray:
+    """The joint torque ``J_v(q)^T F`` (dof,) that a force ``F`` (3,) at the end effector,
+    in the world frame, produces: what a torque-sensing arm reads as the human's u_H."""
+    return robot.jacobian(np.asarray(q, float))[:3].T @ np.asarray(force, float)
+
+
+@dataclass
+class SceneObject:
+    """A static object in the scene.
+
+    ``position`` is the world position of the shape's centre. ``size`` depends
+    on ``shape``:
+
+    * ``"box"``: half-extents ``(hx, hy, hz)``;
+    * ``"cylinder"``: ``(radius, height)``, the full height along world z (a
+      third entry is ignored);
+    * ``"sphere"``: ``(radius,)`` (further entries are ignored).
+
+    ``color`` is RGBA in [0, 1]. With ``collision=False`` the object is only
+    drawn and the arm passes through it.
+    """
+
+    name: str
+    shape: str = "box"
+    position: Sequence[float] = (0.5, 0.0, 0.05)
+    size: Sequence[float] = (0.05, 0.05, 0.05)
+    color: Sequence[float] = (0.8, 0.3, 0.3, 1.0)
+    collision: bool = True
+
+    def __post_init__(self):
+        if self.shape not in SHAPES:
+            raise ParameterError(f"object '{self.name}': shape must be one of {SHAPES}, "
+                                 f"got '{self.shape}'")
+        self.position = tuple(_vector(self.position, 3, f"object '{self.name}' position"))
+        size = np.asarray(self.size, float).ravel()
+        need = {"box": 3, "cylinder": 2, "sphere": 1}[self.shape]
+        if size.size < need or not np.all(np.isfinite(size[:need])) or np.any(size[:need] <= 0):
+            raise ParameterError(f"object '{self.name}': a {self.shape} needs {need} positive "
+                                 f"size entries, got {size.tolist()}")
+        self.size = tuple(size.tolist())
+        color = np.asarray(self.color, float).ravel()
+        if color.size == 3:
+            color = np.append(color, 1.0)
+        if color.size != 4:
+            raise ShapeError(f"object '{self.name}': color must be RGB or RGBA")
+        self.color = tuple(color.tolist())
+
+
+@dataclass
+class Push:
+    """A scripted push: ``force`` (N, world frame, (3,)) on ``link`` (default: the end
+    effector) at its frame origin, from the moment waypoint ``index`` is due, for
+    ``duration`` seconds."""
+
+    index: int
+    force: Sequence[float]
+    duration: float = 0.5
+    link: Optional[str] = None
+
+
+@dataclass
+class StepInfo:
+    """What ``on_step`` sees after every simulation step of :meth:`Scene.execute`."""
+
+    step: int
+    time: float  # seconds since the plan started, at the end of this step
+    q: np.ndarray  # (dof,) measured configuration
+    qd: np.ndarray  # (dof,) measured velocities
+    ee: np.ndarray  # (3,) end-effector position
+    tau_ext: np.ndarray  # (dof,) torque estimate after the dead band
+    tau_raw: np.ndarray  # (dof,) torque estimate before the dead band
+    pushing: bool  # a scripted push was applied during this step
+    segment: int  # the waypoint most recently passed (index into the plan)
+
+
+@dataclass
+class Execution:
+    """The log of :meth:`Scene.execute`: one row per simulation step.
+
+    ``u_h`` is the **mean** of the raw (no dead band) torque estimate over the
+    steps the push was applied, ``u_h_peak`` the single step's estimate of
+    largest norm; ``u_h_model`` is the mean of ``J_v(q)^T F`` over the same
+    steps, at the measured q (what a perfect sensor would read). All three are
+    None without a push. ``waypoint_steps[k]`` is the step at whose end waypoint
+    k was due, so ``ee_path[waypoint_steps]`` compares with ``robot.fk(xi[k])``.
+    """
+
+    times: np.ndarray  # (N,)
+    joint_path: np.ndarray  # (N, dof)
+    ee_path: np.ndarray  # (N, 3)
+    tau_ext: np.ndarray  # (N, dof) after the dead band
+    tau_raw: np.ndarray  # (N, dof)
+    targets: np.ndarray  # (N, dof) commanded positions
+    waypoint_steps: np.ndarray  # (T,) int
+    push_mask: np.ndarray  # (N,) bool
+    push: Optional[Push] = None
+    index: Optional[int] = None
+    u_h: Optional[np.ndarray] = None
+    u_h_peak: Optional[np.ndarray] = None
+    u_h_model: Optional[np.ndarray] = None
+    stopped: bool = False  # on_step asked to stop before the end
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ee_at_waypoints(self) -> np.ndarray:
+        """(T, 3) end-effector positions when each waypoint was due (NaN rows for
+        waypoints not reached because execution stopped early)."""
+        out = np.full((len(self.waypoint_steps), 3), np.nan)
+        ok = self.waypoint_steps < len(self.ee_path)
+        out[ok] = self.ee_path[self.waypoint_steps[ok]]
+        return out
+
+
+def _vector(x, n: int, what: str) -> np.ndarray:
+    a = np.asarray(x, float)
+    if a.shape != (n,):
+        raise ShapeError(f"{what} must have shape ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"{what} must be finite")
+    return a
+
+
+def _as_push(push) -> Optional[Push]:
+    if push is None or isinstance(push, Push):
+        return push
+    return Push(*push)
+
+
+class _Plan:
+    """Joint reference through the waypoints, each due seconds_per_segment after the last.
+
+    ``cubic``: a C1 cubic Hermite spline with Catmull-Rom tangents and zero velocity
+    at both ends (the arm starts and stops at rest); ``linear``: straight segments at
+    constant velocity.
+    """
+
+    def __init__(self, xi: np.ndarray, seconds_per_segment: float, interpolation: str):
+        self.xi = xi
+        self.h = float(seconds_per_segment)
+        self.cubic = interpolation == "cubic"
+        n = len(xi)
+        slope = np.zeros_like(xi)
+        if self.cubic and n > 2:
+            slope[1:-1] = (xi[2:] - xi[:-2]) / (2.0 * self.h)
+        self.slope = slope
+        self.duration = self.h * (n - 1)
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) at time t, held at the ends."""
+        n = len(self.xi)
+        if n == 1 or t <= 0.0:
+            return self.xi[0], np.zeros(self.xi.shape[1])
+        if t >= self.duration:
+            return self.xi[-1], np.zeros(self.xi.shape[1])
+        k = min(int(t / self.h), n - 2)
+        s = (t - k * self.h) / self.h
+        a, b = self.xi[k], self.xi[k + 1]
+        if not self.cubic:
+            return a + s * (b - a), (b - a) / self.h
+        ma, mb = self.slope[k] * self.h, self.slope[k + 1] * self.h
+        s2, s3 = s * s, s * s * s
+        pos = ((2 * s3 - 3 * s2 + 1) * a + (s3 - 2 * s2 + s) * ma + (-2 * s3 + 3 * s2) * b
+               + (s3 - s2) * mb)
+        vel = ((6 * s2 - 6 * s) * a + (3 * s2 - 4 * s + 1) * ma + (-6 * s2 + 6 * s) * b
+               + (3 * s2 - 2 * s) * mb) / self.h
+        return pos, vel
+
+
+class Scene:
+    """A PyBullet world: the arm (fixed base at the origin), a table whose top is at
+    z = table_height, named objects. DIRECT (headless) by default, GUI on request.
+
+    ``robot`` is corrigible's kinematic model of the same URDF
+    (:meth:`Robot.from_urdf`); its ``joint_names`` are mapped to PyBullet joint
+    indices by name. Other movable joints (the Panda's fingers) are held at
+    their reset position (0 clipped into their limits) under position control.
+
+    ``dead_band`` (Nm, a scalar or one per joint): estimates with
+    ``|tau_i| < band_i`` read 0. ``max_forces`` (one per chain joint) overrides
+    the URDF effort limits the motors may use. ``torque_noise`` (Nm, standard
+    deviation) adds Gaussian noise from ``np.random.default_rng(seed)`` to every
+    torque estimate, to exercise the dead band; it is 0 by default and nothing
+    else in the scene is random.
+    """
+
+    def __init__(
+        self,
+        urdf: Union[str, os.PathLike] = "franka_panda/panda.urdf",
+        ee_link: str = "panda_grasptarget",
+        objects: Sequence[SceneObject] = (),
+        gui: bool = False,
+        table_height: Optional[float] = 0.0,
+        time_step: float = 1.0 / 240.0,
+        dead_band: Union[float, Sequence[float]] = 2.0,
+        seed: int = 0,
+        *,
+        gravity: float = -9.81,
+        max_forces: Optional[Sequence[float]] = None,
+        position_gain: float = POSITION_GAIN,
+        velocity_gain: float = VELOCITY_GAIN,
+        torque_noise: float = 0.0,
+    ):
+        path = resolve_urdf(urdf)  # UrdfError before anything is connected
+        if not (np.isfinite(time_step) and time_step > 0):
+            raise ParameterError(f"time_step must be positive, got {time_step}")
+        self.robot = Robot.from_urdf(path, ee_link)
+        self.urdf = path
+        self.ee_link = ee_link
+        self.dof = self.robot.dof
+        self.gui = bool(gui)
+        self.time_step = float(time_step)
+        self.table_height = table_height
+        self.dead_band = self._band(dead_band)
+        self.position_gain = float(position_gain)
+        self.velocity_gain = float(velocity_gain)
+        self.torque_noise = float(torque_noise)
+        self.rng = np.random.default_rng(seed)
+        self._p = pb = _pybullet()
+        self._objects: dict[str, tuple[int, SceneObject]] = {}
+        self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
+        if self.client < 0:
+            raise RuntimeError("could not connect to PyBullet" + (" (GUI)" if gui else ""))
+        try:
+            self._setup(path, gravity, max_forces)
+            for obj in objects:
+                self.add_object(obj)
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ setup
+
+    def _band(self, dead_band) -> np.ndarray:
+        band = np.broadcast_to(np.asarray(dead_band, float), (self.dof,)).copy()
+        if not np.all(np.isfinite(band)) or np.any(band < 0):
+            raise ParameterError(f"dead_band must be finite and >= 0, got {dead_band}")
+        return band
+
+    def _call(self, fn, *args, **kw):
+        return fn(*args, physicsClientId=self.client, **kw)
+
+    def _setup(self, path: str, gravity: float, max_forces) -> None:
+        pb = self._p
+        data = pybullet_data_path()
+        if data is not None:
+            self._call(pb.setAdditionalSearchPath, str(data))
+        self._call(pb.setGravity, 0.0, 0.0, float(gravity))
+        self._call(pb.setTimeStep, self.time_step)
+        if self.gui:
+            self._call(pb.configureDebugVisualizer, pb.COV_ENABLE_GUI, 0)
+            self._call(pb.resetDebugVisualizerCamera, 1.6, 50.0, -30.0, [0.4, 0.0, 0.3])
+        try:
+            self.body = self._call(pb.loadURDF, path, [0, 0, 0], [0, 0, 0, 1], useFixedBase=True)
+        except pb.error as e:
+            raise UrdfError(f"PyBullet could not load '{path}': {e}") from e
+        joint_by_name, self.link_index, movable, limits, efforts = {}, {}, [], [], []
+        for i in range(self._call(pb.getNumJoints, self.body)):
+            info = self._call(pb.getJointInfo, self.body, i)
+            joint_by_name[info[1].decode()] = i
+            self.link_index[info[12].decode()] = i
+            # No damping anywhere: the inverse-dynamics model is then the simulated one.
+            self._call(pb.changeDynamics, self.body, i, linearDamping=0.0, angularDamping=0.0,
+                       jointDamping=0.0)
+            if info[2] != pb.JOINT_FIXED:
+                movable.append(i)
+                limits.append((info[8], info[9]))
+                efforts.append(info[10] if info[10] > 0 else DEFAULT_MAX_FORCE)
+        self._call(pb.changeDynamics, self.body, -1, linearDamping=0.0, angularDamping=0.0)
+        missing = [n for n in self.robot.joint_names if n not in joint_by_name]
+        if missing:
+            raise UrdfError(f"joints {missing} of the chain are not in PyBullet's model")
+        if self.ee_link not in self.link_index:
+            raise UnknownNameError(f"link '{self.ee_link}' is not a PyBullet link of {path}")
+        self.ee_index = self.link_index[self.ee_link]
+        self.movable = movable
+        self.joint_index = [joint_by_name[n] for n in self.robot.joint_names]
+        self._chain = np.array([movable.index(j) for j in self.joint_index])
+        others = [k for k in range(len(movable)) if k not in set(self._chain.tolist())]
+        self._others = np.array(others, dtype=int)
+        lo, hi = np.array(limits, float).T if limits else (np.zeros(0), np.zeros(0))
+        # Joints without limits report lower > upper in PyBullet; clip only real limits.
+        self._hold_others = np.array(
+            [np.clip(0.0, lo[k], hi[k]) if lo[k] <= hi[k] else 0.0 for k in others]
+        )
+        forces = np.array(efforts, float)
+        if max_forces is not None:
+            forces[self._chain] = _vector(max_forces, self.dof, "max_forces")
+        self.max_forces = forces  # per movable joint
+        if self.table_height is not None:
+            self._add_table(float(self.table_height))
+        self.reset(np.clip(np.zeros(self.dof), *self.robot.joint_limits().T))
+
+    def _add_table(self, z: float) -> None:
+        pb = self._p
+        half = [(TABLE_X[1] - TABLE_X[0]) / 2, TABLE_HALF_Y, TABLE_THICKNESS / 2]
+        centre = [(TABLE_X[0] + TABLE_X[1]) / 2, 0.0, z - TABLE_THICKNESS / 2]
+        col = self._call(pb.createCollisionShape, pb.GEOM_BOX, halfExtents=half)
+        vis = self._call(pb.createVisualShape, pb.GEOM_BOX, halfExtents=half,
+                         rgbaColor=TABLE_COLOR)
+        self.table = self._call(pb.createMultiBody, 0.0, col, vis, centre)
+
+    def add_object(self, obj: SceneObject) -> int:
+        """Add a static object; returns its PyBullet body id."""
+        pb = self._p
+        if not isinstance(obj, SceneObject):
+            raise ParameterError(f"objects must be SceneObject, got {type(obj).__name__}")
+        if obj.name in self._objects:
+            raise ParameterError(f"an object named '{obj.name}' is already in the scene")
+        s = obj.size
+        if obj.shape == "box":
+            geom, kw = pb.GEOM_BOX, {"halfExtents": list(s[:3])}
+            vkw = kw
+        elif obj.shape == "cylinder":
+            geom, kw = pb.GEOM_CYLINDER, {"radius": s[0], "height": s[1]}
+            vkw = {"radius": s[0], "length": s[1]}
+        else:
+            geom, kw = pb.GEOM_SPHERE, {"radius": s[0]}
+            vkw = kw
+        col = self._call(pb.createCollisionShape, geom, **kw) if obj.collision else -1
+        vis = self._call(pb.createVisualShape, geom, rgbaColor=list(obj.color), **vkw)
+        body = self._call(pb.createMultiBody, 0.0, col, vis, list(obj.position))
+        self._objects[obj.name] = (body, obj)
+        return body
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def object_names(self) -> list[str]:
+        return list(self._objects)
+
+    def object_body(self, name: str) -> int:
+        """The PyBullet body id of an object."""
+        try:
+            return self._objects[name][0]
+        except KeyError:
+            raise UnknownNameError(
+                f"no object named '{name}' (objects: {self.object_names})"
+            ) from None
+
+    def object_position(self, name: str) -> np.ndarray:
+        pos, _ = self._call(self._p.getBasePositionAndOrientation, self.object_body(name))
+        return np.array(pos)
+
+    def object_positions(self) -> dict[str, np.ndarray]:
+        """{name: position}: the ``objects`` argument of a corrigible.FeatureSet."""
+        return {n: self.object_position(n) for n in self._objects}
+
+    def move_object(self, name: str, position) -> None:
+        """Teleport an object (its centre) to ``position``, keeping its orientation."""
+        body = self.object_body(name)
+        pos = _vector(position, 3, "position")
+        _, orn = self._call(self._p.getBasePositionAndOrientation, body)
+        self._call(self._p.resetBasePositionAndOrientation, body, pos.tolist(), orn)
+
+    def _link(self, name: Optional[str]) -> int:
+        if name is None:
+            return self.ee_index
+        try:
+            return self.link_index[name]
+        except KeyError:
+            raise UnknownNameError(f"no link named '{name}'") from None
+
+    def _states(self):
+        s = self._call(self._p.getJointStates, self.body, self.movable)
+        q = np.array([x[0] for x in s])
+        qd = np.array([x[1] for x in s])
+        tau = np.array([x[3] for x in s])
+        return q, qd, tau
+
+    def _command(self, q, qd=None) -> None:
+        """Position-control targets for the chain (others held)."""
+        n = len(self.movable)
+        target, vel = np.empty(n), np.zeros(n)
+        target[self._chain] = q
+        target[self._others] = self._hold_others
+        if qd is not None:
+            vel[self._chain] = qd
+        self._call(
+            self._p.setJointMotorControlArray, self.body, self.movable, self._p.POSITION_CONTROL,
+            targetPositions=target.tolist(), targetVelocities=vel.tolist(),
+            forces=self.max_forces.tolist(), positionGains=[self.position_gain] * n,
+            velocityGains=[self.velocity_gain] * n,
+        )
+
+    def reset(self, q) -> None:
+        """Teleport the arm to ``q`` at rest (fingers to their hold position) and hold it."""
+        q = _vector(q, self.dof, "q")
+        for j, v in zip(self.joint_index, q):
+            self._call(self._p.resetJointState, self.body, j, float(v), 0.0)
+        for k, v in zip(self._others, self._hold_others):
+            self._call(self._p.resetJointState, self.body, self.movable[k], float(v), 0.0)
+        self._command(q)
+        self._last = None  # (q, qd, qdd, tau_motor) of the last step; none yet
+        self._raw = np.zeros(self.dof)
+
+    def configuration(self) -> np.ndarray:
+        """Measured joint positions (dof,), in robot.joint_names order."""
+        return self._states()[0][self._chain]
+
+    def velocities(self) -> np.ndarray:
+        """Measured joint velocities (dof,)."""
+        return self._states()[1][self._chain]
+
+    def ee_position(self) -> np.ndarray:
+        """World position of the end-effector link's frame (what robot.fk returns)."""
+        return self.link_position(None)
+
+    def link_position(self, link: Optional[str]) -> np.ndarray:
+        s = self._call(self._p.getLinkState, self.body, self._link(link),
+                       computeForwardKinematics=True)
+        return np.array(s[4])
+
+    # ---------------------------------------------------------------- sensing
+
+    def step(self, force=None, link: Optional[str] = None) -> np.ndarray:
+        """One simulation step, with ``force`` (3,) N in the world frame on ``link``
+        (default the EE) at its frame origin during it; returns :meth:`external_torque`."""
+        q0, qd0, _ = self._states()
+        if force is not None:
+            index = self._link(link)
+            pos = self._call(self._p.getLinkState, self.body, index,
+                             computeForwardKinematics=True)[4]
+            self._call(self._p.applyExternalForce, self.body, index,
+                       [float(f) for f in force], pos, self._p.WORLD_FRAME)
+        self._call(self._p.stepSimulation)
+        q, qd, tau_motor = self._states()
+        qdd = (qd - qd0) / self.time_step
+        tau_id = np.array(self._call(self._p.calculateInverseDynamics, self.body, q.tolist(),
+                                     qd.tolist(), qdd.tolist()))
+        raw = (tau_id - tau_motor)[self._chain]
+        if self.torque_noise > 0:
+            raw = raw + self.rng.normal(0.0, self.torque_noise, self.dof)
+        self._raw = raw
+        self._last = q
+        return self.external_torque()
+
+    def external_torque(self, dead_band: bool = True) -> np.ndarray:
+        """The torque-sensing estimate of the last step, (dof,) Nm:
+        ``tau_ext = ID(q, qd, qdd) - tau_motor`` with the per-joint dead band
+        (``|tau_i| < band_i`` -> 0) unless ``dead_band=False``. Zero before any step.
+
+        ``ID`` is evaluated at the state after the step with ``qdd`` the velocity
+        change over it divided by the time step; ``tau_motor`` is the torque the
+        motor applied during the step. Positive along a joint's axis means the
+        world (the human) pushes the joint that way: J_v^T F for a force F at the EE.
+        """
+        raw = self._raw.copy()
+        if dead_band:
+            raw[np.abs(raw) < self.dead_band] = 0.0
+        return raw
+
+    def hold_and_push(self, q, force, settle_steps: int = 120, push_steps: int = 240,
+                      average_steps: int = 20, link: Optional[str] = None,
+                      dead_band: bool = True) -> np.ndarray:
+        """Reset to ``q``, hold it under position control for ``settle_steps``, then
+        apply the constant world-frame ``force`` (3,) on the EE (or ``link``) for
+        ``push_steps``; returns the mean raw estimate over the last
+        ``average_steps`` steps, then the dead band unless ``dead_band=False``."""
+        if push_steps < 1 or not 1 <= average_steps <= push_steps or settle_steps < 0:
+            raise ParameterError("need push_steps >= average_steps >= 1 and settle_steps >= 0")
+        q = _vector(q, self.dof, "q")
+        force = _vector(force, 3, "force")
+        self.reset(q)
+        for _ in range(settle_steps):
+            self.step()
+        acc = np.zeros(self.dof)
+        for k in range(push_steps):
+            self.step(force, link)
+            if k >= push_steps - average_steps:
+                acc += self._raw
+        est = acc / average_steps
+        if dead_band:
+            est[np.abs(est) < self.dead_band] = 0.0
+        return est
+
+    # -------------------------------------------------------------- execution
+
+    def execute(
+        self,
+        xi,
+        seconds_per_segment: float = 0.1,
+        push: Union[Push, tuple, None] = None,
+        on_step: Optional[Callable[[StepInfo], Any]] = None,
+        *,
+        reset: bool = True,
+        hold_seconds: float = 0.0,
+        interpolation: str = "cubic",
+        real_time: Optional[bool] = None,
+    ) -> Execution:
+        """Drive the plan ``xi`` (T, dof) under position control and log it.
+
+        Waypoint k is due ``k * seconds_per_segment`` after the start; between
+        waypoints the reference is interpolated (``interpolation="cubic"``: a C1
+        spline with zero velocity at both ends, ``"linear"``: straight segments)
+        and the motors get its position and velocity as targets. With
+        ``reset=True`` the arm is first teleported to ``xi[0]``; otherwise it
+        starts where it is and the reference begins at ``xi[0]``.
+
+        ``push``: a :class:`Push` or a tuple ``(index, force, duration[, link])``.
+        The force is applied each step while active (if it outlasts the plan the
+        arm holds the last waypoint until it ends) and sensed through
+        :meth:`external_torque`; the result carries ``u_h`` (mean over the push),
+        ``u_h_peak`` and ``u_h_model``. ``hold_seconds`` holds the last waypoint
+        after the plan. ``on_step(info: StepInfo)`` is called after every step;
+        a truthy return value stops the execution (``Execution.stopped``).
+        ``real_time`` (default: in GUI mode) sleeps so that a step takes
+        ``time_step`` of wall time.
+        """
+        xi = np.asarray(xi, float)
+        if xi.ndim != 2 or xi.shape[1] != self.dof or len(xi) < 1:
+            raise ShapeError(f"xi must have shape (T, {self.dof}), got {xi.shape}")
+        if not np.all(np.isfinite(xi)):
+            raise ParameterError("xi must be finite")
+        if not (np.isfinite(seconds_per_segment) and seconds_per_segment > 0):
+            raise ParameterError("seconds_per_segment must be positive")
+        if interpolation not in ("cubic", "linear"):
+            raise ParameterError("interpolation must be 'cubic' or 'linear'")
+        push = _as_push(push)
+        dt = self.time_step
+        plan = _Plan(xi, seconds_per_segment, interpolation)
+        waypoint_steps = np.array(
+            [max(int(round(k * seconds_per_segment / dt)) - 1, 0) for k in range(len(xi))]
+        )
+        n_steps = int(round(plan.duration / dt)) + int(round(hold_seconds / dt))
+        n_steps = max(n_steps, 1)
+        push_on = push_off = -1
+        force = None
+        if push is not None:
+            if not 0 <= push.index < len(xi):
+                raise ParameterError(f"push index {push.index} outside the plan (T = {len(xi)})")
+            force = _vector(push.force, 3, "push force")
+            self._link(push.link)  # UnknownNameError now rather than mid-run
+            push_on = int(round(push.index * seconds_per_segment / dt))
+            push_off = push_on + max(int(round(push.duration / dt)), 1)
+            n_steps = max(n_steps, push_off)
+        if real_time is None:
+            real_time = self.gui
+        if reset:
+            self.reset(xi[0])
+        log_q, log_ee, log_tau, log_raw, log_target, mask = [], [], [], [], [], []
+        stopped = False
+        wall = time.perf_counter()
+        for s in range(n_steps):
+            target, vel = plan(s * dt)
+            self._command(target, vel)
+            active = push_on <= s < push_off
+            tau = self.step(force if active else None, push.link if push else None)
+            q = self.configuration()
+            ee = self.ee_position()
+            log_q.append(q)
+            log_ee.append(ee)
+            log_tau.append(tau)
+            log_raw.append(self._raw)
+            log_target.append(target)
+            mask.append(active)
+            if real_time:
+                wall += dt
+                time.sleep(max(0.0, wall - time.perf_counter()))
+            if on_step is not None:
+                t = (s + 1) * dt
+                info = StepInfo(s, t, q, self.velocities(), ee, tau, self._raw.copy(), active,
+                                min(int(t / seconds_per_segment + 1e-9), len(xi) - 1))
+                if on_step(info):
+                    stopped = True
+                    break
+        ex = Execution(
+            times=(np.arange(len(log_q)) + 1) * dt,
+            joint_path=np.array(log_q).reshape(-1, self.dof),
+            ee_path=np.array(log_ee).reshape(-1, 3),
+            tau_ext=np.array(log_tau).reshape(-1, self.dof),
+            tau_raw=np.array(log_raw).reshape(-1, self.dof),
+            targets=np.array(log_target).reshape(-1, self.dof),
+            waypoint_steps=waypoint_steps,
+            push_mask=np.array(mask, bool),
+            push=push,
+            stopped=stopped,
+        )
+        if push is not None and ex.push_mask.any():
+            raw = ex.tau_raw[ex.push_mask]
+            ex.index = push.index
+            ex.u_h = raw.mean(axis=0)
+            ex.u_h_peak = raw[int(np.argmax(np.linalg.norm(raw, axis=1)))]
+            if push.link is None:
+                ex.u_h_model = np.mean(
+                    [jacobian_transpose_force(self.robot, q, force)
+                     for q in ex.joint_path[ex.push_mask]], axis=0)
+        return ex
+
+    def move_to(self, q, seconds: float = 1.0, **kw) -> Execution:
+        """Drive smoothly from the current configuration to ``q`` (no teleport)."""
+        xi = np.array([self.configuration(), _vector(q, self.dof, "q")])
+        return self.execute(xi, seconds, reset=False, **kw)
+
+    # -------------------------------------------------------------------- GUI
+
+    def gui_loop(
+        self,
+        xi,
+        on_push: Callable[[int, np.ndarray], Optional[np.ndarray]],
+        seconds_per_segment: float = 0.1,
+        *,
+        min_push_steps: int = 12,
+        release_steps: int = 24,
+        max_loops: Optional[int] = None,
+    ) -> np.ndarray:
+        """Repeat the plan ``xi`` until the window is closed (or ``max_loops`` passes);
+        drag the arm with the mouse to correct it.
+
+        PyBullet's mouse picking holds the clicked link with a constraint force,
+        which the torque estimate feels like any other. A push starts when the
+        dead-banded estimate is non-zero for ``min_push_steps`` consecutive steps
+        and ends after ``release_steps`` steps of zeros. Then
+        ``on_push(index, u_h)`` is called with the waypoint passed when the push
+        started and u_h the mean raw estimate over the push; if it returns a
+        plan (T', dof), the arm continues along it from the next waypoint and
+        repeats it from then on. Between passes the arm drives back to the
+        plan's start. Returns the last plan. Needs ``Scene(gui=True)`` (in DIRECT
+        mode it still runs, with a scripted push the only way to trigger it).
+        """
+        xi = np.asarray(xi, float)
+        loops = 0
+        while max_loops is None or loops < max_loops:
+            if not self._p.isConnected(physicsClientId=self.client):
+                break
+            if np.linalg.norm(self.configuration() - xi[0]) > 1e-3:
+                self.move_to(xi[0], 1.0, real_time=self.gui)
+            start, plan = 0, xi
+            while True:
+                det = _PushDetector(min_push_steps, release_steps)
+                ex = self.execute(plan[start:], seconds_per_segment, on_step=det, reset=False,
+                                  hold_seconds=release_steps * self.time_step,
+                                  real_time=self.gui)
+                if not (ex.stopped and det.done):
+                    break
+                index = start + det.index
+                new = on_push(index, det.u_h)
+                if new is not None:
+                    new = np.asarray(new, float)
+                    if new.ndim != 2 or new.shape[1] != self.dof:
+                        raise ShapeError(f"on_push must return (T, {self.dof}), got {new.shape}")
+                    xi = plan = new
+                # Continue from the waypoint after the push (the current state is the start).
+                start = min(index + 1, len(plan) - 1)
+                plan = np.vstack([self.configuration(), plan[start:]])
+                start = 0
+                if len(plan) < 2:
+                    break
+            loops += 1
+        return xi
+
+    # -------------------------------------------------------------- lifecycle
+
+    def close(self) -> None:
+        """Disconnect from PyBullet (idempotent)."""
+        if getattr(self, "client", -1) >= 0:
+            try:
+                if self._p.isConnected(physicsClientId=self.client):
+                    self._p.disconnect(physicsClientId=self.client)
+            except self._p.error:  # pragma: no cover - already gone
+                pass
+            self.client = -1
+
+    def __enter__(self) -> Scene:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+class _PushDetector:
+    """on_step callback for gui_loop: stops execution when a push has come and gone."""
+
+    def __init__(self, min_steps: int, release_steps: int):
+        self.min_steps, self.release_steps = min_steps, release_steps
+        self.run = self.quiet = 0
+        self.samples: list[np.ndarray] = []
+        self.index = 0
+        self.active = self.done = False
+        self.u_h: Optional[np.ndarray] = None
+
+    def __call__(self, info: StepInfo) -> bool:
+        felt = bool(np.any(info.tau_ext != 0.0))
+        if not self.active:
+            if felt:
+                if self.run == 0:
+                    self.index, self.samples = info.segment, []
+                self.run += 1
+                self.samples.append(info.tau_raw)
+                if self.run >= self.min_steps:
+                    self.active = True
+            else:
+                self.run = 0
+            return False
+        if felt:
+            self.quiet = 0
+            self.samples.append(info.tau_raw)
+            return False
+        self.quiet += 1
+        if self.quiet >= self.release_steps:
+            self.u_h = np.mean(self.samples, axis=0)
+            self.done = True
+            return True
+        return False
+
+
+def _demo() -> None:  # pragma: no cover - needs a display
+    """``python -m corrigible.sim``: the Panda over the table; drag it to correct it."""
+    from . import Deformation
+
+    scene = Scene(gui=True, objects=[
+        SceneObject("laptop", "box", (0.55, -0.15, 0.02), (0.15, 0.1, 0.02), (0.2, 0.2, 0.2, 1)),
+        SceneObject("vase", "cylinder", (0.48, 0.22, 0.12), (0.04, 0.24), (0.2, 0.4, 0.9, 1)),
+    ])
+    down = np.diag([1.0, -1.0, -1.0])
+    seed = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    robot = scene.robot
+    start = robot.ik([0.35, 0.45, 0.30], seed, orientation=down)
+    goal = robot.ik([0.62, -0.35, 0.30], start, orientation=down)
+    xi = np.linspace(start, goal, 20)
+    deform = Deformation(len(xi), 0.05, window=5)
+    state = {"xi": xi}
+
+    def on_push(index: int, u_h: np.ndarray) -> np.ndarray:
+        print(f"push at waypoint {index}: u_H = {np.round(u_h, 2).tolist()} Nm")
+        if index > deform.last_index:
+            return None
+        state["xi"] = deform.apply(state["xi"], u_h, index)
+        return state["xi"]
+
+    with scene:
+        scene.gui_loop(xi, on_push, seconds_per_segment=0.2)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _demo()
