@@ -298,7 +298,7 @@ impl BlockTridiagonal {
     fn is_positive_definite(&self) -> bool {
         let mut s = self.diag[0].clone();
         for i in 0..self.diag.len() {
-            let Some(chol) = s.cholesky() else {
+            let Some(chol) = std::mem::replace(&mut s, DMatrix::zeros(0, 0)).cholesky() else {
                 return false;
             };
             if i + 1 < self.diag.len() {
@@ -741,5 +741,63 @@ impl<'a> Problem<'a> {
             status,
             iterations,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::Feature;
+    use crate::test_support::{panda, PANDA_HOME};
+
+    fn goal() -> [f64; 7] {
+        let mut g = PANDA_HOME;
+        g[0] += 1.0;
+        g[1] += 0.3;
+        g
+    }
+
+    /// A Panda turning across the table past a laptop and a vase placed a few
+    /// centimetres off the end-effector path of the straight line.
+    fn scene() -> FeatureSet {
+        let robot = panda();
+        let line = Trajectory::straight_line(&PANDA_HOME, &goal(), 20).unwrap();
+        let p = robot.ee_pose(line.waypoint(8)).unwrap().translation.vector;
+        let r = robot.ee_pose(line.waypoint(14)).unwrap().translation.vector;
+        FeatureSet::new(
+            robot,
+            vec![
+                Feature::proximity("laptop", "laptop", 0.15, false),
+                Feature::proximity("vase", "vase", 0.15, false),
+                Feature::efficiency("efficiency", 1.0),
+            ],
+            vec![
+                ("laptop".into(), [p.x + 0.05, p.y - 0.05, p.z - 0.05]),
+                ("vase".into(), [r.x - 0.04, r.y + 0.06, r.z]),
+            ],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn explore() {
+        let fs = scene();
+        for curv in [true, false] {
+            for theta in [[1.0, 0.5, 0.0], [1.0, 0.5, 2.0], [-1.0, 0.0, 0.0]] {
+                let opts = PlannerOptions { feature_curvature: curv, ..Default::default() };
+                let t0 = std::time::Instant::now();
+                let p = plan(&fs, &theta, &PANDA_HOME, &goal(), 20, None, &opts).unwrap();
+                let cold = t0.elapsed();
+                let mut th2 = theta;
+                th2[0] *= 1.1;
+                let t0 = std::time::Instant::now();
+                let w = plan(&fs, &th2, &PANDA_HOME, &goal(), 20, Some(&p.xi), &opts).unwrap();
+                let warm = t0.elapsed();
+                eprintln!(
+                    "curv {curv} theta {theta:?}: cold {:?} it {} cost {:.8} ({:?}); warm {:?} it {} ({:?})",
+                    p.status, p.iterations, p.cost, cold, w.status, w.iterations, warm
+                );
+            }
+        }
     }
 }

@@ -628,8 +628,12 @@ def rotations(draw):
     ])
 
 
+WORKSPACE = st.tuples(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(0.05, 0.9))
+
+
 @FUZZ
-@given(position=fuzz_input((3,)), seed=fuzz_input((7,)),
+@given(position=fuzz_input((3,)) | WORKSPACE.map(lambda p: (np.array(p), True)),
+       seed=fuzz_input((7,)),
        orientation=st.sampled_from([0, 0, 1, 1, 2]).flatmap(
            lambda k: [st.none(), rotations(), float_arrays((3, 3))][k]))
 def test_fuzz_ik(robot, position, seed, orientation):

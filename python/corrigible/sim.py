@@ -45,13 +45,16 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Union
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from ._core import Robot
 from ._paths import pybullet_data_path, resolve_urdf
 from .errors import ParameterError, ShapeError, UnknownNameError, UrdfError
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = [
     "Execution",
@@ -144,7 +147,7 @@ class Push:
     index: int
     force: Sequence[float]
     duration: float = 0.5
-    link: Optional[str] = None
+    link: str | None = None
 
 
 @dataclass
@@ -182,11 +185,11 @@ class Execution:
     targets: np.ndarray  # (N, dof) commanded positions
     waypoint_steps: np.ndarray  # (T,) int
     push_mask: np.ndarray  # (N,) bool
-    push: Optional[Push] = None
-    index: Optional[int] = None
-    u_h: Optional[np.ndarray] = None
-    u_h_peak: Optional[np.ndarray] = None
-    u_h_model: Optional[np.ndarray] = None
+    push: Push | None = None
+    index: int | None = None
+    u_h: np.ndarray | None = None
+    u_h_peak: np.ndarray | None = None
+    u_h_model: np.ndarray | None = None
     stopped: bool = False  # on_step asked to stop before the end
     extra: dict = field(default_factory=dict)
 
@@ -209,7 +212,7 @@ def _vector(x, n: int, what: str) -> np.ndarray:
     return a
 
 
-def _as_push(push) -> Optional[Push]:
+def _as_push(push) -> Push | None:
     if push is None or isinstance(push, Push):
         return push
     return Push(*push)
@@ -274,17 +277,17 @@ class Scene:
 
     def __init__(
         self,
-        urdf: Union[str, os.PathLike] = "franka_panda/panda.urdf",
+        urdf: str | os.PathLike = "franka_panda/panda.urdf",
         ee_link: str = "panda_grasptarget",
         objects: Sequence[SceneObject] = (),
         gui: bool = False,
-        table_height: Optional[float] = 0.0,
+        table_height: float | None = 0.0,
         time_step: float = 1.0 / 240.0,
-        dead_band: Union[float, Sequence[float]] = 2.0,
+        dead_band: float | Sequence[float] = 2.0,
         seed: int = 0,
         *,
         gravity: float = -9.81,
-        max_forces: Optional[Sequence[float]] = None,
+        max_forces: Sequence[float] | None = None,
         position_gain: float = POSITION_GAIN,
         velocity_gain: float = VELOCITY_GAIN,
         torque_noise: float = 0.0,
@@ -441,7 +444,7 @@ class Scene:
         _, orn = self._call(self._p.getBasePositionAndOrientation, body)
         self._call(self._p.resetBasePositionAndOrientation, body, pos.tolist(), orn)
 
-    def _link(self, name: Optional[str]) -> int:
+    def _link(self, name: str | None) -> int:
         if name is None:
             return self.ee_index
         try:
@@ -479,7 +482,6 @@ class Scene:
         for k, v in zip(self._others, self._hold_others):
             self._call(self._p.resetJointState, self.body, self.movable[k], float(v), 0.0)
         self._command(q)
-        self._last = None  # (q, qd, qdd, tau_motor) of the last step; none yet
         self._raw = np.zeros(self.dof)
 
     def configuration(self) -> np.ndarray:
@@ -494,17 +496,17 @@ class Scene:
         """World position of the end-effector link's frame (what robot.fk returns)."""
         return self.link_position(None)
 
-    def link_position(self, link: Optional[str]) -> np.ndarray:
+    def link_position(self, link: str | None) -> np.ndarray:
         s = self._call(self._p.getLinkState, self.body, self._link(link),
                        computeForwardKinematics=True)
         return np.array(s[4])
 
     # ---------------------------------------------------------------- sensing
 
-    def step(self, force=None, link: Optional[str] = None) -> np.ndarray:
+    def step(self, force=None, link: str | None = None) -> np.ndarray:
         """One simulation step, with ``force`` (3,) N in the world frame on ``link``
         (default the EE) at its frame origin during it; returns :meth:`external_torque`."""
-        q0, qd0, _ = self._states()
+        _, qd0, _ = self._states()
         if force is not None:
             index = self._link(link)
             pos = self._call(self._p.getLinkState, self.body, index,
@@ -520,7 +522,6 @@ class Scene:
         if self.torque_noise > 0:
             raw = raw + self.rng.normal(0.0, self.torque_noise, self.dof)
         self._raw = raw
-        self._last = q
         return self.external_torque()
 
     def external_torque(self, dead_band: bool = True) -> np.ndarray:
@@ -539,7 +540,7 @@ class Scene:
         return raw
 
     def hold_and_push(self, q, force, settle_steps: int = 120, push_steps: int = 240,
-                      average_steps: int = 20, link: Optional[str] = None,
+                      average_steps: int = 20, link: str | None = None,
                       dead_band: bool = True) -> np.ndarray:
         """Reset to ``q``, hold it under position control for ``settle_steps``, then
         apply the constant world-frame ``force`` (3,) on the EE (or ``link``) for
@@ -568,13 +569,13 @@ class Scene:
         self,
         xi,
         seconds_per_segment: float = 0.1,
-        push: Union[Push, tuple, None] = None,
-        on_step: Optional[Callable[[StepInfo], Any]] = None,
+        push: Push | tuple | None = None,
+        on_step: Callable[[StepInfo], Any] | None = None,
         *,
         reset: bool = True,
         hold_seconds: float = 0.0,
         interpolation: str = "cubic",
-        real_time: Optional[bool] = None,
+        real_time: bool | None = None,
     ) -> Execution:
         """Drive the plan ``xi`` (T, dof) under position control and log it.
 
@@ -605,12 +606,13 @@ class Scene:
         if interpolation not in ("cubic", "linear"):
             raise ParameterError("interpolation must be 'cubic' or 'linear'")
         push = _as_push(push)
+        seconds_per_segment, hold_seconds = float(seconds_per_segment), float(hold_seconds)
         dt = self.time_step
         plan = _Plan(xi, seconds_per_segment, interpolation)
         waypoint_steps = np.array(
-            [max(int(round(k * seconds_per_segment / dt)) - 1, 0) for k in range(len(xi))]
+            [max(round(k * seconds_per_segment / dt) - 1, 0) for k in range(len(xi))]
         )
-        n_steps = int(round(plan.duration / dt)) + int(round(hold_seconds / dt))
+        n_steps = round(plan.duration / dt) + round(hold_seconds / dt)
         n_steps = max(n_steps, 1)
         push_on = push_off = -1
         force = None
@@ -619,8 +621,8 @@ class Scene:
                 raise ParameterError(f"push index {push.index} outside the plan (T = {len(xi)})")
             force = _vector(push.force, 3, "push force")
             self._link(push.link)  # UnknownNameError now rather than mid-run
-            push_on = int(round(push.index * seconds_per_segment / dt))
-            push_off = push_on + max(int(round(push.duration / dt)), 1)
+            push_on = round(int(push.index) * seconds_per_segment / dt)
+            push_off = push_on + max(round(float(push.duration) / dt), 1)
             n_steps = max(n_steps, push_off)
         if real_time is None:
             real_time = self.gui
@@ -630,8 +632,11 @@ class Scene:
         stopped = False
         wall = time.perf_counter()
         for s in range(n_steps):
-            target, vel = plan(s * dt)
-            self._command(target, vel)
+            # Target velocity: the reference's secant over this step, so that an arm
+            # on the reference stays on it exactly (the motor aims at target_velocity
+            # + position_gain * (target - q) / dt for the velocity after the step).
+            target = plan(s * dt)[0]
+            self._command(target, (plan((s + 1) * dt)[0] - target) / dt)
             active = push_on <= s < push_off
             tau = self.step(force if active else None, push.link if push else None)
             q = self.configuration()
@@ -685,12 +690,12 @@ class Scene:
     def gui_loop(
         self,
         xi,
-        on_push: Callable[[int, np.ndarray], Optional[np.ndarray]],
+        on_push: Callable[[int, np.ndarray], np.ndarray | None],
         seconds_per_segment: float = 0.1,
         *,
         min_push_steps: int = 12,
         release_steps: int = 24,
-        max_loops: Optional[int] = None,
+        max_loops: int | None = None,
     ) -> np.ndarray:
         """Repeat the plan ``xi`` until the window is closed (or ``max_loops`` passes);
         drag the arm with the mouse to correct it.
@@ -706,36 +711,40 @@ class Scene:
         plan's start. Returns the last plan. Needs ``Scene(gui=True)`` (in DIRECT
         mode it still runs, with a scripted push the only way to trigger it).
         """
-        xi = np.asarray(xi, float)
+        full = np.asarray(xi, float)
+        if full.ndim != 2 or full.shape[1] != self.dof or len(full) < 2:
+            raise ShapeError(f"xi must have shape (T >= 2, {self.dof}), got {full.shape}")
         loops = 0
         while max_loops is None or loops < max_loops:
             if not self._p.isConnected(physicsClientId=self.client):
                 break
-            if np.linalg.norm(self.configuration() - xi[0]) > 1e-3:
-                self.move_to(xi[0], 1.0, real_time=self.gui)
-            start, plan = 0, xi
+            if np.linalg.norm(self.configuration() - full[0]) > 1e-3:
+                self.move_to(full[0], 1.0, real_time=self.gui)
+            # seg[j] stands for full[offset + j] (seg[0] may be the current state instead).
+            seg, offset = full, 0
             while True:
                 det = _PushDetector(min_push_steps, release_steps)
-                ex = self.execute(plan[start:], seconds_per_segment, on_step=det, reset=False,
+                ex = self.execute(seg, seconds_per_segment, on_step=det, reset=False,
                                   hold_seconds=release_steps * self.time_step,
                                   real_time=self.gui)
                 if not (ex.stopped and det.done):
                     break
-                index = start + det.index
+                index = min(offset + det.index, len(full) - 1)
                 new = on_push(index, det.u_h)
                 if new is not None:
                     new = np.asarray(new, float)
-                    if new.ndim != 2 or new.shape[1] != self.dof:
-                        raise ShapeError(f"on_push must return (T, {self.dof}), got {new.shape}")
-                    xi = plan = new
-                # Continue from the waypoint after the push (the current state is the start).
-                start = min(index + 1, len(plan) - 1)
-                plan = np.vstack([self.configuration(), plan[start:]])
-                start = 0
-                if len(plan) < 2:
+                    if new.ndim != 2 or new.shape[1] != self.dof or len(new) < 2:
+                        raise ShapeError(
+                            f"on_push must return (T >= 2, {self.dof}), got {new.shape}"
+                        )
+                    full = new
+                # Go on from the current state towards the waypoint after the push.
+                nxt = index + 1
+                if nxt >= len(full):
                     break
+                seg, offset = np.vstack([self.configuration(), full[nxt:]]), nxt - 1
             loops += 1
-        return xi
+        return full
 
     # -------------------------------------------------------------- lifecycle
 
@@ -749,17 +758,11 @@ class Scene:
                 pass
             self.client = -1
 
-    def __enter__(self) -> Scene:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    def __del__(self):  # pragma: no cover - best effort
-        try:
-            self.close()
-        except Exception:
-            pass
 
 
 class _PushDetector:
@@ -771,7 +774,7 @@ class _PushDetector:
         self.samples: list[np.ndarray] = []
         self.index = 0
         self.active = self.done = False
-        self.u_h: Optional[np.ndarray] = None
+        self.u_h: np.ndarray | None = None
 
     def __call__(self, info: StepInfo) -> bool:
         felt = bool(np.any(info.tau_ext != 0.0))
