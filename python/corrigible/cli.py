@@ -43,8 +43,10 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load(args.scenario)
     say = _progress(args.json)
     if say:
-        say(f"scenario '{scenario.name}': {'PyBullet GUI' if args.gui else 'headless'}"
-            + ("" if not args.no_sim else ", no simulation (exact pushes)"))
+        say(
+            f"scenario '{scenario.name}': {'PyBullet GUI' if args.gui else 'headless'}"
+            + ("" if not args.no_sim else ", no simulation (exact pushes)")
+        )
     result = run_scenario(scenario, simulate=not args.no_sim, gui=args.gui, progress=say)
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
@@ -69,8 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("scenario", help="bundled scenario name (see `corrigible scenarios`) or path")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument("--gui", action="store_true", help="show the PyBullet GUI")
-    run.add_argument("--no-sim", action="store_true",
-                     help="skip PyBullet: use the human's exact push instead of sensed torques")
+    run.add_argument(
+        "--no-sim",
+        action="store_true",
+        help="skip PyBullet: use the human's exact push instead of sensed torques",
+    )
     run.set_defaults(func=_run)
     args = parser.parse_args(argv)
     from .errors import Error

@@ -62,8 +62,9 @@ def maxent_irl(
     demos = np.atleast_2d(np.asarray(demo_features, dtype=float))
     samples = np.atleast_2d(np.asarray(sample_features, dtype=float))
     if demos.shape[1] != samples.shape[1]:
-        raise ParameterError(f"demo_features has {demos.shape[1]} features, sample_features "
-                             f"{samples.shape[1]}")
+        raise ParameterError(
+            f"demo_features has {demos.shape[1]} features, sample_features {samples.shape[1]}"
+        )
     if not (np.all(np.isfinite(demos)) and np.all(np.isfinite(samples))):
         raise ParameterError("feature values must be finite")
     if l2 <= 0:

@@ -130,14 +130,16 @@ class Learner:
         with its status (it meets start, goal and limits, it is just not optimal)."""
         from . import plan as _plan
 
-        p = _plan(self.feature_set, self.theta, start, goal, n_waypoints, seed,
-                  smoothness=self.smoothness)
+        p = _plan(
+            self.feature_set, self.theta, start, goal, n_waypoints, seed, smoothness=self.smoothness
+        )
         if p.status == "failed":
             raise ConvergenceError(f"the planner failed: {p!r}")
         return p
 
-    def detect(self, xi_r: np.ndarray, u_h: np.ndarray, index: int,
-               feature_set: FeatureSet | None = None) -> Detection:
+    def detect(
+        self, xi_r: np.ndarray, u_h: np.ndarray, index: int, feature_set: FeatureSet | None = None
+    ) -> Detection:
         """u_H* over all features, beta-hat and P(E = 1 | beta-hat) for one push."""
         fs = feature_set or self.feature_set
         xi_h = self.deformation.apply(xi_r, u_h, index)
@@ -155,8 +157,15 @@ class Learner:
         """The confidence-weighted rule (eq. 10-11); returns (new theta, Gamma)."""
         if not d.u_star.converged:
             return self.theta.copy(), 0.0
-        theta, gamma = update_weights(self.theta, d.phi_h, d.phi_r, alpha=self.alpha, beta=d.beta,
-                                      model=self.relevance, theta_max=self.theta_max)
+        theta, gamma = update_weights(
+            self.theta,
+            d.phi_h,
+            d.phi_r,
+            alpha=self.alpha,
+            beta=d.beta,
+            model=self.relevance,
+            theta_max=self.theta_max,
+        )
         return theta, gamma
 
 
@@ -221,8 +230,10 @@ def algorithm1(
             break
         u_h = np.asarray(execute(xi, push) if execute is not None else push.u, dtype=float)
         d = learner.detect(xi, u_h, index)
-        say(f"correction {i + 1}: push at waypoint {index}, ||u_H|| = {np.linalg.norm(u_h):.3f}, "
-            f"beta-hat = {d.beta:.4g}")
+        say(
+            f"correction {i + 1}: push at waypoint {index}, ||u_H|| = {np.linalg.norm(u_h):.3f}, "
+            f"beta-hat = {d.beta:.4g}"
+        )
         extra: dict = {}
         if not d.explained and on_low_confidence is not None:
             context = {"xi_r": xi, "start": start, "goal": goal, "extra": extra}
@@ -235,24 +246,26 @@ def algorithm1(
         say("replanning ...")
         plan = learner.plan(start, goal, n_waypoints, seed=xi)
         xi = plan.xi
-        records.append(CorrectionRecord(
-            index=index,
-            force=None if push.force is None else [float(v) for v in push.force],
-            u_h_norm=float(np.linalg.norm(u_h)),
-            u_star_norm=float(d.u_star.norm),
-            u_star_status=d.u_star.status,
-            beta=d.beta,
-            beta_kind=d.beta_kind,
-            gamma=float(gamma),
-            phi_r=dict(zip(learner.names, map(float, d.phi_r))),
-            phi_h=dict(zip(learner.names, map(float, d.phi_h))),
-            theta_before=learner.theta_dict(before),
-            theta_after=learner.theta_dict(),
-            true_cost_before=cost_before,
-            true_cost_after=float(human.true_cost(xi)),
-            plan_status=plan.status,
-            extra=extra,
-        ))
+        records.append(
+            CorrectionRecord(
+                index=index,
+                force=None if push.force is None else [float(v) for v in push.force],
+                u_h_norm=float(np.linalg.norm(u_h)),
+                u_star_norm=float(d.u_star.norm),
+                u_star_status=d.u_star.status,
+                beta=d.beta,
+                beta_kind=d.beta_kind,
+                gamma=float(gamma),
+                phi_r=dict(zip(learner.names, map(float, d.phi_r))),
+                phi_h=dict(zip(learner.names, map(float, d.phi_h))),
+                theta_before=learner.theta_dict(before),
+                theta_after=learner.theta_dict(),
+                true_cost_before=cost_before,
+                true_cost_after=float(human.true_cost(xi)),
+                plan_status=plan.status,
+                extra=extra,
+            )
+        )
     return RunResult(
         corrections=records,
         true_cost_before=cost0,

@@ -18,9 +18,17 @@ def make_learner(scenario: Scenario, robot: Robot) -> Learner:
     fs = build_features(scenario, scenario.learner_features, "train", robot)
     deform = Deformation(scenario.waypoints, scenario.mu, window=scenario.window)
     theta = [scenario.learner_theta[n] for n in scenario.learner_features]
-    effort = scenario.learner_effort if scenario.learner_effort is not None else scenario.human_effort
-    return Learner(fs, theta, deform, alpha=scenario.learner_alpha, effort=effort,
-                   smoothness=scenario.smoothness)
+    effort = (
+        scenario.learner_effort if scenario.learner_effort is not None else scenario.human_effort
+    )
+    return Learner(
+        fs,
+        theta,
+        deform,
+        alpha=scenario.learner_alpha,
+        effort=effort,
+        smoothness=scenario.smoothness,
+    )
 
 
 def make_human(scenario: Scenario, robot: Robot, rng: np.random.Generator):
@@ -29,17 +37,24 @@ def make_human(scenario: Scenario, robot: Robot, rng: np.random.Generator):
 
     names = [f.name for f in scenario.features]
     fs = build_features(scenario, names, "test", robot)
-    return SimulatedHuman(fs, [scenario.human_theta[n] for n in names],
-                          effort=scenario.human_effort, rationality=scenario.human_rationality,
-                          push=scenario.human_push, rng=rng)
+    return SimulatedHuman(
+        fs,
+        [scenario.human_theta[n] for n in names],
+        effort=scenario.human_effort,
+        rationality=scenario.human_rationality,
+        push=scenario.human_push,
+        rng=rng,
+    )
 
 
 def make_scene(scenario: Scenario, gui: bool = False):
     """The PyBullet world with the objects where they stand now."""
     from .sim import Scene, SceneObject
 
-    objects = [SceneObject(name=o.name, shape=o.shape, position=o.test, size=o.size)
-               for o in scenario.objects]
+    objects = [
+        SceneObject(name=o.name, shape=o.shape, position=o.test, size=o.size)
+        for o in scenario.objects
+    ]
     return Scene(scenario.urdf, scenario.ee_link, objects=objects, gui=gui)
 
 
@@ -65,19 +80,34 @@ def run_scenario(
     if scene is not None:
 
         def execute(xi, push):
-            run = scene.execute(xi, push=(push.index, push.force if push.force is not None
-                                          else None, 0.25), push_torque=None)
+            run = scene.execute(
+                xi,
+                push=(push.index, push.force if push.force is not None else None, 0.25),
+                push_torque=None,
+            )
             return run.u_h
 
     try:
-        result = algorithm1(learner, human, start, goal, scenario.waypoints, scenario.corrections,
-                            execute=execute, on_low_confidence=on_low_confidence, progress=say)
+        result = algorithm1(
+            learner,
+            human,
+            start,
+            goal,
+            scenario.waypoints,
+            scenario.corrections,
+            execute=execute,
+            on_low_confidence=on_low_confidence,
+            progress=say,
+        )
     finally:
         if scene is not None:
             scene.close()
-    result.extra["scenario"] = {"name": scenario.name, "source": scenario.source,
-                                "simulated": simulate,
-                                "moved": [o.name for o in scenario.objects if o.moved]}
+    result.extra["scenario"] = {
+        "name": scenario.name,
+        "source": scenario.source,
+        "simulated": simulate,
+        "moved": [o.name for o in scenario.objects if o.moved],
+    }
     return result
 
 
@@ -87,24 +117,35 @@ def format_report(scenario: Scenario, result: RunResult) -> str:
         out.append(f"  {scenario.description}")
     moved = [o.name for o in scenario.objects if o.moved]
     out.append(f"  objects moved since training: {', '.join(moved) or 'none'}")
-    out.append(f"  robot's features: {', '.join(scenario.learner_features)}; human's: "
-               f"{', '.join(f.name for f in scenario.features)}")
+    out.append(
+        f"  robot's features: {', '.join(scenario.learner_features)}; human's: "
+        f"{', '.join(f.name for f in scenario.features)}"
+    )
     out.append("")
     for i, c in enumerate(result.corrections):
-        out.append(f"correction {i + 1}: waypoint {c.index}"
-                   + (f", force {np.round(c.force, 2).tolist()} N" if c.force else ""))
-        out.append(f"  ||u_H|| = {c.u_h_norm:.4f}   ||u*|| = {c.u_star_norm:.4f} "
-                   f"({c.u_star_status})   beta-hat = {c.beta:.4g} ({c.beta_kind})   "
-                   f"Gamma = {c.gamma:.4f}")
+        out.append(
+            f"correction {i + 1}: waypoint {c.index}"
+            + (f", force {np.round(c.force, 2).tolist()} N" if c.force else "")
+        )
+        out.append(
+            f"  ||u_H|| = {c.u_h_norm:.4f}   ||u*|| = {c.u_star_norm:.4f} "
+            f"({c.u_star_status})   beta-hat = {c.beta:.4g} ({c.beta_kind})   "
+            f"Gamma = {c.gamma:.4f}"
+        )
         out.append(f"  {'feature':<10} {'Phi(xi_R)':>10} {'Phi(xi_H)':>10}  theta before -> after")
         for n in c.phi_r:
-            out.append(f"  {n:<10} {c.phi_r[n]:>10.4f} {c.phi_h[n]:>10.4f}  "
-                       f"{c.theta_before[n]:>12.4f} -> {c.theta_after[n]:.4f}")
-        out.append(f"  true cost of the plan: {c.true_cost_before:.4f} -> {c.true_cost_after:.4f}"
-                   f"   (replan {c.plan_status})")
+            out.append(
+                f"  {n:<10} {c.phi_r[n]:>10.4f} {c.phi_h[n]:>10.4f}  "
+                f"{c.theta_before[n]:>12.4f} -> {c.theta_after[n]:.4f}"
+            )
+        out.append(
+            f"  true cost of the plan: {c.true_cost_before:.4f} -> {c.true_cost_after:.4f}"
+            f"   (replan {c.plan_status})"
+        )
         out.append("")
     if not result.corrections:
         out.append("no corrections: the human was satisfied with the first plan")
-    out.append(f"true cost: {result.true_cost_before:.4f} before, {result.true_cost_after:.4f} "
-               "after")
+    out.append(
+        f"true cost: {result.true_cost_before:.4f} before, {result.true_cost_after:.4f} after"
+    )
     return "\n".join(out)

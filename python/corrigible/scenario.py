@@ -144,7 +144,9 @@ class _Table:
             self.seen.add(key)
             return default
         v = self.get(key, list)
-        if len(v) != n or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        if len(v) != n or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+        ):
             raise self._fail(key, f"must be a list of {n} numbers, got {v!r}")
         a = np.asarray(v, dtype=float)
         if not np.all(np.isfinite(a)):
@@ -201,31 +203,55 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     goal, goal_q = robot.vector("goal", 3, None), robot.get("goal_q", list, None)
     for a, b, what in ((start, start_q, "start"), (goal, goal_q, "goal")):
         if (a is None) == (b is None):
-            raise ScenarioError(f"{source}: robot: give exactly one of '{what}' (EE position) "
-                                f"or '{what}_q' (joint configuration)")
+            raise ScenarioError(
+                f"{source}: robot: give exactly one of '{what}' (EE position) "
+                f"or '{what}_q' (joint configuration)"
+            )
     start_q = None if start_q is None else np.asarray(start_q, dtype=float)
     goal_q = None if goal_q is None else np.asarray(goal_q, dtype=float)
-    orientation = robot.get("orientation", str, "down",
-                            check=lambda v: None if v in ORIENTATIONS or v == "free"
-                            else f"must be one of {sorted(ORIENTATIONS)} or 'free', got '{v}'")
-    waypoints = robot.get("waypoints", int, 20, check=lambda v: None if v >= 8 else
-                          f"must be at least 8, got {v}")
+    orientation = robot.get(
+        "orientation",
+        str,
+        "down",
+        check=lambda v: (
+            None
+            if v in ORIENTATIONS or v == "free"
+            else f"must be one of {sorted(ORIENTATIONS)} or 'free', got '{v}'"
+        ),
+    )
+    waypoints = robot.get(
+        "waypoints", int, 20, check=lambda v: None if v >= 8 else f"must be at least 8, got {v}"
+    )
     robot.done()
 
     deform = top.table("deformation", default={})
     mu = deform.get("mu", float, 0.05, check=_positive)
     window = deform.get("window", int, 5, check=lambda v: None if v >= 1 else "must be >= 1")
-    if deform.get("form", str, "windowed",
-                  check=lambda v: None if v in ("windowed", "whole") else
-                  f"must be 'windowed' or 'whole', got '{v}'") == "whole":
+    if (
+        deform.get(
+            "form",
+            str,
+            "windowed",
+            check=lambda v: (
+                None if v in ("windowed", "whole") else f"must be 'windowed' or 'whole', got '{v}'"
+            ),
+        )
+        == "whole"
+    ):
         window = None
     deform.done()
 
     objects = []
     for t in top.tables("objects"):
         oname = t.get("name", str)
-        shape = t.get("shape", str, "box", check=lambda v: None if v in SHAPES else
-                      f"unknown shape '{v}' (known: {', '.join(SHAPES)})")
+        shape = t.get(
+            "shape",
+            str,
+            "box",
+            check=lambda v: (
+                None if v in SHAPES else f"unknown shape '{v}' (known: {', '.join(SHAPES)})"
+            ),
+        )
         train = t.vector("train", 3)
         test = t.vector("test", 3, None)
         size = t.vector("size", 3, None)
@@ -234,24 +260,36 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         t.done()
         if any(o.name == oname for o in objects):
             raise ScenarioError(f"{source}: object '{oname}' is listed twice")
-        objects.append(ObjectSpec(oname, shape, train, train.copy() if test is None else test, size))
+        objects.append(
+            ObjectSpec(oname, shape, train, train.copy() if test is None else test, size)
+        )
     object_names = [o.name for o in objects]
 
     features = []
     for t in top.tables("features"):
         fname = t.get("name", str)
-        kind = t.get("kind", str, check=lambda v: None if v in FEATURE_KINDS else
-                     f"unknown feature kind '{v}' (known: {', '.join(FEATURE_KINDS)})")
+        kind = t.get(
+            "kind",
+            str,
+            check=lambda v: (
+                None
+                if v in FEATURE_KINDS
+                else f"unknown feature kind '{v}' (known: {', '.join(FEATURE_KINDS)})"
+            ),
+        )
         objs = t.get("objects", list, [])
         for o in objs:
             if o not in object_names:
-                raise ScenarioError(f"{source}: feature '{fname}' refers to object '{o}', which is "
-                                    f"not among the objects ({', '.join(object_names) or 'none'})")
+                raise ScenarioError(
+                    f"{source}: feature '{fname}' refers to object '{o}', which is "
+                    f"not among the objects ({', '.join(object_names) or 'none'})"
+                )
         params: dict[str, Any] = {}
         if kind == "proximity":
             if len(objs) != 1:
-                raise ScenarioError(f"{source}: proximity feature '{fname}' needs exactly one "
-                                    f"object, got {objs}")
+                raise ScenarioError(
+                    f"{source}: proximity feature '{fname}' needs exactly one object, got {objs}"
+                )
             params["sigma"] = t.get("sigma", float, 0.15, check=_positive)
             params["planar"] = t.get("planar", bool, False)
         elif kind == "height":
@@ -270,16 +308,27 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     def names_known(what: str, names: list, pool: list) -> list:
         for n in names:
             if n not in pool:
-                raise ScenarioError(f"{source}: {what} names feature '{n}', which is not among "
-                                    f"[[features]] ({', '.join(pool) or 'none'})")
+                raise ScenarioError(
+                    f"{source}: {what} names feature '{n}', which is not among "
+                    f"[[features]] ({', '.join(pool) or 'none'})"
+                )
         return names
 
     learner = top.table("learner", default={})
-    learner_features = names_known("learner.features",
-                                   learner.get("features", list, feature_names), feature_names)
-    model = learner.get("model", str, "frozen", check=lambda v: None if v == "frozen" else
-                        f"'{v}' is not available yet (only 'frozen': analytic copies of the true "
-                        "features in the training layout)")
+    learner_features = names_known(
+        "learner.features", learner.get("features", list, feature_names), feature_names
+    )
+    model = learner.get(
+        "model",
+        str,
+        "frozen",
+        check=lambda v: (
+            None
+            if v == "frozen"
+            else f"'{v}' is not available yet (only 'frozen': analytic copies of the true "
+            "features in the training layout)"
+        ),
+    )
     ltheta = learner.get("theta", dict, {})
     names_known("learner.theta", list(ltheta), learner_features)
     learner_theta = {n: float(ltheta.get(n, 1.0)) for n in learner_features}
@@ -293,10 +342,17 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     human_theta = {n: float(htheta.get(n, 0.0)) for n in feature_names}
     effort = human.get("effort", float, 1.0, check=_positive)
     rationality = human.get("rationality", float, None, check=_positive)
-    push = human.get("push", str, "force", check=lambda v: None if v in ("force", "torque") else
-                     f"must be 'force' or 'torque', got '{v}'")
-    corrections = human.get("corrections", int, 1, check=lambda v: None if v >= 0 else
-                            "must be >= 0")
+    push = human.get(
+        "push",
+        str,
+        "force",
+        check=lambda v: (
+            None if v in ("force", "torque") else f"must be 'force' or 'torque', got '{v}'"
+        ),
+    )
+    corrections = human.get(
+        "corrections", int, 1, check=lambda v: None if v >= 0 else "must be >= 0"
+    )
     one_at_a_time = human.get("one_feature_at_a_time", bool, False)
     human.done()
 
@@ -306,14 +362,35 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     top.done()
 
     return Scenario(
-        name=name, description=description, seed=seed, urdf=urdf, ee_link=ee_link,
-        start=start, goal=goal, start_q=start_q, goal_q=goal_q, orientation=orientation,
-        waypoints=waypoints, mu=mu, window=window, objects=objects, features=features,
-        learner_features=learner_features, learner_model=model, learner_theta=learner_theta,
-        learner_alpha=alpha, learner_effort=learner_effort, human_theta=human_theta,
-        human_effort=effort, human_rationality=rationality, human_push=push,
-        corrections=corrections, one_feature_at_a_time=one_at_a_time, smoothness=smoothness,
-        source=source, raw=data,
+        name=name,
+        description=description,
+        seed=seed,
+        urdf=urdf,
+        ee_link=ee_link,
+        start=start,
+        goal=goal,
+        start_q=start_q,
+        goal_q=goal_q,
+        orientation=orientation,
+        waypoints=waypoints,
+        mu=mu,
+        window=window,
+        objects=objects,
+        features=features,
+        learner_features=learner_features,
+        learner_model=model,
+        learner_theta=learner_theta,
+        learner_alpha=alpha,
+        learner_effort=learner_effort,
+        human_theta=human_theta,
+        human_effort=effort,
+        human_rationality=rationality,
+        human_push=push,
+        corrections=corrections,
+        one_feature_at_a_time=one_at_a_time,
+        smoothness=smoothness,
+        source=source,
+        raw=data,
     )
 
 
@@ -323,8 +400,9 @@ def parse(text: str, source: str = "<string>") -> Scenario:
 def bundled() -> dict[str, str]:
     """{name: TOML text} of the scenarios shipped with the package."""
     out = {}
-    for entry in sorted(resources.files("corrigible").joinpath("scenarios").iterdir(),
-                        key=lambda e: e.name):
+    for entry in sorted(
+        resources.files("corrigible").joinpath("scenarios").iterdir(), key=lambda e: e.name
+    ):
         if entry.name.endswith(".toml"):
             out[entry.name[: -len(".toml")]] = entry.read_text()
     return out
@@ -342,8 +420,10 @@ def load(name_or_path: str | Path) -> Scenario:
     shipped = bundled()
     if str(name_or_path) in shipped:
         return parse(shipped[str(name_or_path)], f"{name_or_path} (bundled)")
-    raise ScenarioError(f"no scenario file or bundled scenario named '{name_or_path}' "
-                        f"(bundled: {', '.join(shipped)})")
+    raise ScenarioError(
+        f"no scenario file or bundled scenario named '{name_or_path}' "
+        f"(bundled: {', '.join(shipped)})"
+    )
 
 
 # ---------------------------------------------------------------- building
@@ -358,7 +438,9 @@ def build_features(scenario: Scenario, names: list[str], layout: str, robot):
     for n in names:
         spec = scenario.feature(n)
         if spec.kind == "proximity":
-            made.append(F.Proximity(n, spec.objects[0], spec.params["sigma"], spec.params["planar"]))
+            made.append(
+                F.Proximity(n, spec.objects[0], spec.params["sigma"], spec.params["planar"])
+            )
         elif spec.kind == "height":
             made.append(F.Height(n, spec.params["table_z"], spec.params["range"]))
         elif spec.kind == "upright":
@@ -380,16 +462,22 @@ def endpoints(scenario: Scenario, robot) -> tuple[np.ndarray, np.ndarray]:
     def one(pos, q, what, seed):
         if q is not None:
             if len(q) != robot.dof:
-                raise ScenarioError(f"{scenario.source}: robot.{what}_q has {len(q)} values, the "
-                                    f"arm has {robot.dof} joints")
+                raise ScenarioError(
+                    f"{scenario.source}: robot.{what}_q has {len(q)} values, the "
+                    f"arm has {robot.dof} joints"
+                )
             if np.any(q < lo) or np.any(q > hi):
-                raise ScenarioError(f"{scenario.source}: robot.{what}_q is outside the joint limits")
+                raise ScenarioError(
+                    f"{scenario.source}: robot.{what}_q is outside the joint limits"
+                )
             return q
         try:
             return robot.ik(pos, seed, orientation=rot)
         except Error as e:
-            raise ScenarioError(f"{scenario.source}: robot.{what} {pos.tolist()} is unreachable "
-                                f"for {scenario.urdf}: {e}") from None
+            raise ScenarioError(
+                f"{scenario.source}: robot.{what} {pos.tolist()} is unreachable "
+                f"for {scenario.urdf}: {e}"
+            ) from None
 
     start = one(scenario.start, scenario.start_q, "start", seed)
     goal = one(scenario.goal, scenario.goal_q, "goal", start)
