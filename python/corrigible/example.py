@@ -134,7 +134,8 @@ def run() -> list[CaseResult]:
 def format_report(results: list[CaseResult]) -> str:
     lines = [
         "Algorithm 1 (detect and update) on the Panda, features: laptop, vase proximity",
-        f"T = {WAYPOINTS} waypoints, mu = {MU}, window = {WINDOW}, lambda = {LAMBDA}, alpha = {ALPHA}",
+        f"T = {WAYPOINTS} waypoints, mu = {MU}, window = {WINDOW}, "
+        f"lambda = {LAMBDA}, alpha = {ALPHA}",
         "",
     ]
     for r in results:
