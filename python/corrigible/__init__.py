@@ -6,20 +6,23 @@ The numbers run in Rust (``corrigible._core``); this package is the Python face.
 
 from __future__ import annotations
 
-from . import errors, features
+from . import errors, features, human
 from ._core import (
     Correction,
     Deformation,
     Feature,
     FeatureSet,
+    HumanCorrection,
     RelevanceModel,
     Robot,
     chi2_pdf,
     confidence_detail,
+    human_correction,
     optimal_correction,
     update_weights,
 )
 from .errors import Error
+from .human import Push, SimulatedHuman
 
 
 def confidence(
@@ -43,13 +46,18 @@ __all__ = [
     "Error",
     "Feature",
     "FeatureSet",
+    "HumanCorrection",
+    "Push",
     "RelevanceModel",
     "Robot",
+    "SimulatedHuman",
     "chi2_pdf",
     "confidence",
     "confidence_detail",
     "errors",
     "features",
+    "human",
+    "human_correction",
     "optimal_correction",
     "update_weights",
 ]

@@ -117,6 +117,33 @@ class Correction:
     def check(self) -> Correction:
         """Self if converged; raises ConvergenceError otherwise."""
 
+class HumanCorrection:
+    """The simulated human's optimal push u = B z (see human_correction)."""
+
+    @property
+    def u(self) -> F64:
+        """(dof,) joint torque u = B z."""
+    @property
+    def z(self) -> F64:
+        """(k,) coordinates in the basis; equal to u without one."""
+    @property
+    def cost(self) -> float:
+        """theta^T Phi(xi + deform(u)) + effort ||u||^2."""
+    @property
+    def hessian(self) -> F64:
+        """(k, k) Hessian of the cost in z at z."""
+    @property
+    def status(self) -> str:
+        """'converged', 'max_iterations' or 'failed'."""
+    @property
+    def converged(self) -> bool: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def gradient_norm(self) -> float: ...
+    def check(self) -> HumanCorrection:
+        """Self if converged; raises ConvergenceError otherwise."""
+
 class RelevanceModel:
     def __init__(
         self,
@@ -146,6 +173,19 @@ def optimal_correction(
     u_norm_max: float | None = None,
     joint_limits: bool = False,
 ) -> Correction: ...
+def human_correction(
+    feature_set: FeatureSet,
+    theta: ArrayLike,
+    xi: ArrayLike,
+    deformation: Deformation,
+    index: int,
+    *,
+    effort: float = 1.0,
+    basis: ArrayLike | None = None,
+    max_iterations: int = 100,
+    tolerance: float = 1e-9,
+) -> HumanCorrection:
+    """argmin_z theta^T Phi(xi + deform(B z, index)) + effort ||B z||^2 (B = basis or I)."""
 def confidence_detail(
     u_h: ArrayLike,
     u_star: ArrayLike,
