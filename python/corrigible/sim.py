@@ -11,15 +11,18 @@ because ``tau_motor + tau_ext = M(q) qdd + C(q, qd) + G(q)``. ``ID`` is
 ``p.calculateInverseDynamics`` over every movable joint (the Panda's fingers
 included; the chain's entries are kept), ``tau_motor`` is the torque the motor
 applied during the last step (``getJointState()[3]``) and ``qdd`` is the finite
-difference of the joint velocities over that step. The sign convention is that
+difference of the joint velocities over that step; ``ID`` is evaluated at the
+state the step started from, which is where PyBullet's semi-implicit integrator
+evaluated the dynamics. The sign convention is that
 of corrigible: ``u_H`` is the joint torque the *human* applies, so a force ``F``
 (N, world frame) at the end effector is sensed as ``J_v(q)^T F``, see
 :func:`jacobian_transpose_force`.
 
 The simulated arm has no joint damping or friction and no link damping (they are
-set to zero on load), so the model behind ``ID`` is the simulated one and the
-estimate's error is the constraint solver's: well under 1 % while holding still,
-a few percent while moving (tests/test_sim.py measures both).
+set to zero on load), so the model behind ``ID`` is exactly the simulated one:
+the estimate matches ``J^T F`` to ~1e-4 relative while holding still and ~1e-8
+while moving (tests/test_sim.py). A real arm's estimate is only as good as its
+dynamic model; use ``torque_noise`` to make the simulated sensor less ideal.
 
 Units are SI (m, rad, N, Nm, s). pybullet is imported lazily, so
 ``import corrigible.sim`` works without it; constructing a Scene needs it
@@ -35,8 +38,10 @@ GUI mode (needs a display)::
         xi = np.linspace(q0, q1, 20)
         scene.gui_loop(xi, lambda index, u_h: print(index, u_h.round(2)))
 
-then drag the arm with the left mouse button (in PyBullet's viewer, Ctrl/Alt +
-drag moves the camera instead). ``python -m corrigible.sim`` runs that demo.
+then drag the arm with the left mouse button (in PyBullet's viewer, Ctrl + drag
+turns the camera, the wheel zooms). ``python -m corrigible.sim`` runs a fuller
+demo: the Panda over the table, a laptop and a vase, and each push deforms the
+plan with corrigible.Deformation.
 """
 
 from __future__ import annotations
@@ -84,9 +89,7 @@ def _pybullet():
     try:
         import pybullet
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "corrigible.sim needs pybullet: pip install 'corrigible[sim]'"
-        ) from e
+        raise ImportError("corrigible.sim needs pybullet: pip install 'corrigible[sim]'") from e
     return pybullet
 
 
@@ -121,14 +124,17 @@ class SceneObject:
 
     def __post_init__(self):
         if self.shape not in SHAPES:
-            raise ParameterError(f"object '{self.name}': shape must be one of {SHAPES}, "
-                                 f"got '{self.shape}'")
+            raise ParameterError(
+                f"object '{self.name}': shape must be one of {SHAPES}, got '{self.shape}'"
+            )
         self.position = tuple(_vector(self.position, 3, f"object '{self.name}' position"))
         size = np.asarray(self.size, float).ravel()
         need = {"box": 3, "cylinder": 2, "sphere": 1}[self.shape]
         if size.size < need or not np.all(np.isfinite(size[:need])) or np.any(size[:need] <= 0):
-            raise ParameterError(f"object '{self.name}': a {self.shape} needs {need} positive "
-                                 f"size entries, got {size.tolist()}")
+            raise ParameterError(
+                f"object '{self.name}': a {self.shape} needs {need} positive "
+                f"size entries, got {size.tolist()}"
+            )
         self.size = tuple(size.tolist())
         color = np.asarray(self.color, float).ravel()
         if color.size == 3:
@@ -172,9 +178,10 @@ class Execution:
     ``u_h`` is the **mean** of the raw (no dead band) torque estimate over the
     steps the push was applied, ``u_h_peak`` the single step's estimate of
     largest norm; ``u_h_model`` is the mean of ``J_v(q)^T F`` over the same
-    steps, at the measured q (what a perfect sensor would read). All three are
-    None without a push. ``waypoint_steps[k]`` is the step at whose end waypoint
-    k was due, so ``ee_path[waypoint_steps]`` compares with ``robot.fk(xi[k])``.
+    steps, at the measured q each step started from (what a perfect sensor
+    reads). All three are None without a push. ``waypoint_steps[k]`` is the
+    step at whose end waypoint k was due, so ``ee_path[waypoint_steps]``
+    compares with ``robot.fk(xi[k])``.
     """
 
     times: np.ndarray  # (N,)
@@ -251,10 +258,18 @@ class _Plan:
             return a + s * (b - a), (b - a) / self.h
         ma, mb = self.slope[k] * self.h, self.slope[k + 1] * self.h
         s2, s3 = s * s, s * s * s
-        pos = ((2 * s3 - 3 * s2 + 1) * a + (s3 - 2 * s2 + s) * ma + (-2 * s3 + 3 * s2) * b
-               + (s3 - s2) * mb)
-        vel = ((6 * s2 - 6 * s) * a + (3 * s2 - 4 * s + 1) * ma + (-6 * s2 + 6 * s) * b
-               + (3 * s2 - 2 * s) * mb) / self.h
+        pos = (
+            (2 * s3 - 3 * s2 + 1) * a
+            + (s3 - 2 * s2 + s) * ma
+            + (-2 * s3 + 3 * s2) * b
+            + (s3 - s2) * mb
+        )
+        vel = (
+            (6 * s2 - 6 * s) * a
+            + (3 * s2 - 4 * s + 1) * ma
+            + (-6 * s2 + 6 * s) * b
+            + (3 * s2 - 2 * s) * mb
+        ) / self.h
         return pos, vel
 
 
@@ -291,6 +306,7 @@ class Scene:
         position_gain: float = POSITION_GAIN,
         velocity_gain: float = VELOCITY_GAIN,
         torque_noise: float = 0.0,
+        solver_iterations: int = 200,
     ):
         path = resolve_urdf(urdf)  # UrdfError before anything is connected
         if not (np.isfinite(time_step) and time_step > 0):
@@ -306,6 +322,7 @@ class Scene:
         self.position_gain = float(position_gain)
         self.velocity_gain = float(velocity_gain)
         self.torque_noise = float(torque_noise)
+        self.solver_iterations = int(solver_iterations)
         self.rng = np.random.default_rng(seed)
         self._p = pb = _pybullet()
         self._objects: dict[str, tuple[int, SceneObject]] = {}
@@ -338,6 +355,10 @@ class Scene:
             self._call(pb.setAdditionalSearchPath, str(data))
         self._call(pb.setGravity, 0.0, 0.0, float(gravity))
         self._call(pb.setTimeStep, self.time_step)
+        # More solver iterations than PyBullet's 50: the nine coupled motor constraints
+        # of the Panda then track to ~1e-4 m instead of ~5e-4 m (the torque estimate
+        # is exact either way, the motor torque being read back, not assumed).
+        self._call(pb.setPhysicsEngineParameter, numSolverIterations=self.solver_iterations)
         if self.gui:
             self._call(pb.configureDebugVisualizer, pb.COV_ENABLE_GUI, 0)
             self._call(pb.resetDebugVisualizerCamera, 1.6, 50.0, -30.0, [0.4, 0.0, 0.3])
@@ -351,8 +372,14 @@ class Scene:
             joint_by_name[info[1].decode()] = i
             self.link_index[info[12].decode()] = i
             # No damping anywhere: the inverse-dynamics model is then the simulated one.
-            self._call(pb.changeDynamics, self.body, i, linearDamping=0.0, angularDamping=0.0,
-                       jointDamping=0.0)
+            self._call(
+                pb.changeDynamics,
+                self.body,
+                i,
+                linearDamping=0.0,
+                angularDamping=0.0,
+                jointDamping=0.0,
+            )
             if info[2] != pb.JOINT_FIXED:
                 movable.append(i)
                 limits.append((info[8], info[9]))
@@ -387,8 +414,7 @@ class Scene:
         half = [(TABLE_X[1] - TABLE_X[0]) / 2, TABLE_HALF_Y, TABLE_THICKNESS / 2]
         centre = [(TABLE_X[0] + TABLE_X[1]) / 2, 0.0, z - TABLE_THICKNESS / 2]
         col = self._call(pb.createCollisionShape, pb.GEOM_BOX, halfExtents=half)
-        vis = self._call(pb.createVisualShape, pb.GEOM_BOX, halfExtents=half,
-                         rgbaColor=TABLE_COLOR)
+        vis = self._call(pb.createVisualShape, pb.GEOM_BOX, halfExtents=half, rgbaColor=TABLE_COLOR)
         self.table = self._call(pb.createMultiBody, 0.0, col, vis, centre)
 
     def add_object(self, obj: SceneObject) -> int:
@@ -468,9 +494,14 @@ class Scene:
         if qd is not None:
             vel[self._chain] = qd
         self._call(
-            self._p.setJointMotorControlArray, self.body, self.movable, self._p.POSITION_CONTROL,
-            targetPositions=target.tolist(), targetVelocities=vel.tolist(),
-            forces=self.max_forces.tolist(), positionGains=[self.position_gain] * n,
+            self._p.setJointMotorControlArray,
+            self.body,
+            self.movable,
+            self._p.POSITION_CONTROL,
+            targetPositions=target.tolist(),
+            targetVelocities=vel.tolist(),
+            forces=self.max_forces.tolist(),
+            positionGains=[self.position_gain] * n,
             velocityGains=[self.velocity_gain] * n,
         )
 
@@ -483,6 +514,7 @@ class Scene:
             self._call(self._p.resetJointState, self.body, self.movable[k], float(v), 0.0)
         self._command(q)
         self._raw = np.zeros(self.dof)
+        self._sensed_q = q.copy()
 
     def configuration(self) -> np.ndarray:
         """Measured joint positions (dof,), in robot.joint_names order."""
@@ -497,8 +529,9 @@ class Scene:
         return self.link_position(None)
 
     def link_position(self, link: str | None) -> np.ndarray:
-        s = self._call(self._p.getLinkState, self.body, self._link(link),
-                       computeForwardKinematics=True)
+        s = self._call(
+            self._p.getLinkState, self.body, self._link(link), computeForwardKinematics=True
+        )
         return np.array(s[4])
 
     # ---------------------------------------------------------------- sensing
@@ -506,22 +539,37 @@ class Scene:
     def step(self, force=None, link: str | None = None) -> np.ndarray:
         """One simulation step, with ``force`` (3,) N in the world frame on ``link``
         (default the EE) at its frame origin during it; returns :meth:`external_torque`."""
-        _, qd0, _ = self._states()
+        q0, qd0, _ = self._states()
         if force is not None:
             index = self._link(link)
-            pos = self._call(self._p.getLinkState, self.body, index,
-                             computeForwardKinematics=True)[4]
-            self._call(self._p.applyExternalForce, self.body, index,
-                       [float(f) for f in force], pos, self._p.WORLD_FRAME)
+            link_state = self._call(
+                self._p.getLinkState, self.body, index, computeForwardKinematics=True
+            )
+            pos = link_state[4]
+            self._call(
+                self._p.applyExternalForce,
+                self.body,
+                index,
+                [float(f) for f in force],
+                pos,
+                self._p.WORLD_FRAME,
+            )
         self._call(self._p.stepSimulation)
-        q, qd, tau_motor = self._states()
+        _, qd, tau_motor = self._states()
         qdd = (qd - qd0) / self.time_step
-        tau_id = np.array(self._call(self._p.calculateInverseDynamics, self.body, q.tolist(),
-                                     qd.tolist(), qdd.tolist()))
+        # ID at the state the step started from: PyBullet integrates semi-implicitly
+        # (qd += dt * qdd(q0, qd0, tau); q += dt * qd), so with that state and this qdd
+        # the model is the simulated one exactly and a free arm reads 0 to ~1e-10 Nm.
+        tau_id = np.array(
+            self._call(
+                self._p.calculateInverseDynamics, self.body, q0.tolist(), qd0.tolist(), qdd.tolist()
+            )
+        )
         raw = (tau_id - tau_motor)[self._chain]
         if self.torque_noise > 0:
             raw = raw + self.rng.normal(0.0, self.torque_noise, self.dof)
         self._raw = raw
+        self._sensed_q = q0[self._chain]
         return self.external_torque()
 
     def external_torque(self, dead_band: bool = True) -> np.ndarray:
@@ -529,19 +577,27 @@ class Scene:
         ``tau_ext = ID(q, qd, qdd) - tau_motor`` with the per-joint dead band
         (``|tau_i| < band_i`` -> 0) unless ``dead_band=False``. Zero before any step.
 
-        ``ID`` is evaluated at the state after the step with ``qdd`` the velocity
-        change over it divided by the time step; ``tau_motor`` is the torque the
-        motor applied during the step. Positive along a joint's axis means the
-        world (the human) pushes the joint that way: J_v^T F for a force F at the EE.
+        ``ID`` is evaluated at (q, qd) at the start of the last step, with ``qdd``
+        the velocity change over the step divided by the time step; ``tau_motor``
+        is the torque the motor applied during the step. Positive along a joint's
+        axis means the world (the human) pushes the joint that way: J_v^T F for a
+        force F at the EE.
         """
         raw = self._raw.copy()
         if dead_band:
             raw[np.abs(raw) < self.dead_band] = 0.0
         return raw
 
-    def hold_and_push(self, q, force, settle_steps: int = 120, push_steps: int = 240,
-                      average_steps: int = 20, link: str | None = None,
-                      dead_band: bool = True) -> np.ndarray:
+    def hold_and_push(
+        self,
+        q,
+        force,
+        settle_steps: int = 120,
+        push_steps: int = 240,
+        average_steps: int = 20,
+        link: str | None = None,
+        dead_band: bool = True,
+    ) -> np.ndarray:
         """Reset to ``q``, hold it under position control for ``settle_steps``, then
         apply the constant world-frame ``force`` (3,) on the EE (or ``link``) for
         ``push_steps``; returns the mean raw estimate over the last
@@ -628,7 +684,7 @@ class Scene:
             real_time = self.gui
         if reset:
             self.reset(xi[0])
-        log_q, log_ee, log_tau, log_raw, log_target, mask = [], [], [], [], [], []
+        log_q, log_ee, log_tau, log_raw, log_target, mask, log_qs = [], [], [], [], [], [], []
         stopped = False
         wall = time.perf_counter()
         for s in range(n_steps):
@@ -645,6 +701,7 @@ class Scene:
             log_ee.append(ee)
             log_tau.append(tau)
             log_raw.append(self._raw)
+            log_qs.append(self._sensed_q)
             log_target.append(target)
             mask.append(active)
             if real_time:
@@ -652,8 +709,17 @@ class Scene:
                 time.sleep(max(0.0, wall - time.perf_counter()))
             if on_step is not None:
                 t = (s + 1) * dt
-                info = StepInfo(s, t, q, self.velocities(), ee, tau, self._raw.copy(), active,
-                                min(int(t / seconds_per_segment + 1e-9), len(xi) - 1))
+                info = StepInfo(
+                    s,
+                    t,
+                    q,
+                    self.velocities(),
+                    ee,
+                    tau,
+                    self._raw.copy(),
+                    active,
+                    min(int(t / seconds_per_segment + 1e-9), len(xi) - 1),
+                )
                 if on_step(info):
                     stopped = True
                     break
@@ -676,8 +742,12 @@ class Scene:
             ex.u_h_peak = raw[int(np.argmax(np.linalg.norm(raw, axis=1)))]
             if push.link is None:
                 ex.u_h_model = np.mean(
-                    [jacobian_transpose_force(self.robot, q, force)
-                     for q in ex.joint_path[ex.push_mask]], axis=0)
+                    [
+                        jacobian_transpose_force(self.robot, q, force)
+                        for q in np.array(log_qs)[ex.push_mask]
+                    ],
+                    axis=0,
+                )
         return ex
 
     def move_to(self, q, seconds: float = 1.0, **kw) -> Execution:
@@ -714,6 +784,18 @@ class Scene:
         full = np.asarray(xi, float)
         if full.ndim != 2 or full.shape[1] != self.dof or len(full) < 2:
             raise ShapeError(f"xi must have shape (T >= 2, {self.dof}), got {full.shape}")
+        try:
+            return self._gui_loop(
+                full, on_push, seconds_per_segment, min_push_steps, release_steps, max_loops
+            )
+        except self._p.error:
+            if self._p.isConnected(physicsClientId=self.client):
+                raise
+            return full  # the window was closed mid-step
+
+    def _gui_loop(
+        self, full, on_push, seconds_per_segment, min_push_steps, release_steps, max_loops
+    ):
         loops = 0
         while max_loops is None or loops < max_loops:
             if not self._p.isConnected(physicsClientId=self.client):
@@ -724,10 +806,25 @@ class Scene:
             seg, offset = full, 0
             while True:
                 det = _PushDetector(min_push_steps, release_steps)
-                ex = self.execute(seg, seconds_per_segment, on_step=det, reset=False,
-                                  hold_seconds=release_steps * self.time_step,
-                                  real_time=self.gui)
-                if not (ex.stopped and det.done):
+                self.execute(
+                    seg,
+                    seconds_per_segment,
+                    on_step=det,
+                    reset=False,
+                    hold_seconds=release_steps * self.time_step,
+                    real_time=self.gui,
+                )
+                # A push still going on when the plan ends: hold the end until released.
+                while det.active and not det.done:
+                    self.execute(
+                        seg[-1:],
+                        seconds_per_segment,
+                        on_step=det,
+                        reset=False,
+                        hold_seconds=1.0,
+                        real_time=self.gui,
+                    )
+                if not det.done:
                     break
                 index = min(offset + det.index, len(full) - 1)
                 new = on_push(index, det.u_h)
@@ -805,10 +902,15 @@ def _demo() -> None:  # pragma: no cover - needs a display
     """``python -m corrigible.sim``: the Panda over the table; drag it to correct it."""
     from . import Deformation
 
-    scene = Scene(gui=True, objects=[
-        SceneObject("laptop", "box", (0.55, -0.15, 0.02), (0.15, 0.1, 0.02), (0.2, 0.2, 0.2, 1)),
-        SceneObject("vase", "cylinder", (0.48, 0.22, 0.12), (0.04, 0.24), (0.2, 0.4, 0.9, 1)),
-    ])
+    scene = Scene(
+        gui=True,
+        objects=[
+            SceneObject(
+                "laptop", "box", (0.55, -0.15, 0.02), (0.15, 0.1, 0.02), (0.2, 0.2, 0.2, 1)
+            ),
+            SceneObject("vase", "cylinder", (0.48, 0.22, 0.12), (0.04, 0.24), (0.2, 0.4, 0.9, 1)),
+        ],
+    )
     down = np.diag([1.0, -1.0, -1.0])
     seed = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     robot = scene.robot
@@ -822,6 +924,11 @@ def _demo() -> None:  # pragma: no cover - needs a display
         print(f"push at waypoint {index}: u_H = {np.round(u_h, 2).tolist()} Nm")
         if index > deform.last_index:
             return None
+        # The mouse's picking constraint can pull with hundreds of N; a hand pushes
+        # with tens. Cap the correction at 10 Nm so one drag cannot fling the plan.
+        norm = np.linalg.norm(u_h)
+        if norm > 10.0:
+            u_h = u_h * (10.0 / norm)
         state["xi"] = deform.apply(state["xi"], u_h, index)
         return state["xi"]
 
