@@ -11,6 +11,9 @@ from ._core import Deformation, Robot
 from .loop import Learner, LowConfidenceHook, RunResult, algorithm1
 from .scenario import Scenario, build_features, endpoints
 
+#: How long the simulated human leans on the arm (seconds).
+PUSH_SECONDS = 0.25
+
 
 def make_learner(scenario: Scenario, robot: Robot) -> Learner:
     """The robot as it left training: the scenario's learner features, frozen at
@@ -80,11 +83,11 @@ def run_scenario(
     if scene is not None:
 
         def execute(xi, push):
-            run = scene.execute(
-                xi,
-                push=(push.index, push.force if push.force is not None else None, 0.25),
-                push_torque=None,
-            )
+            # A force push is applied to the simulated arm and sensed through its
+            # joint torques; a pure joint-torque push has no physical stand-in here.
+            if push.force is None:
+                return push.u
+            run = scene.execute(xi, push=(push.index, push.force, PUSH_SECONDS))
             return run.u_h
 
     try:
