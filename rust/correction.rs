@@ -265,6 +265,9 @@ impl<'a> CorrectionProblem<'a> {
             }
         }
         let h = (&h + h.transpose()) * 0.5;
+        if !h.iter().all(|v| v.is_finite()) {
+            return DMatrix::identity(n, n).scale(2.0);
+        }
         if h.clone().cholesky().is_some() {
             return h;
         }
@@ -344,6 +347,12 @@ impl<'a> CorrectionProblem<'a> {
         let mut phi = vec![0.0; m];
         let mut jac = DMatrix::zeros(m, n);
         self.evaluate(u.as_slice(), &mut phi, &mut jac);
+        if !(phi.iter().all(|v| v.is_finite()) && jac.iter().all(|v| v.is_finite())) {
+            return Err(Error::Value {
+                arg: "features",
+                problem: "Phi_S or its gradient is not finite on xi_base".into(),
+            });
+        }
         let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
         // Model of the Lagrangian's Hessian; 2I at the start makes the first
         // step the closed-form least-norm one.
@@ -436,8 +445,15 @@ impl<'a> CorrectionProblem<'a> {
                     try_g[k] = phi[k] - target[k];
                 }
                 let try_ga = try_g.select_rows(&active);
-                let try_merit = merit_of(&try_u, &try_ga);
-                let feasible_and_shorter = !restoring
+                // A step into NaN territory is just a bad step: shorten it.
+                let finite = try_g.iter().all(|v| v.is_finite()) && try_jac.iter().all(|v| v.is_finite());
+                let try_merit = if finite {
+                    merit_of(&try_u, &try_ga)
+                } else {
+                    f64::INFINITY
+                };
+                let feasible_and_shorter = finite
+                    && !restoring
                     && try_ga.amax() <= opts.tolerance
                     && try_u.norm_squared() <= u.norm_squared() + 1e-14;
                 if feasible_and_shorter || try_merit <= merit + 1e-4 * alpha * slope.min(0.0) {

@@ -14,7 +14,7 @@
 //!   factorised once (Cholesky) at construction and each shape is a solve.
 
 use crate::error::{check_finite, Error, Result};
-use crate::trajectory::Trajectory;
+use crate::trajectory::{Trajectory, MAX_JOINT_VALUE};
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
 
 /// Which waypoints a correction moves, and by how much per unit of u
@@ -39,6 +39,10 @@ enum Form {
     /// Cholesky factor of the T x T matrix A.
     Whole(Cholesky<f64, Dyn>),
 }
+
+/// The whole-trajectory form holds a dense T x T factor; beyond this it is
+/// not what anyone means (use the windowed form).
+pub const MAX_WHOLE_WAYPOINTS: usize = 5000;
 
 #[derive(Debug, Clone)]
 pub struct Deformation {
@@ -79,7 +83,7 @@ impl Deformation {
     /// Windowed form: the `window` waypoints after the correction move.
     pub fn windowed(n_waypoints: usize, mu: f64, window: usize) -> Result<Self> {
         check_mu(mu)?;
-        if window == 0 || window + 2 > n_waypoints {
+        if window == 0 || window > n_waypoints.saturating_sub(2) {
             return Err(Error::Value {
                 arg: "window",
                 problem: format!(
@@ -105,10 +109,13 @@ impl Deformation {
     /// Whole-trajectory form: A is T x T, factorised once.
     pub fn whole(n_waypoints: usize, mu: f64) -> Result<Self> {
         check_mu(mu)?;
-        if n_waypoints < 2 {
+        if !(2..=MAX_WHOLE_WAYPOINTS).contains(&n_waypoints) {
             return Err(Error::Value {
                 arg: "n_waypoints",
-                problem: format!("must be at least 2, got {n_waypoints}"),
+                problem: format!(
+                    "must be between 2 and {MAX_WHOLE_WAYPOINTS} for the whole-trajectory form \
+                     (it factorises a dense T x T matrix), got {n_waypoints}"
+                ),
             });
         }
         let chol = acceleration_matrix(n_waypoints)
@@ -214,6 +221,14 @@ pub fn apply_shape(xi: &mut Trajectory, shape: &Shape, u: &[f64]) -> Result<()> 
     for (k, w) in shape.weights.iter().enumerate() {
         for (q, du) in xi.waypoint_mut(shape.first + k).iter_mut().zip(u) {
             *q += w * du;
+            if !(q.abs() <= MAX_JOINT_VALUE) {
+                return Err(Error::Value {
+                    arg: "u",
+                    problem: format!(
+                        "the deformed trajectory leaves +-{MAX_JOINT_VALUE:e} (the push is far too large)"
+                    ),
+                });
+            }
         }
     }
     Ok(())

@@ -80,20 +80,22 @@ impl Feature {
     }
 
     fn validate(&self) -> Result<()> {
+        // Lengths and scales outside [1e-6, 1e6] would under- or overflow
+        // their squares; nothing physical lives there.
         let positive = |arg: &'static str, v: f64| {
-            if v.is_finite() && v > 0.0 {
+            if (1e-6..=1e6).contains(&v) {
                 Ok(())
             } else {
                 Err(Error::Value {
                     arg,
-                    problem: format!("feature '{}': must be positive and finite, got {v}", self.name),
+                    problem: format!("feature '{}': must be between 1e-6 and 1e6, got {v}", self.name),
                 })
             }
         };
         match &self.kind {
             FeatureKind::Proximity { sigma, .. } => positive("sigma", *sigma),
             FeatureKind::Height { table_z, range } => {
-                check_finite("table_z", &[*table_z])?;
+                check_position("table_z", &[*table_z])?;
                 positive("range", *range)
             }
             FeatureKind::Upright { axis } => positive("axis", axis.norm()),
@@ -101,6 +103,18 @@ impl Feature {
             FeatureKind::Learned(_) => Ok(()),
         }
     }
+}
+
+/// Positions are metres in the robot's frame: finite and within 1 km.
+fn check_position(arg: &'static str, p: &[f64]) -> Result<()> {
+    check_finite(arg, p)?;
+    if let Some(v) = p.iter().find(|v| v.abs() > 1e3) {
+        return Err(Error::Value {
+            arg,
+            problem: format!("position {v:e} m is beyond 1 km from the robot"),
+        });
+    }
+    Ok(())
 }
 
 /// Length of the raw state a learned feature reads.
@@ -134,7 +148,7 @@ impl FeatureSet {
         let mut object_names = Vec::with_capacity(objects.len());
         let mut positions = Vec::with_capacity(objects.len());
         for (name, p) in objects {
-            check_finite("objects", &p)?;
+            check_position("objects", &p)?;
             if object_names.contains(&name) {
                 return Err(Error::Value {
                     arg: "objects",
@@ -227,7 +241,7 @@ impl FeatureSet {
 
     /// Move an object (the features that refer to it follow).
     pub fn set_object(&mut self, name: &str, position: [f64; 3]) -> Result<()> {
-        check_finite("position", &position)?;
+        check_position("position", &position)?;
         let i = self
             .object_names
             .iter()

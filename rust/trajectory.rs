@@ -3,6 +3,10 @@
 
 use crate::error::{check_finite, Error, Result};
 
+/// Joint values beyond this are not angles or lengths of any arm; refusing
+/// them keeps every later sum and square far from overflow.
+pub const MAX_JOINT_VALUE: f64 = 1e6;
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trajectory {
     dof: usize,
@@ -27,6 +31,12 @@ impl Trajectory {
             });
         }
         check_finite("xi", &data)?;
+        if let Some(v) = data.iter().find(|v| v.abs() > MAX_JOINT_VALUE) {
+            return Err(Error::Value {
+                arg: "xi",
+                problem: format!("joint value {v:e} is beyond +-{MAX_JOINT_VALUE:e}"),
+            });
+        }
         Ok(Self { dof, data })
     }
 

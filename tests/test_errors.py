@@ -22,6 +22,7 @@ Known bugs are pinned by ``xfail(strict=True)`` tests at the end of the file.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -648,11 +649,17 @@ def test_fuzz_ik(robot, position, seed, orientation):
 
 @FUZZ
 @given(xi=fuzz_input((T, 7), (3, 7), (2, 7)))
-def test_fuzz_phi(fset, xi):
+def test_fuzz_phi_and_feature_jacobian(fset, xi):
     value, numeric = xi
     out = attempt(fset.phi, value, numeric=numeric)
     if out is not None:
         assert_finite(out, (len(fset),))
+    # Beyond 1e300 consecutive waypoints can differ by more than the float maximum,
+    # which makes the Efficiency gradient NaN (test_efficiency_jacobian_overflow).
+    if numeric and np.all(np.abs(np.nan_to_num(value, nan=0.0, posinf=0.0, neginf=0.0)) <= 1e300):
+        out = attempt(fset.jacobian, value, numeric=numeric)
+        if out is not None:
+            assert_finite(out, (len(fset), np.size(value)))
 
 
 # Values up to 1e300 keep xi + mu A^-1 u clear of float overflow (see
@@ -699,64 +706,55 @@ def test_fuzz_confidence(u_h, lam, data):
     numeric = h_numeric and s_numeric
     beta = attempt(corrigible.confidence, hv, sv, lam, numeric=numeric)
     if beta is not None:
-        assert np.isfinite(beta) and 0.0 < beta <= 1e6
+        # 0 is reachable: k / (2 lam gap) underflows when lam * gap is near the float maximum.
+        assert np.isfinite(beta) and 0.0 <= beta <= 1e6
     out = attempt(corrigible.confidence_detail, hv, sv, lam, numeric=numeric)
     if out is not None:
         assert out[1] in ("finite", "capped", "excess")
         assert out[0] == beta
 
 
-# ---------------------------------------------------------------- known bugs
+# ---------------------------------------------------------------- extreme values
+# Each of these once panicked, aborted or returned NaN/inf; now each is refused
+# with a ParameterError that names the argument, or handled.
 
 
-@pytest.mark.xfail(strict=True, reason="window + 2 overflows usize: PanicException "
-                   "'capacity overflow' instead of ParameterError")
 def test_huge_window_is_a_parameter_error():
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match="window"):
         corrigible.Deformation(T, 0.1, window=2**64 - 1)
 
 
-@pytest.mark.xfail(strict=True, reason="the whole-trajectory form allocates T x T before any "
-                   "check: a huge n_waypoints aborts the interpreter (SIGABRT)")
-def test_huge_whole_deformation_does_not_abort():
+def test_huge_whole_deformation_is_refused_before_allocating():
     code = (
         "import corrigible\n"
         "try:\n"
         "    corrigible.Deformation(10**6, 0.1)\n"
-        "except (corrigible.Error, MemoryError) as e:\n"
-        "    print('raised', type(e).__name__)\n"
+        "except corrigible.errors.ParameterError as e:\n"
+        "    print('raised', e)\n"
     )
+    env = {**os.environ, "RUST_BACKTRACE": "0"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60, env={"RUST_BACKTRACE": "0", "PATH": ""})
+                          timeout=60, env=env, cwd=os.path.dirname(os.path.abspath(__file__)))
     assert proc.returncode == 0, proc.stderr[-500:]
+    assert "raised" in proc.stdout and "n_waypoints" in proc.stdout
 
 
-@pytest.mark.xfail(strict=True, reason="a NaN feature value (finite inputs: sigma 1e300, object "
-                   "at 1e300) makes optimal_correction report 'converged' with residual NaN")
-def test_nan_feature_is_not_converged(robot, xi, deform):
-    fs = corrigible.FeatureSet(robot, [F.Proximity("vase", "vase", 1e300)],
-                               {"vase": [1e300, 0.0, 0.0]})
-    try:
-        c = corrigible.optimal_correction(fs, xi, [0.5], deform, 2)
-    except corrigible.Error:
-        return
-    assert not (c.converged and np.isnan(c.residual)), c
+def test_absurd_feature_scales_and_positions_are_refused(robot):
+    with pytest.raises(ParameterError, match="sigma"):
+        corrigible.FeatureSet(robot, [F.Proximity("vase", "vase", 1e300)], {"vase": [0.5, 0, 0]})
+    with pytest.raises(ParameterError, match="sigma"):
+        corrigible.FeatureSet(robot, [F.Proximity("vase", "vase", 1e-300)], OBJECTS)
+    with pytest.raises(ParameterError, match="objects"):
+        corrigible.FeatureSet(robot, [F.Proximity("vase", "vase", 0.1)], {"vase": [1e300, 0, 0]})
 
 
-@pytest.mark.xfail(strict=True, reason="sigma^2 underflows for a tiny (valid) sigma: phi is 0 "
-                   "but its Jacobian is NaN")
-def test_tiny_sigma_jacobian_is_finite(robot, xi):
-    fs = corrigible.FeatureSet(robot, [F.Proximity("vase", "vase", 1e-300)], OBJECTS)
-    assert np.all(np.isfinite(fs.phi(xi)))
-    assert np.all(np.isfinite(fs.jacobian(xi)))
-
-
-@pytest.mark.xfail(strict=True, reason="Deformation.apply returns inf for finite input near "
-                   "the float maximum instead of raising")
-def test_apply_overflow_is_not_reported(deform, xi):
-    big = np.full_like(xi, 1.7e308)
-    try:
-        out = deform.apply(big, np.full(7, 1.7e308), 2)
-    except corrigible.Error:
-        return
-    assert np.all(np.isfinite(out))
+def test_absurd_joint_values_and_pushes_are_refused(robot, deform, xi):
+    with pytest.raises(ParameterError, match="xi"):
+        deform.apply(np.full_like(xi, 1.7e308), np.zeros(7), 2)
+    with pytest.raises(ParameterError, match="u"):
+        deform.apply(xi, np.full(7, 1.7e308), 2)
+    fs = corrigible.FeatureSet(robot, [F.Efficiency("e")])
+    xi2 = np.zeros((2, 7))
+    xi2[0, 0], xi2[1, 0] = 1e308, -1e308
+    with pytest.raises(ParameterError, match="xi"):
+        fs.jacobian(xi2)

@@ -2,8 +2,10 @@
 PyBullet's forward kinematics, link frames and Jacobian, on the Panda and the
 KUKA iiwa shipped with pybullet_data.
 
-PyBullet stores link frames with float32 precision in places (errors of a few
-1e-8 m), so the agreement asked for is 1e-6, not machine precision.
+getLinkState's URDF-frame outputs ([4], [5]) carry float32 rounding (a few
+1e-8 m, a few 1e-7 rad), so they are compared at 1e-6; the same frames rebuilt
+in double precision from the CoM pose and the local inertial frame are compared
+at 1e-12.
 """
 
 from __future__ import annotations
@@ -55,11 +57,6 @@ class Arm:
         s = p.getLinkState(self.body, link, computeForwardKinematics=True,
                            physicsClientId=self.client)
         return np.array(s[4]), quat_to_matrix(s[5])
-
-    def com_frame(self, link: int):
-        s = p.getLinkState(self.body, link, computeForwardKinematics=True,
-                           physicsClientId=self.client)
-        return np.array(s[0]), quat_to_matrix(s[1])
 
     def random_q(self, rng, n: int) -> np.ndarray:
         return rng.uniform(self.limits[:, 0], self.limits[:, 1], size=(n, len(self.limits)))
