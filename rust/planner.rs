@@ -24,6 +24,8 @@
 //! The step minimises the model over the box that intersects the joint
 //! limits with the trust region |x - x_k|_inf <= Delta; the QP is solved by
 //! Clarabel with P given as a sparse upper triangle built block by block.
+//! Variables the interior-point solution leaves within 1e-6 rad of a joint
+//! limit are put exactly on it, so waypoints never leave the limits.
 //! A step is accepted when actual / predicted improvement > 0.1 (and Delta
 //! grows by 1.5, up to `trust_radius`, when the ratio is > 0.75); otherwise
 //! it is rejected and Delta halves.
@@ -154,7 +156,8 @@ pub fn trajectory_cost(
 }
 
 /// Plan from `start` to `goal` with `n_waypoints` waypoints, seeded by `seed`
-/// (same shape and endpoints; interior waypoints outside the joint limits are
+/// (same shape; endpoints equal to `start` and `goal` to a relative 1e-9, and
+/// replaced by them exactly; interior waypoints outside the joint limits are
 /// clamped into them) or by the straight joint-space line.
 pub fn plan(
     fs: &FeatureSet,
@@ -192,7 +195,7 @@ pub fn plan(
         });
     }
     validate_options(opts)?;
-    let xi = match seed {
+    let mut xi = match seed {
         None => Trajectory::straight_line(start, goal, n_waypoints)?,
         Some(s) => {
             check_seed(s, start, goal, n_waypoints, dof)?;
@@ -203,6 +206,9 @@ pub fn plan(
             s
         }
     };
+    // Exactly the given endpoints (the line's a + 1 * (b - a) can be 1 ulp off b).
+    xi.waypoint_mut(0).copy_from_slice(start);
+    xi.waypoint_mut(n_waypoints - 1).copy_from_slice(goal);
     let mut problem = Problem::new(fs, theta, n_waypoints, opts);
     problem.run(xi, opts)
 }
@@ -283,6 +289,9 @@ fn squared_steps(xi: &Trajectory) -> f64 {
 
 /// Forward-difference step for the curvature of the feature term.
 const CURVATURE_STEP: f64 = 1e-6;
+/// Distance (rad) within which a QP solution counts as on a joint limit and
+/// is put exactly on it.
+const LIMIT_SNAP: f64 = 1e-6;
 /// The trust box used when asking whether any progress is possible at all.
 const UNBOUNDED_RADIUS: f64 = 1e3;
 
@@ -379,9 +388,9 @@ struct Problem<'a> {
     /// Features with a non-zero weight, and those weights.
     active: Vec<usize>,
     theta: Vec<f64>,
-    /// Positions in `active` of the per-waypoint and of the segment features.
-    per_waypoint: Vec<usize>,
-    segment: Vec<usize>,
+    /// The per-waypoint and the segment features among them, with their weights.
+    per_waypoint: (Vec<usize>, Vec<f64>),
+    segment: (Vec<usize>, Vec<f64>),
     ws: Workspace,
     settings: DefaultSettings<f64>,
     // Scratch for the curvature.
@@ -416,9 +425,14 @@ struct Model {
 impl<'a> Problem<'a> {
     fn new(fs: &'a FeatureSet, theta: &[f64], n_waypoints: usize, opts: &PlannerOptions) -> Self {
         let active: Vec<usize> = (0..fs.len()).filter(|&i| theta[i] != 0.0).collect();
-        let is_segment = |k: &usize| fs.features()[active[*k]].is_segment();
-        let per_waypoint = (0..active.len()).filter(|k| !is_segment(k)).collect();
-        let segment = (0..active.len()).filter(is_segment).collect();
+        let split = |segment: bool| -> (Vec<usize>, Vec<f64>) {
+            active
+                .iter()
+                .filter(|&&i| fs.features()[i].is_segment() == segment)
+                .map(|&i| (i, theta[i]))
+                .unzip()
+        };
+        let (per_waypoint, segment) = (split(false), split(true));
         let m = active.len();
         let dof = fs.robot().dof();
         let settings = DefaultSettingsBuilder::default()
@@ -469,14 +483,15 @@ impl<'a> Problem<'a> {
 
     /// theta^T d phi / d q at one configuration, per-waypoint features only.
     fn waypoint_gradient(&mut self, q: &[f64], out: &mut [f64]) {
-        let sub: Vec<usize> = self.per_waypoint.iter().map(|&k| self.active[k]).collect();
-        let grad = &mut self.grad_a[..sub.len() * self.dof];
+        let dof = self.dof;
+        let (sub, weights) = &self.per_waypoint;
+        let grad = &mut self.grad_a[..sub.len() * dof];
         self.fs
-            .add_waypoint(q, &sub, &mut self.ws, &mut self.scratch_phi, Some(grad));
+            .add_waypoint(q, sub, &mut self.ws, &mut self.scratch_phi, Some(&mut grad[..]));
         out.fill(0.0);
-        for (r, &k) in self.per_waypoint.iter().enumerate() {
-            for (j, o) in out.iter_mut().enumerate() {
-                *o += self.theta[k] * grad[r * self.dof + j];
+        for (r, w) in weights.iter().enumerate() {
+            for (o, g) in out.iter_mut().zip(&grad[r * dof..(r + 1) * dof]) {
+                *o += w * g;
             }
         }
     }
@@ -484,20 +499,21 @@ impl<'a> Problem<'a> {
     /// theta^T d phi / d (qa, qb) for one pair, segment features only.
     fn segment_gradient(&mut self, qa: &[f64], qb: &[f64], out: &mut [f64]) {
         let dof = self.dof;
-        let sub: Vec<usize> = self.segment.iter().map(|&k| self.active[k]).collect();
+        let (sub, weights) = &self.segment;
         let n = sub.len() * dof;
+        let (ga, gb) = (&mut self.grad_a[..n], &mut self.grad_b[..n]);
         self.fs.add_segment(
             qa,
             qb,
-            &sub,
+            sub,
             &mut self.scratch_phi,
-            Some((&mut self.grad_a[..n], &mut self.grad_b[..n])),
+            Some((&mut ga[..], &mut gb[..])),
         );
         out.fill(0.0);
-        for (r, &k) in self.segment.iter().enumerate() {
+        for (r, w) in weights.iter().enumerate() {
             for j in 0..dof {
-                out[j] += self.theta[k] * self.grad_a[r * dof + j];
-                out[dof + j] += self.theta[k] * self.grad_b[r * dof + j];
+                out[j] += w * ga[r * dof + j];
+                out[dof + j] += w * gb[r * dof + j];
             }
         }
     }
@@ -509,7 +525,7 @@ impl<'a> Problem<'a> {
         let dof = self.dof;
         let h = CURVATURE_STEP;
         let mut per = Vec::new();
-        if !self.per_waypoint.is_empty() {
+        if !self.per_waypoint.0.is_empty() {
             let (mut g0, mut g1) = (vec![0.0; dof], vec![0.0; dof]);
             for t in 1..self.n_waypoints - 1 {
                 let mut q = xi.waypoint(t).to_vec();
@@ -528,7 +544,7 @@ impl<'a> Problem<'a> {
             }
         }
         let mut seg = Vec::new();
-        if !self.segment.is_empty() {
+        if !self.segment.0.is_empty() {
             let (mut g0, mut g1) = (vec![0.0; 2 * dof], vec![0.0; 2 * dof]);
             for t in 0..self.n_waypoints - 1 {
                 let mut pair = [xi.waypoint(t), xi.waypoint(t + 1)].concat();
@@ -575,7 +591,7 @@ impl<'a> Problem<'a> {
         for (t, h) in seg.iter().enumerate() {
             let h = fix(h);
             let a_inner = t >= 1;
-            let b_inner = t + 1 <= ni;
+            let b_inner = t < ni;
             match (a_inner, b_inner) {
                 (true, true) => {
                     diag[t - 1] += h.view((0, 0), (dof, dof));
@@ -686,18 +702,32 @@ impl<'a> Problem<'a> {
             }
             let x = &cur.xi.as_slice()[interior.clone()];
             let (lo, hi, by_trust) = self.step_bounds(x, delta);
-            let Some(d) = self.solve_qp(&model, &lo, &hi) else {
+            let Some(mut d) = self.solve_qp(&model, &lo, &hi) else {
                 break PlanStatus::Failed;
             };
             iterations += 1;
+            // Put variables the QP left a hair inside a joint limit onto it.
+            for c in 0..n {
+                let (ql, qh) = self.limits[c % dof];
+                if !by_trust[c].1 && hi[c] - d[c] < LIMIT_SNAP {
+                    d[c] = qh - x[c];
+                } else if !by_trust[c].0 && d[c] - lo[c] < LIMIT_SNAP {
+                    d[c] = ql - x[c];
+                }
+            }
             let limited = d.iter().zip(&by_trust).any(|(v, &(tl, th))| {
                 (th && *v >= delta * (1.0 - 1e-5)) || (tl && *v <= -delta * (1.0 - 1e-5))
             });
             let pred = Self::predicted(&model, &d);
             let threshold = opts.tolerance * cur.cost().abs().max(1e-3);
             cand.xi.as_mut_slice().copy_from_slice(cur.xi.as_slice());
-            for (v, s) in cand.xi.as_mut_slice()[interior.clone()].iter_mut().zip(&d) {
-                *v += s;
+            for (c, (v, s)) in cand.xi.as_mut_slice()[interior.clone()]
+                .iter_mut()
+                .zip(&d)
+                .enumerate()
+            {
+                let (ql, qh) = self.limits[c % dof];
+                *v = (*v + s).clamp(ql, qh);
             }
             self.evaluate(&mut cand)?;
             let actual = cur.cost() - cand.cost();
@@ -748,7 +778,10 @@ impl<'a> Problem<'a> {
 mod tests {
     use super::*;
     use crate::features::Feature;
+    use crate::kinematics::Robot;
     use crate::test_support::{panda, PANDA_HOME};
+
+    const T: usize = 20;
 
     fn goal() -> [f64; 7] {
         let mut g = PANDA_HOME;
@@ -757,11 +790,16 @@ mod tests {
         g
     }
 
+    fn line() -> Trajectory {
+        Trajectory::straight_line(&PANDA_HOME, &goal(), T).unwrap()
+    }
+
     /// A Panda turning across the table past a laptop and a vase placed a few
-    /// centimetres off the end-effector path of the straight line.
+    /// centimetres off the end-effector path of the straight line, plus
+    /// efficiency (a segment feature).
     fn scene() -> FeatureSet {
         let robot = panda();
-        let line = Trajectory::straight_line(&PANDA_HOME, &goal(), 20).unwrap();
+        let line = line();
         let p = robot.ee_pose(line.waypoint(8)).unwrap().translation.vector;
         let r = robot.ee_pose(line.waypoint(14)).unwrap().translation.vector;
         FeatureSet::new(
@@ -779,25 +817,503 @@ mod tests {
         .unwrap()
     }
 
-    #[test]
-    fn explore() {
-        let fs = scene();
-        for curv in [true, false] {
-            for theta in [[1.0, 0.5, 0.0], [1.0, 0.5, 2.0], [-1.0, 0.0, 0.0]] {
-                let opts = PlannerOptions { feature_curvature: curv, ..Default::default() };
-                let t0 = std::time::Instant::now();
-                let p = plan(&fs, &theta, &PANDA_HOME, &goal(), 20, None, &opts).unwrap();
-                let cold = t0.elapsed();
-                let mut th2 = theta;
-                th2[0] *= 1.1;
-                let t0 = std::time::Instant::now();
-                let w = plan(&fs, &th2, &PANDA_HOME, &goal(), 20, Some(&p.xi), &opts).unwrap();
-                let warm = t0.elapsed();
-                eprintln!(
-                    "curv {curv} theta {theta:?}: cold {:?} it {} cost {:.8} ({:?}); warm {:?} it {} ({:?})",
-                    p.status, p.iterations, p.cost, cold, w.status, w.iterations, warm
+    /// Joint 0 starts and ends 0.3 rad below its upper limit; the object sits
+    /// where the end effector would be 0.8 rad beyond it, so attraction to it
+    /// pulls joint 0 past the limit.
+    fn limit_scene(robot: Robot) -> (FeatureSet, [f64; 7], [f64; 7]) {
+        let hi = robot.joint_limits()[0].1;
+        let mut start = PANDA_HOME;
+        start[0] = hi - 0.3;
+        let mut goal = start;
+        goal[1] += 0.3;
+        let mut beyond = start;
+        beyond[0] = hi + 0.8;
+        let o = robot.ee_pose(&beyond).unwrap().translation.vector;
+        let fs = FeatureSet::new(
+            robot,
+            vec![Feature::proximity("o", "o", 0.3, false)],
+            vec![("o".into(), o.into())],
+        )
+        .unwrap();
+        (fs, start, goal)
+    }
+
+    fn within_limits(robot: &Robot, xi: &Trajectory) {
+        for (t, q) in xi.waypoints().enumerate() {
+            for (j, (v, (lo, hi))) in q.iter().zip(robot.joint_limits()).enumerate() {
+                assert!(
+                    lo <= v && v <= hi,
+                    "waypoint {t} joint {j}: {v} outside [{lo}, {hi}]"
                 );
             }
         }
+    }
+
+    fn min_distance(fs: &FeatureSet, xi: &Trajectory, object: usize) -> f64 {
+        let o = fs.objects()[object];
+        xi.waypoints()
+            .map(|q| (fs.robot().ee_pose(q).unwrap().translation.vector - o).norm())
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Gradient of the total cost with respect to the interior waypoints,
+    /// independently of the planner: phi_and_jacobian and the closed-form
+    /// smoothness gradient.
+    fn total_gradient(fs: &FeatureSet, theta: &[f64], xi: &Trajectory, w_s: f64) -> Vec<f64> {
+        let (_, jac) = fs.phi_and_jacobian(xi).unwrap();
+        let dof = xi.dof();
+        let x = xi.as_slice();
+        (dof..x.len() - dof)
+            .map(|c| {
+                let feat: f64 = (0..fs.len()).map(|k| theta[k] * jac[(k, c)]).sum();
+                feat + 2.0 * w_s * (2.0 * x[c] - x[c - dof] - x[c + dof])
+            })
+            .collect()
+    }
+
+    /// First-order optimality over the joint-limit box: zero gradient on free
+    /// variables, and on variables at a limit a gradient whose descent
+    /// direction points out of the box.
+    fn assert_kkt(fs: &FeatureSet, theta: &[f64], p: &Plan, w_s: f64) -> usize {
+        let g = total_gradient(fs, theta, &p.xi, w_s);
+        let dof = p.xi.dof();
+        let (_, jac) = fs.phi_and_jacobian(&p.xi).unwrap();
+        let scale = 1.0 + jac.amax() * theta.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+        let limits = fs.robot().joint_limits();
+        let mut at_limit = 0;
+        for (c, gc) in g.iter().enumerate() {
+            let v = p.xi.as_slice()[dof + c];
+            let (lo, hi) = limits[c % dof];
+            if (v - hi).abs() < 1e-9 {
+                at_limit += 1;
+                assert!(
+                    *gc <= 1e-4 * scale,
+                    "variable {c} at its upper limit with gradient {gc}"
+                );
+            } else if (v - lo).abs() < 1e-9 {
+                at_limit += 1;
+                assert!(
+                    *gc >= -1e-4 * scale,
+                    "variable {c} at its lower limit with gradient {gc}"
+                );
+            } else {
+                assert!(
+                    gc.abs() < 1e-4 * scale,
+                    "free variable {c}: gradient {gc} (scale {scale})"
+                );
+            }
+        }
+        at_limit
+    }
+
+    #[test]
+    fn plan_meets_endpoints_and_limits_and_lowers_the_cost() {
+        let fs = scene();
+        for theta in [[1.0, 0.5, 0.0], [1.0, 0.5, 2.0], [-1.0, 0.0, 0.0]] {
+            let p = plan(
+                &fs,
+                &theta,
+                &PANDA_HOME,
+                &goal(),
+                T,
+                None,
+                &PlannerOptions::default(),
+            )
+            .unwrap();
+            assert_eq!(p.status, PlanStatus::Converged, "theta {theta:?}: {:?}", p.status);
+            assert!(p.iterations > 1);
+            assert_eq!(p.xi.n_waypoints(), T);
+            assert_eq!(p.xi.waypoint(0), &PANDA_HOME[..]);
+            assert_eq!(p.xi.waypoint(T - 1), &goal()[..]);
+            within_limits(fs.robot(), &p.xi);
+            let (total, feature, smooth) = trajectory_cost(&fs, &theta, &p.xi, 1.0).unwrap();
+            assert!((total - p.cost).abs() < 1e-12 * (1.0 + total.abs()));
+            assert!((feature - p.feature_cost).abs() < 1e-12 * (1.0 + feature.abs()));
+            assert!((smooth - p.smoothness_cost).abs() < 1e-12 * (1.0 + smooth));
+            let (seed_cost, _, _) = trajectory_cost(&fs, &theta, &line(), 1.0).unwrap();
+            assert!(
+                p.cost < seed_cost - 1e-3,
+                "theta {theta:?}: {} vs seed {seed_cost}",
+                p.cost
+            );
+        }
+    }
+
+    #[test]
+    fn endpoints_are_exact_even_where_the_line_rounds() {
+        let fs = scene();
+        let start = [
+            -0.426815,
+            0.547088,
+            -0.11665490838874838,
+            -1.361754,
+            0.064141,
+            1.905179,
+            0.3,
+        ];
+        let goal = [0.5, 0.2, 0.23775550839117313, -1.7, 0.1, 1.6, 0.23775550839117313];
+        let p = plan(
+            &fs,
+            &[1.0, 1.0, 0.0],
+            &start,
+            &goal,
+            9,
+            None,
+            &PlannerOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(p.xi.waypoint(0), &start[..]);
+        assert_eq!(p.xi.waypoint(8), &goal[..]);
+        let mut seed = p.xi.clone();
+        seed.waypoint_mut(8)[2] += 1e-12;
+        let q = plan(
+            &fs,
+            &[1.0, 1.0, 0.0],
+            &start,
+            &goal,
+            9,
+            Some(&seed),
+            &PlannerOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(q.xi.waypoint(8), &goal[..]);
+    }
+
+    #[test]
+    fn zero_weights_give_the_straight_line() {
+        let fs = scene();
+        // A seed bent away from the line: the smoothness optimum with fixed
+        // endpoints is the evenly spaced line, whatever the seed.
+        let mut seed = line();
+        for t in 1..T - 1 {
+            let s = (std::f64::consts::PI * t as f64 / (T - 1) as f64).sin();
+            for (j, v) in seed.waypoint_mut(t).iter_mut().enumerate() {
+                *v += 0.4 * s * if j % 2 == 0 { 1.0 } else { -0.5 };
+            }
+        }
+        let opts = PlannerOptions {
+            smoothness: 0.7,
+            ..Default::default()
+        };
+        let p = plan(&fs, &[0.0; 3], &PANDA_HOME, &goal(), T, Some(&seed), &opts).unwrap();
+        assert_eq!(p.status, PlanStatus::Converged);
+        let want = line();
+        for (a, b) in p.xi.as_slice().iter().zip(want.as_slice()) {
+            assert!((a - b).abs() < 1e-7, "{a} vs {b}");
+        }
+        // The closed-form cost of the line: w_s (T-1) ||(goal - start)/(T-1)||^2.
+        let d2: f64 = PANDA_HOME
+            .iter()
+            .zip(goal())
+            .map(|(a, b)| (b - a) * (b - a))
+            .sum();
+        assert!((p.smoothness_cost - 0.7 * d2 / (T - 1) as f64).abs() < 1e-10);
+        assert_eq!(p.feature_cost, 0.0);
+        // From the line itself there is nothing to do: one QP confirms it.
+        let q = plan(&fs, &[0.0; 3], &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        assert_eq!((q.status, q.iterations), (PlanStatus::Converged, 1));
+        assert_eq!(q.xi, want);
+    }
+
+    #[test]
+    fn a_limit_the_optimum_wants_to_cross_is_held_exactly() {
+        let (fs, start, goal) = limit_scene(panda());
+        let hi = fs.robot().joint_limits()[0].1;
+        let opts = PlannerOptions {
+            tolerance: 1e-12,
+            ..Default::default()
+        };
+        let p = plan(&fs, &[-5.0], &start, &goal, 8, None, &opts).unwrap();
+        assert_eq!(p.status, PlanStatus::Converged);
+        within_limits(fs.robot(), &p.xi);
+        for t in 1..7 {
+            let v = p.xi.waypoint(t)[0];
+            assert!((v - hi).abs() < 1e-12, "waypoint {t}: joint 0 at {v}, limit {hi}");
+        }
+        // At the limit the cost still falls outward: d cost / d q0 < 0.
+        let g = total_gradient(&fs, &[-5.0], &p.xi, 1.0);
+        for t in 1..7 {
+            assert!(
+                g[(t - 1) * 7] < -1e-3,
+                "waypoint {t}: gradient {}",
+                g[(t - 1) * 7]
+            );
+        }
+        assert_eq!(assert_kkt(&fs, &[-5.0], &p, 1.0), 6);
+    }
+
+    #[test]
+    fn kkt_holds_at_the_returned_plan() {
+        let fs = scene();
+        let opts = PlannerOptions {
+            tolerance: 1e-12,
+            max_iterations: 300,
+            smoothness: 0.5,
+            ..Default::default()
+        };
+        for theta in [[1.0, 0.5, 0.0], [1.0, 0.5, 2.0], [-1.0, 0.3, 0.5]] {
+            let mut g = PANDA_HOME;
+            g[0] += 0.5;
+            let p = plan(&fs, &theta, &PANDA_HOME, &g, 7, None, &opts).unwrap();
+            assert_eq!(p.status, PlanStatus::Converged, "theta {theta:?}");
+            assert_kkt(&fs, &theta, &p, 0.5);
+        }
+    }
+
+    #[test]
+    fn proximity_weights_push_away_and_pull_toward() {
+        let fs = scene();
+        let base = min_distance(&fs, &line(), 0);
+        let opts = PlannerOptions::default();
+        let away = plan(&fs, &[2.0, 0.0, 0.0], &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        let toward = plan(&fs, &[-2.0, 0.0, 0.0], &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        assert!(away.converged() && toward.converged());
+        let (a, t) = (min_distance(&fs, &away.xi, 0), min_distance(&fs, &toward.xi, 0));
+        assert!(a > base + 0.02, "repelled: {a} vs line {base}");
+        assert!(t < base - 0.02, "attracted: {t} vs line {base}");
+    }
+
+    #[test]
+    fn replanning_from_the_previous_plan_is_quicker() {
+        let fs = scene();
+        let opts = PlannerOptions::default();
+        let theta = [1.0, 0.5, 1.0];
+        let cold = plan(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        let nudged = [1.1, 0.45, 1.0];
+        let warm = plan(&fs, &nudged, &PANDA_HOME, &goal(), T, Some(&cold.xi), &opts).unwrap();
+        let fresh = plan(&fs, &nudged, &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        assert!(warm.converged() && fresh.converged());
+        assert!(
+            warm.iterations < fresh.iterations,
+            "{} vs {}",
+            warm.iterations,
+            fresh.iterations
+        );
+        assert!((warm.cost - fresh.cost).abs() < 1e-5 * fresh.cost.abs());
+        // Seeded by its own converged answer, the planner stops at once.
+        let again = plan(&fs, &nudged, &PANDA_HOME, &goal(), T, Some(&warm.xi), &opts).unwrap();
+        assert_eq!((again.status, again.iterations), (PlanStatus::Converged, 1));
+    }
+
+    #[test]
+    fn the_linear_model_reaches_the_same_plan_more_slowly() {
+        let fs = scene();
+        let theta = [1.0, 0.5, 0.0];
+        let mut g = PANDA_HOME;
+        g[0] += 0.5;
+        let curved = plan(&fs, &theta, &PANDA_HOME, &g, 8, None, &PlannerOptions::default()).unwrap();
+        let opts = PlannerOptions {
+            feature_curvature: false,
+            max_iterations: 2000,
+            ..Default::default()
+        };
+        let linear = plan(&fs, &theta, &PANDA_HOME, &g, 8, None, &opts).unwrap();
+        assert!(curved.converged());
+        assert!(linear.iterations > curved.iterations);
+        assert!((linear.cost - curved.cost).abs() < 1e-4 * curved.cost.abs());
+    }
+
+    #[test]
+    fn statuses_are_honest() {
+        let fs = scene();
+        let theta = [1.0, 0.5, 1.0];
+        let opts = PlannerOptions {
+            max_iterations: 1,
+            ..Default::default()
+        };
+        let p = plan(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        assert_eq!(p.status, PlanStatus::MaxIterations);
+        assert!(!p.converged());
+        assert_eq!(p.iterations, 1);
+        assert_eq!(p.status.as_str(), "max_iterations");
+        // Never worse than the seed, and still a valid trajectory.
+        let (seed_cost, _, _) = trajectory_cost(&fs, &theta, &line(), 1.0).unwrap();
+        assert!(p.cost <= seed_cost);
+        within_limits(fs.robot(), &p.xi);
+        // A trust region that may not move at all: the plan stays at the seed
+        // and says it stalled rather than converged.
+        let opts = PlannerOptions {
+            trust_radius: 1e-9,
+            min_trust_radius: 1e-9,
+            ..Default::default()
+        };
+        let p = plan(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        assert_eq!(p.status, PlanStatus::MaxIterations);
+    }
+
+    /// A height feature clamped at 1 has a kink: wanting the end effector
+    /// higher drives waypoints onto it, where the one-sided gradient promises
+    /// an improvement no step delivers. That is a stall, not convergence.
+    #[test]
+    fn a_kink_is_reported_as_a_stall() {
+        let robot = panda();
+        let mut goal = PANDA_HOME;
+        goal[0] += 1.0;
+        let line = Trajectory::straight_line(&PANDA_HOME, &goal, 10).unwrap();
+        let z = robot.ee_pose(line.waypoint(5)).unwrap().translation.vector.z;
+        let fs = FeatureSet::new(robot, vec![Feature::height("h", z - 0.48, 0.5)], vec![]).unwrap();
+        let p = plan(
+            &fs,
+            &[-5.0],
+            &PANDA_HOME,
+            &goal,
+            10,
+            None,
+            &PlannerOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(p.status, PlanStatus::Stalled);
+        assert_eq!(p.status.as_str(), "stalled");
+        within_limits(fs.robot(), &p.xi);
+        let (seed_cost, _, _) = trajectory_cost(&fs, &[-5.0], &line, 1.0).unwrap();
+        assert!(p.cost < seed_cost);
+        // Already past the kink everywhere, the feature is flat: converged at once.
+        let fs = FeatureSet::new(panda(), vec![Feature::height("h", z - 0.51, 0.5)], vec![]).unwrap();
+        let p = plan(
+            &fs,
+            &[-5.0],
+            &PANDA_HOME,
+            &goal,
+            10,
+            None,
+            &PlannerOptions::default(),
+        )
+        .unwrap();
+        assert_eq!((p.status, p.iterations), (PlanStatus::Converged, 1));
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let fs = scene();
+        let o = PlannerOptions::default();
+        let (s, g) = (PANDA_HOME, goal());
+        let th = [1.0, 0.0, 0.0];
+        let shape = |r: Result<Plan>, want: &str| match r {
+            Err(Error::Shape { arg, .. }) => assert_eq!(arg, want),
+            other => panic!("expected a shape error on {want}, got {other:?}"),
+        };
+        let value = |r: Result<Plan>, want: &str| match r {
+            Err(Error::Value { arg, problem }) => {
+                assert_eq!(arg, want, "{problem}");
+                problem
+            }
+            other => panic!("expected a value error on {want}, got {other:?}"),
+        };
+        shape(plan(&fs, &[1.0], &s, &g, T, None, &o), "theta");
+        assert!(matches!(
+            plan(&fs, &[f64::NAN, 0.0, 0.0], &s, &g, T, None, &o),
+            Err(Error::NonFinite { arg: "theta" })
+        ));
+        shape(plan(&fs, &th, &s[..6], &g, T, None, &o), "start");
+        shape(plan(&fs, &th, &s, &[0.0; 8], T, None, &o), "goal");
+        let mut bad = s;
+        bad[3] = 0.5;
+        let msg = value(plan(&fs, &th, &bad, &g, T, None, &o), "start");
+        assert!(msg.contains("joint 3") && msg.contains("panda_joint4"), "{msg}");
+        let mut bad = g;
+        bad[0] = 3.5;
+        let msg = value(plan(&fs, &th, &s, &bad, T, None, &o), "goal");
+        assert!(msg.contains("joint 0"), "{msg}");
+        let mut bad = s;
+        bad[2] = f64::INFINITY;
+        assert!(matches!(
+            plan(&fs, &th, &bad, &g, T, None, &o),
+            Err(Error::NonFinite { arg: "start" })
+        ));
+        value(plan(&fs, &th, &s, &g, 2, None, &o), "n_waypoints");
+        shape(plan(&fs, &th, &s, &g, T + 1, Some(&line()), &o), "seed");
+        let wrong_dof = Trajectory::new(T, 6, vec![0.0; T * 6]).unwrap();
+        shape(plan(&fs, &th, &s, &g, T, Some(&wrong_dof), &o), "seed");
+        let mut moved = line();
+        moved.waypoint_mut(T - 1)[1] += 0.01;
+        value(plan(&fs, &th, &s, &g, T, Some(&moved), &o), "seed");
+        for (opts, arg) in [
+            (
+                PlannerOptions {
+                    smoothness: 0.0,
+                    ..Default::default()
+                },
+                "smoothness",
+            ),
+            (
+                PlannerOptions {
+                    max_iterations: 0,
+                    ..Default::default()
+                },
+                "max_iterations",
+            ),
+            (
+                PlannerOptions {
+                    trust_radius: -0.1,
+                    ..Default::default()
+                },
+                "trust_radius",
+            ),
+            (
+                PlannerOptions {
+                    min_trust_radius: 1.0,
+                    ..Default::default()
+                },
+                "min_trust_radius",
+            ),
+            (
+                PlannerOptions {
+                    tolerance: f64::NAN,
+                    ..Default::default()
+                },
+                "tolerance",
+            ),
+        ] {
+            value(plan(&fs, &th, &s, &g, T, None, &opts), arg);
+        }
+        assert!(matches!(
+            trajectory_cost(&fs, &[1.0], &line(), 1.0),
+            Err(Error::Shape { arg: "theta", .. })
+        ));
+        assert!(matches!(
+            trajectory_cost(&fs, &th, &line(), -1.0),
+            Err(Error::Value {
+                arg: "smoothness",
+                ..
+            })
+        ));
+        assert!(trajectory_cost(&fs, &th, &wrong_dof, 1.0).is_err());
+    }
+
+    #[test]
+    fn a_seed_outside_the_limits_is_clamped_into_them() {
+        let fs = scene();
+        let mut seed = line();
+        seed.waypoint_mut(5)[3] = 0.4;
+        let p = plan(
+            &fs,
+            &[1.0, 0.0, 0.0],
+            &PANDA_HOME,
+            &goal(),
+            T,
+            Some(&seed),
+            &PlannerOptions::default(),
+        )
+        .unwrap();
+        assert!(p.converged());
+        within_limits(fs.robot(), &p.xi);
+    }
+
+    #[test]
+    fn trajectory_cost_is_its_definition() {
+        let fs = scene();
+        let xi = line();
+        let theta = [0.3, -0.2, 1.5];
+        let phi = fs.phi(&xi).unwrap();
+        let (total, feature, smooth) = trajectory_cost(&fs, &theta, &xi, 2.0).unwrap();
+        let want_f: f64 = theta.iter().zip(&phi).map(|(a, b)| a * b).sum();
+        let d2: f64 = PANDA_HOME
+            .iter()
+            .zip(goal())
+            .map(|(a, b)| (b - a) * (b - a))
+            .sum();
+        assert!((feature - want_f).abs() < 1e-14);
+        assert!((smooth - 2.0 * d2 / (T - 1) as f64).abs() < 1e-12);
+        assert!((total - feature - smooth).abs() < 1e-14);
     }
 }

@@ -13,12 +13,15 @@ from ._core import (
     Feature,
     FeatureSet,
     HumanCorrection,
+    Plan,
     RelevanceModel,
     Robot,
     chi2_pdf,
     confidence_detail,
     human_correction,
     optimal_correction,
+    plan,
+    trajectory_cost,
     update_weights,
 )
 from .errors import Error
@@ -47,6 +50,7 @@ __all__ = [
     "Feature",
     "FeatureSet",
     "HumanCorrection",
+    "Plan",
     "Push",
     "RelevanceModel",
     "Robot",
@@ -59,5 +63,7 @@ __all__ = [
     "human",
     "human_correction",
     "optimal_correction",
+    "plan",
+    "trajectory_cost",
     "update_weights",
 ]

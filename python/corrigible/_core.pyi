@@ -206,3 +206,45 @@ def update_weights(
     likelihood_ratio: float | None = None,
 ) -> tuple[F64, float]: ...
 def chi2_pdf(x: float, df: float, loc: float = 0.0, scale: float = 1.0) -> float: ...
+
+class Plan:
+    """Result of :func:`plan`; only status 'converged' is a (local) optimum."""
+
+    @property
+    def xi(self) -> F64:
+        """(T, dof) waypoints from start to goal."""
+    @property
+    def status(self) -> str:
+        """'converged', 'max_iterations', 'stalled' or 'failed'."""
+    @property
+    def converged(self) -> bool: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def cost(self) -> float: ...
+    @property
+    def feature_cost(self) -> float: ...
+    @property
+    def smoothness_cost(self) -> float: ...
+    def check(self) -> Plan:
+        """Self if converged; raises ConvergenceError otherwise."""
+
+def plan(
+    feature_set: FeatureSet,
+    theta: ArrayLike,
+    start: ArrayLike,
+    goal: ArrayLike,
+    n_waypoints: int,
+    seed: ArrayLike | None = None,
+    *,
+    smoothness: float = 1.0,
+    max_iterations: int = 100,
+    trust_radius: float = 0.3,
+    min_trust_radius: float = 1e-5,
+    tolerance: float = 1e-6,
+) -> Plan:
+    """argmin theta . Phi(xi) + smoothness * sum ||q_{t+1} - q_t||^2, endpoints fixed, within joint limits."""
+def trajectory_cost(
+    feature_set: FeatureSet, theta: ArrayLike, xi: ArrayLike, smoothness: float = 1.0
+) -> tuple[float, float, float]:
+    """(total, feature, smoothness) cost of xi (T, dof)."""
