@@ -9,6 +9,7 @@ use corrigible::correction::{optimal_correction, Correction, CorrectionOptions, 
 use corrigible::deformation::Deformation;
 use corrigible::features::{Feature, FeatureSet};
 use corrigible::kinematics::{IkOptions, Robot};
+use corrigible::planner::{plan, Plan, PlannerOptions};
 use corrigible::trajectory::Trajectory;
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{DMatrix, Matrix6xX, Vector3};
@@ -303,12 +304,47 @@ fn bench_deformation_apply(c: &mut Criterion) {
     group.finish();
 }
 
+/// Trajectory optimisation at T = 20 with three proximity features: from the
+/// straight line, and replanning after a small change of theta seeded by the
+/// previous plan (the interactive loop: correct, update theta, replan).
+fn bench_plan(c: &mut Criterion) {
+    let t = 20;
+    let fs = scene(3);
+    let (qa, qb) = (Q_A, q_b());
+    let opts = PlannerOptions::default();
+    let theta = [1.0, 0.8, 0.6];
+    let nudged = [1.1, 0.75, 0.6];
+    let solve = |theta: &[f64], seed: Option<&Trajectory>| -> Plan {
+        plan(&fs, theta, &qa, &qb, t, seed, &opts).expect("valid problem")
+    };
+    let previous = solve(&theta, None);
+    let replanned = solve(&nudged, Some(&previous.xi));
+    for (label, p) in [("cold", &previous), ("replan", &replanned)] {
+        assert!(p.converged(), "plan/{label}: did not converge: {:?}", p.status);
+        eprintln!(
+            "plan/{label}/T={t},M=3: {} in {} SQP iterations, cost {:.6}",
+            p.status.as_str(),
+            p.iterations,
+            p.cost
+        );
+    }
+    let mut group = c.benchmark_group("plan");
+    group.bench_function("T=20,M=3", |b| {
+        b.iter(|| black_box(solve(black_box(&theta), None)))
+    });
+    group.bench_function("T=20,M=3,replan", |b| {
+        b.iter(|| black_box(solve(black_box(&nudged), Some(&previous.xi))))
+    });
+    group.finish();
+}
+
 criterion_group!(
     benches,
     bench_fk_jacobian,
     bench_phi_jacobian,
     bench_u_star,
     bench_ik,
-    bench_deformation_apply
+    bench_deformation_apply,
+    bench_plan
 );
 criterion_main!(benches);

@@ -22,7 +22,10 @@ pub enum FeatureKind {
         sigma: f64,
         planar: bool,
     },
-    /// (z_ee - table_z) / range, clamped to [0, 1].
+    /// A smooth normalised table distance: the logistic function of
+    /// 4 (h / range - 1/2), h = z_ee - table_z, so 0.12 at the table, 1/2 at
+    /// half the range, 0.88 at the range. Smooth (unlike a clamp), so a push
+    /// down toward the table has an optimum rather than a kink.
     Height { table_z: f64, range: f64 },
     /// (1 - a . z) / 2 where a is `axis` (given in the end-effector frame)
     /// seen in the world: 0 when the cup axis points up, 1 upside down.
@@ -331,16 +334,12 @@ impl FeatureSet {
                     value
                 }
                 FeatureKind::Height { table_z, range } => {
-                    let s = (p.z - table_z) / range;
+                    let value = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
                     if let Some(row) = row {
-                        let slope = if (0.0..=1.0).contains(&s) {
-                            1.0 / range
-                        } else {
-                            0.0
-                        };
+                        let slope = 4.0 * value * (1.0 - value) / range;
                         linear_chain(&ws.jac, &Vector3::new(0.0, 0.0, slope), row);
                     }
-                    s.clamp(0.0, 1.0)
+                    value
                 }
                 FeatureKind::Upright { axis } => {
                     let a = rot * axis.normalize();

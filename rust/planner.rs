@@ -41,7 +41,7 @@
 //!   is minimised once more over the joint-limit box alone: if even that
 //!   predicts an improvement below tol, the point is stationary and the plan
 //!   is `Converged`; otherwise the model promises progress the cost does not
-//!   deliver (a kink, e.g. a clamped height feature) and the plan is `Stalled`.
+//!   deliver (a kink, e.g. a feature clamped to [0, 1]) and the plan is `Stalled`.
 //! * `MaxIterations` (iteration limit) and `Failed` (the QP solver failed)
 //!   return the best trajectory found, which is never worse than the seed.
 
@@ -1141,9 +1141,11 @@ mod tests {
         assert_eq!(p.status, PlanStatus::MaxIterations);
     }
 
-    /// A height feature clamped at 1 has a kink: wanting the end effector
-    /// higher drives waypoints onto it, where the one-sided gradient promises
-    /// an improvement no step delivers. That is a stall, not convergence.
+    /// A feature clamped at 1 has a kink: wanting the end effector higher
+    /// drives waypoints onto it, where the one-sided gradient promises an
+    /// improvement no step delivers. That is a stall, not convergence. (The
+    /// clamp is a learned feature's [0, 1] normalisation of a linear net on
+    /// the end effector's height.)
     #[test]
     fn a_kink_is_reported_as_a_stall() {
         let robot = panda();
@@ -1151,7 +1153,16 @@ mod tests {
         goal[0] += 1.0;
         let line = Trajectory::straight_line(&PANDA_HOME, &goal, 10).unwrap();
         let z = robot.ee_pose(line.waypoint(5)).unwrap().translation.vector.z;
-        let fs = FeatureSet::new(robot, vec![Feature::height("h", z - 0.48, 0.5)], vec![]).unwrap();
+        let clamped_height = |table_z: f64| {
+            let dof = robot.dof();
+            let mut w = nalgebra::DMatrix::zeros(1, crate::features::raw_state_dim(dof, 0));
+            w[(0, dof + 2)] = 1.0;
+            let mut mlp =
+                crate::mlp::Mlp::new(vec![(w, nalgebra::DVector::from_element(1, -table_z))], 0.01).unwrap();
+            mlp.set_normalization(0.0, 0.5).unwrap();
+            FeatureSet::new(robot.clone(), vec![Feature::learned("h", mlp)], vec![]).unwrap()
+        };
+        let fs = clamped_height(z - 0.48);
         let p = plan(
             &fs,
             &[-5.0],
@@ -1168,7 +1179,7 @@ mod tests {
         let (seed_cost, _, _) = trajectory_cost(&fs, &[-5.0], &line, 1.0).unwrap();
         assert!(p.cost < seed_cost);
         // Already past the kink everywhere, the feature is flat: converged at once.
-        let fs = FeatureSet::new(panda(), vec![Feature::height("h", z - 0.51, 0.5)], vec![]).unwrap();
+        let fs = clamped_height(z - 0.51);
         let p = plan(
             &fs,
             &[-5.0],

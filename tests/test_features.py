@@ -112,10 +112,10 @@ def test_set_object_moves_the_feature(panda, xi, feature_set):
 
 
 @pytest.mark.parametrize("table_z, rng_", [(0.0, 1.0), (0.1, 0.5), (0.302, 0.01), (0.5, 1.0)])
-def test_height_closed_form_with_clamping(panda, xi, table_z, rng_):
+def test_height_closed_form(panda, xi, table_z, rng_):
     fs = corrigible.FeatureSet(panda, [F.Height("h", table_z=table_z, range=rng_)])
     z = np.array([panda.fk(q)[2] for q in xi])
-    expected = np.sum(np.clip((z - table_z) / rng_, 0.0, 1.0))
+    expected = np.sum(1.0 / (1.0 + np.exp(-4.0 * ((z - table_z) / rng_ - 0.5))))
     assert fs.phi(xi)[0] == pytest.approx(expected, rel=1e-12, abs=1e-15)
 
 

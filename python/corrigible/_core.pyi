@@ -243,7 +243,8 @@ def plan(
     min_trust_radius: float = 1e-5,
     tolerance: float = 1e-6,
 ) -> Plan:
-    """argmin theta . Phi(xi) + smoothness * sum ||q_{t+1} - q_t||^2, endpoints fixed, within joint limits."""
+    """argmin theta . Phi(xi) + smoothness * sum ||q_{t+1} - q_t||^2,
+    endpoints fixed, within joint limits."""
 def trajectory_cost(
     feature_set: FeatureSet, theta: ArrayLike, xi: ArrayLike, smoothness: float = 1.0
 ) -> tuple[float, float, float]:

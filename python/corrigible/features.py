@@ -21,7 +21,8 @@ def Proximity(name: str, object: str, sigma: float, planar: bool = False) -> Fea
 
 
 def Height(name: str, table_z: float = 0.0, range: float = 1.0) -> Feature:
-    """(z_ee - table_z) / range, clamped to [0, 1]."""
+    """Normalised table distance, smooth: logistic(4 (h / range - 1/2)) with
+    h = z_ee - table_z (0.12 at the table, 0.88 at `range` above it)."""
     return Feature.height(name, float(table_z), float(range))
 
 

@@ -103,6 +103,7 @@ class Learner:
         relevance: RelevanceModel | None = None,
         smoothness: float = 1.0,
         theta_max: float = float("inf"),
+        feature_tolerance: float = 1e-3,
     ):
         self.feature_set = feature_set
         self.theta = np.asarray(theta, dtype=float).copy()
@@ -115,6 +116,7 @@ class Learner:
         self.relevance = relevance or RelevanceModel()
         self.smoothness = smoothness
         self.theta_max = theta_max
+        self.feature_tolerance = feature_tolerance
 
     @property
     def names(self) -> list[str]:
@@ -144,7 +146,16 @@ class Learner:
         fs = feature_set or self.feature_set
         xi_h = self.deformation.apply(xi_r, u_h, index)
         phi_r, phi_h = fs.phi(xi_r), fs.phi(xi_h)
-        c = optimal_correction(fs, xi_r, phi_h, self.deformation, index)
+        # A feature the push left unchanged (to `feature_tolerance`) needs no
+        # correction: u* need not reproduce a 1e-9 wobble of a far-away feature
+        # (which could take an absurd u along its vanishing gradient).
+        changed = [n for n, a, b in zip(fs.names, phi_r, phi_h)
+                   if abs(b - a) > self.feature_tolerance]
+        if changed:
+            target = [b for n, b in zip(fs.names, phi_h) if n in changed]
+            c = optimal_correction(fs, xi_r, target, self.deformation, index, changed)
+        else:
+            c = optimal_correction(fs, xi_r, phi_r, self.deformation, index)  # u* = 0
         if c.converged:
             beta, kind = confidence_detail(u_h, c.u, self.effort, self.k)
             p = self.relevance.p_relevant(beta)
