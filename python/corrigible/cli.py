@@ -55,6 +55,39 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The paper's experiment (Section V), in the order it tells it.
+DEMO_SCENARIOS = ("vase", "laptop_moved", "missing_feature")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .runner import format_report, run_scenario
+    from .scenario import load
+
+    say = _progress(args.json)
+    results = {}
+    for name in DEMO_SCENARIOS:
+        scenario = load(name)
+        if say:
+            say(f"scenario '{scenario.name}' ...")
+        results[name] = (scenario, run_scenario(scenario, simulate=not args.no_sim, progress=say))
+    if args.json:
+        print(json.dumps({n: r.to_json() for n, (_, r) in results.items()}, indent=2))
+        return 0
+    for scenario, result in results.values():
+        print(format_report(scenario, result))
+        print()
+    print(f"{'scenario':<18} {'beta-hat':>9} {'Gamma':>7} {'true cost before':>17} {'after':>8}")
+    for name, (_, r) in results.items():
+        c = r.corrections[0] if r.corrections else None
+        beta = f"{c.beta:9.4g}" if c else f"{'-':>9}"
+        gamma = f"{c.gamma:7.3f}" if c else f"{'-':>7}"
+        print(f"{name:<18} {beta} {gamma} {r.true_cost_before:17.4f} {r.true_cost_after:8.4f}")
+    print()
+    print("Algorithm 1 tells the three cases apart by beta-hat alone; repairing the misaligned and")
+    print("missing features (Algorithm 2) is not built yet.")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="corrigible",
@@ -77,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         help="skip PyBullet: use the human's exact push instead of sensed torques",
     )
     run.set_defaults(func=_run)
+    demo = sub.add_parser("demo", help="the paper's experiment on the bundled scenarios (headless)")
+    demo.add_argument("--json", action="store_true", help="print one JSON object")
+    demo.add_argument("--no-sim", action="store_true", help="skip PyBullet (exact pushes)")
+    demo.set_defaults(func=_demo)
     args = parser.parse_args(argv)
     from .errors import Error
 
