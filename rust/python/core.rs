@@ -408,6 +408,32 @@ impl PyFeatureSet {
         Ok(d)
     }
 
+    /// The features, in order.
+    #[getter]
+    fn features(&self) -> Vec<PyFeature> {
+        self.inner
+            .features()
+            .iter()
+            .map(|f| PyFeature { inner: f.clone() })
+            .collect()
+    }
+
+    /// A new FeatureSet: these features plus `feature`, same robot and objects.
+    fn with_feature(&self, py: Python<'_>, feature: &PyFeature) -> PyResult<Self> {
+        let mut feats = self.inner.features().to_vec();
+        feats.push(feature.inner.clone());
+        let objects = self
+            .inner
+            .object_names()
+            .iter()
+            .zip(self.inner.objects())
+            .map(|(n, p)| (n.clone(), [p.x, p.y, p.z]))
+            .collect();
+        Ok(Self {
+            inner: features::FeatureSet::new(self.inner.robot().clone(), feats, objects).or_raise(py)?,
+        })
+    }
+
     fn set_object(&mut self, py: Python<'_>, name: &str, position: &Bound<'_, PyAny>) -> PyResult<()> {
         let p = vector(position, "position", Some(3))?;
         self.inner.set_object(name, [p[0], p[1], p[2]]).or_raise(py)
