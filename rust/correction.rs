@@ -249,6 +249,9 @@ impl<'a> CorrectionProblem<'a> {
     ) -> DMatrix<f64> {
         let n = u.len();
         let m = self.n_constraints();
+        if self.fs.has_hessian(&self.subset) {
+            return self.exact_lagrangian_hessian(u, jac, active, lambda);
+        }
         let mut h = DMatrix::identity(n, n).scale(2.0);
         let mut phi = vec![0.0; m];
         let mut jp = DMatrix::zeros(m, n);
@@ -264,6 +267,51 @@ impl<'a> CorrectionProblem<'a> {
                 }
             }
         }
+        self.convexified(h, jac, active)
+    }
+
+    /// The same Hessian from the features' analytic second derivatives: the
+    /// deformation is linear in u, so each moved waypoint adds w_t^2 Hess_q.
+    fn exact_lagrangian_hessian(
+        &mut self,
+        u: &DVector<f64>,
+        jac: &DMatrix<f64>,
+        active: &[usize],
+        lambda: &DVector<f64>,
+    ) -> DMatrix<f64> {
+        let n = u.len();
+        let mut weights = vec![0.0; self.n_constraints()];
+        for (a, &k) in active.iter().enumerate() {
+            weights[k] = lambda[a];
+        }
+        let mut h = DMatrix::identity(n, n).scale(2.0);
+        let mut ht = DMatrix::zeros(n, n);
+        for t in self.shape.range() {
+            let w = self.weight(t);
+            Self::deformed(self.base, t, w, u.as_slice(), &mut self.q);
+            ht.fill(0.0);
+            self.fs
+                .add_waypoint_hessian(&self.q, &self.subset, &weights, &mut self.ws, &mut ht);
+            h += &ht * (w * w);
+        }
+        if self.fs.has_segment(&self.subset) {
+            let r = self.shape.range();
+            for t in r.start.saturating_sub(1)..r.end.min(self.base.n_waypoints() - 1) {
+                let (wa, wb) = (self.weight(t), self.weight(t + 1));
+                Self::deformed(self.base, t, wa, u.as_slice(), &mut self.q);
+                Self::deformed(self.base, t + 1, wb, u.as_slice(), &mut self.qb);
+                ht.fill(0.0);
+                self.fs
+                    .add_segment_hessian(&self.q, &self.qb, &self.subset, &weights, &mut ht);
+                h += &ht * ((wb - wa) * (wb - wa));
+            }
+        }
+        self.convexified(h, jac, active)
+    }
+
+    /// Make the Lagrangian Hessian model positive definite (see below).
+    fn convexified(&self, h: DMatrix<f64>, jac: &DMatrix<f64>, active: &[usize]) -> DMatrix<f64> {
+        let n = h.nrows();
         let h = (&h + h.transpose()) * 0.5;
         if !h.iter().all(|v| v.is_finite()) {
             return DMatrix::identity(n, n).scale(2.0);

@@ -221,7 +221,7 @@ pub fn apply_shape(xi: &mut Trajectory, shape: &Shape, u: &[f64]) -> Result<()> 
     for (k, w) in shape.weights.iter().enumerate() {
         for (q, du) in xi.waypoint_mut(shape.first + k).iter_mut().zip(u) {
             *q += w * du;
-            if !(q.abs() <= MAX_JOINT_VALUE) {
+            if !q.is_finite() || q.abs() > MAX_JOINT_VALUE {
                 return Err(Error::Value {
                     arg: "u",
                     problem: format!(

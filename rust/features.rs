@@ -6,7 +6,7 @@
 //! the one trajectory-level feature and sums over consecutive pairs instead.
 
 use crate::error::{check_finite, Error, Result};
-use crate::kinematics::{Frames, Robot};
+use crate::kinematics::{Frames, JointKind, Robot};
 use crate::mlp::{Mlp, MlpWorkspace};
 use crate::trajectory::Trajectory;
 use nalgebra::{DMatrix, Matrix6xX, Vector3};
@@ -419,6 +419,134 @@ impl FeatureSet {
         }
     }
 
+    /// True when every feature of `subset` has an analytic Hessian here
+    /// (all but learned ones) and the arm is all revolute joints.
+    pub fn has_hessian(&self, subset: &[usize]) -> bool {
+        self.robot.joint_kinds().iter().all(|k| *k == JointKind::Revolute)
+            && subset
+                .iter()
+                .all(|&i| !matches!(self.features[i].kind, FeatureKind::Learned(_)))
+    }
+
+    /// Add sum_k weights[k] * Hess_q phi_k(q) over the per-waypoint features of
+    /// `subset` to `hess` (dof x dof). Uses the second derivatives of forward
+    /// kinematics from the geometric Jacobian: for revolute joints i <= j,
+    /// d J_i / d q_j = w_i x J_j (linear part) and d a / d q_i d q_j =
+    /// w_i x (w_j x a) for a vector a fixed in the end effector. Call only
+    /// when `has_hessian(subset)`.
+    pub fn add_waypoint_hessian(
+        &self,
+        q: &[f64],
+        subset: &[usize],
+        weights: &[f64],
+        ws: &mut Workspace,
+        hess: &mut DMatrix<f64>,
+    ) {
+        let dof = self.robot.dof();
+        if subset.iter().all(|&i| self.features[i].is_segment()) {
+            return;
+        }
+        self.robot.forward(q, &mut ws.frames);
+        ws.frames.jacobian_into(&self.robot, &mut ws.jac);
+        let ee = *ws.frames.ee();
+        let p = ee.translation.vector;
+        let rot = ee.rotation.to_rotation_matrix();
+        let jv = |j: usize| Vector3::new(ws.jac[(0, j)], ws.jac[(1, j)], ws.jac[(2, j)]);
+        let w = |j: usize| Vector3::new(ws.jac[(3, j)], ws.jac[(4, j)], ws.jac[(5, j)]);
+        // d^2 p / d q_i d q_j (i <= j), the only FK second derivative needed.
+        let p2 = |i: usize, j: usize| w(i.min(j)).cross(&jv(i.max(j)));
+        for (k, &f) in subset.iter().enumerate() {
+            let lam = weights[k];
+            if lam == 0.0 {
+                continue;
+            }
+            match &self.features[f].kind {
+                FeatureKind::Proximity { sigma, planar, .. } => {
+                    let o = self.objects[self.object_of[f].expect("resolved in new")];
+                    let mut d = p - o;
+                    if *planar {
+                        d.z = 0.0;
+                    }
+                    let s2 = sigma * sigma;
+                    let value = (-d.norm_squared() / (2.0 * s2)).exp();
+                    let gp = d * (-value / s2);
+                    // Hess_p phi = phi (d d^T / s^4 - I / s^2), z masked if planar.
+                    let mut a = (d * d.transpose()) * (value / (s2 * s2));
+                    for c in 0..3 {
+                        if !(*planar && c == 2) {
+                            a[(c, c)] -= value / s2;
+                        }
+                    }
+                    for i in 0..dof {
+                        let ai = a * jv(i);
+                        for j in i..dof {
+                            let h = lam * (ai.dot(&jv(j)) + gp.dot(&p2(i, j)));
+                            hess[(i, j)] += h;
+                            if i != j {
+                                hess[(j, i)] += h;
+                            }
+                        }
+                    }
+                }
+                FeatureKind::Height { table_z, range } => {
+                    let v = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
+                    let d1 = 4.0 * v * (1.0 - v) / range;
+                    let d2 = d1 * 4.0 * (1.0 - 2.0 * v) / range;
+                    for i in 0..dof {
+                        for j in i..dof {
+                            let h = lam * (d2 * jv(i).z * jv(j).z + d1 * p2(i, j).z);
+                            hess[(i, j)] += h;
+                            if i != j {
+                                hess[(j, i)] += h;
+                            }
+                        }
+                    }
+                }
+                FeatureKind::Upright { axis } => {
+                    let a = rot * axis.normalize();
+                    for i in 0..dof {
+                        for j in i..dof {
+                            let h = -0.5 * lam * w(i).cross(&w(j).cross(&a)).z;
+                            hess[(i, j)] += h;
+                            if i != j {
+                                hess[(j, i)] += h;
+                            }
+                        }
+                    }
+                }
+                FeatureKind::Efficiency { .. } => {}
+                FeatureKind::Learned(_) => unreachable!("has_hessian excludes learned features"),
+            }
+        }
+    }
+
+    /// Add sum_k weights[k] * Hess phi_k over the pair (qa, qb) of the segment
+    /// features, as the dof x dof block Hess_Delta (Delta = qb - qa): the full
+    /// Hessian is [H, -H; -H, H].
+    pub fn add_segment_hessian(
+        &self,
+        qa: &[f64],
+        qb: &[f64],
+        subset: &[usize],
+        weights: &[f64],
+        block: &mut DMatrix<f64>,
+    ) {
+        let dof = self.robot.dof();
+        for (k, &f) in subset.iter().enumerate() {
+            if let FeatureKind::Efficiency { scale } = self.features[f].kind {
+                let sq: f64 = qa.iter().zip(qb).map(|(a, b)| (b - a) * (b - a)).sum();
+                let e = (-sq / scale).exp();
+                for i in 0..dof {
+                    for j in 0..dof {
+                        let (di, dj) = (qb[i] - qa[i], qb[j] - qa[j]);
+                        let eye = if i == j { 1.0 } else { 0.0 };
+                        block[(i, j)] += weights[k] * (2.0 * e / scale) * (eye - 2.0 * di * dj / scale);
+                    }
+                }
+            }
+        }
+    }
+
     /// True when some feature of `subset` is a segment feature.
     pub fn has_segment(&self, subset: &[usize]) -> bool {
         subset.iter().any(|&i| self.features[i].is_segment())
@@ -669,6 +797,67 @@ mod tests {
                     "feature {k} entry {c}: analytic {}, fd {fd}",
                     jac[(k, c)]
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn analytic_hessians_match_finite_differences_of_the_gradient() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let subset: Vec<usize> = (0..fs.len())
+            .filter(|&i| {
+                !matches!(fs.features()[i].kind, FeatureKind::Learned(_)) && !fs.features()[i].is_segment()
+            })
+            .collect();
+        assert!(fs.has_hessian(&subset) && !fs.has_hessian(&[5]));
+        let m = subset.len();
+        let dof = robot.dof();
+        let mut ws = fs.new_workspace();
+        let mut seed = 5;
+        for _ in 0..20 {
+            let q = random_q(&robot, &mut seed);
+            for k in 0..m {
+                let mut weights = vec![0.0; m];
+                weights[k] = 1.0;
+                let mut h = DMatrix::zeros(dof, dof);
+                fs.add_waypoint_hessian(&q, &subset, &weights, &mut ws, &mut h);
+                let eps = 1e-6;
+                for j in 0..dof {
+                    let (mut qp, mut qm) = (q.clone(), q.clone());
+                    qp[j] += eps;
+                    qm[j] -= eps;
+                    let (mut gp, mut gm) = (vec![0.0; m * dof], vec![0.0; m * dof]);
+                    let mut phi = vec![0.0; m];
+                    fs.add_waypoint(&qp, &subset, &mut ws, &mut phi, Some(&mut gp));
+                    fs.add_waypoint(&qm, &subset, &mut ws, &mut phi, Some(&mut gm));
+                    for i in 0..dof {
+                        let fd = (gp[k * dof + i] - gm[k * dof + i]) / (2.0 * eps);
+                        assert!(
+                            (fd - h[(i, j)]).abs() < 1e-5 * (1.0 + fd.abs()),
+                            "feature {} H[{i},{j}] analytic {} fd {fd}",
+                            fs.features()[subset[k]].name,
+                            h[(i, j)]
+                        );
+                    }
+                }
+            }
+        }
+        // Efficiency: the segment block against differences of its gradient.
+        let (qa, qb) = (random_q(&robot, &mut seed), random_q(&robot, &mut seed));
+        let mut block = DMatrix::zeros(dof, dof);
+        fs.add_segment_hessian(&qa, &qb, &[4], &[1.0], &mut block);
+        for j in 0..dof {
+            let (mut bp, mut bm) = (qb.clone(), qb.clone());
+            bp[j] += 1e-6;
+            bm[j] -= 1e-6;
+            let (mut ga, mut gbp, mut gbm) = (vec![0.0; dof], vec![0.0; dof], vec![0.0; dof]);
+            let mut phi = [0.0];
+            fs.add_segment(&qa, &bp, &[4], &mut phi, Some((&mut ga, &mut gbp)));
+            fs.add_segment(&qa, &bm, &[4], &mut phi, Some((&mut ga, &mut gbm)));
+            for i in 0..dof {
+                let fd = (gbp[i] - gbm[i]) / 2e-6;
+                assert!((fd - block[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()));
             }
         }
     }
