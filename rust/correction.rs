@@ -753,33 +753,18 @@ pub fn optimal_correction(
 mod tests {
     use super::*;
     use crate::features::Feature;
-    use crate::test_support::{panda, PANDA_HOME};
+    use crate::test_support::crossing_scene;
 
-    /// A Panda moving across the table past a laptop and a vase, with a
-    /// far-away object whose feature is flat along the whole trajectory.
+    /// The crossing scene plus a far-away object whose feature is flat along
+    /// the whole trajectory, and efficiency.
     fn scene() -> (FeatureSet, Trajectory) {
-        let robot = panda();
-        let mut goal = PANDA_HOME;
-        goal[0] += 1.0;
-        goal[1] += 0.3;
-        let xi = Trajectory::straight_line(&PANDA_HOME, &goal, 20).unwrap();
-        let p = robot.ee_pose(xi.waypoint(8)).unwrap().translation.vector;
-        let fs = FeatureSet::new(
-            robot,
+        crossing_scene(
             vec![
-                Feature::proximity("laptop", "laptop", 0.15, false),
-                Feature::proximity("vase", "vase", 0.2, false),
                 Feature::proximity("far", "far", 0.1, false),
                 Feature::efficiency("efficiency", 1.0),
             ],
-            vec![
-                ("laptop".into(), [p.x + 0.05, p.y - 0.05, p.z - 0.05]),
-                ("vase".into(), [p.x - 0.1, p.y + 0.15, p.z]),
-                ("far".into(), [5.0, 5.0, 5.0]),
-            ],
+            vec![("far".into(), [5.0, 5.0, 5.0])],
         )
-        .unwrap();
-        (fs, xi)
     }
 
     fn kkt_check(

@@ -680,14 +680,7 @@ fn add_scatter(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::{panda, PANDA_HOME};
-
-    fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
-    }
+    use crate::test_support::{lcg, panda, PANDA_HOME};
 
     fn random_q(robot: &Robot, seed: &mut u64) -> Vec<f64> {
         robot

@@ -337,38 +337,11 @@ pub fn human_correction(
 mod tests {
     use super::*;
     use crate::features::Feature;
-    use crate::test_support::{panda, PANDA_HOME};
+    use crate::test_support::{crossing_scene, lcg};
 
-    fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-
-    /// The Panda moving across the table past a laptop and a vase (next to
-    /// waypoint 8), plus efficiency, which is a segment feature.
+    /// The crossing scene plus efficiency, which is a segment feature.
     fn scene() -> (FeatureSet, Trajectory) {
-        let robot = panda();
-        let mut goal = PANDA_HOME;
-        goal[0] += 1.0;
-        goal[1] += 0.3;
-        let xi = Trajectory::straight_line(&PANDA_HOME, &goal, 20).unwrap();
-        let p = robot.ee_pose(xi.waypoint(8)).unwrap().translation.vector;
-        let fs = FeatureSet::new(
-            robot,
-            vec![
-                Feature::proximity("laptop", "laptop", 0.15, false),
-                Feature::proximity("vase", "vase", 0.2, false),
-                Feature::efficiency("efficiency", 1.0),
-            ],
-            vec![
-                ("laptop".into(), [p.x + 0.05, p.y - 0.05, p.z - 0.05]),
-                ("vase".into(), [p.x - 0.1, p.y + 0.15, p.z]),
-            ],
-        )
-        .unwrap();
-        (fs, xi)
+        crossing_scene(vec![Feature::efficiency("efficiency", 1.0)], vec![])
     }
 
     /// The cost of a push u computed from scratch with the public API.
