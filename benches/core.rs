@@ -7,6 +7,7 @@
 
 use corrigible::correction::{optimal_correction, Correction, CorrectionOptions, CorrectionProblem};
 use corrigible::deformation::Deformation;
+use corrigible::diagnosis::{diagnose, DiagnosisOptions};
 use corrigible::features::{Feature, FeatureSet};
 use corrigible::kinematics::{IkOptions, Robot};
 use corrigible::planner::{plan, Plan, PlannerOptions};
@@ -338,6 +339,40 @@ fn bench_plan(c: &mut Criterion) {
     group.finish();
 }
 
+/// Algorithm 2's diagnosis of one push for two features: both IK shifts of
+/// the trajectory (T = 20, position and orientation per waypoint), the four
+/// Phi evaluations and the two one-feature u* solves with their betas.
+fn bench_diagnosis(c: &mut Criterion) {
+    let fs = scene(2);
+    let xi = trajectory(20);
+    let deformation = Deformation::windowed(20, MU, WINDOW).expect("valid deformation");
+    let u_h = push(fs.robot(), &xi, INDEX_T20);
+    // The objects stood 5 cm away (and 2 cm higher) in training.
+    let delta = Vector3::new(0.05, -0.05, 0.02);
+    let opts = DiagnosisOptions::default();
+    let run = || diagnose(&fs, &xi, &u_h, &deformation, INDEX_T20, &delta, &opts).expect("valid problem");
+    let d = run();
+    assert!(d.reachable(), "the shifted trajectories must be reachable");
+    for f in &d.features {
+        assert!(
+            f.u_star.converged(),
+            "diagnosis/{}: u* did not converge: {:?}",
+            f.name,
+            f.u_star
+        );
+        eprintln!(
+            "diagnosis/T=20,M=2: {}: {} SQP iterations, ||u*|| = {:.3}, beta = {:.3}",
+            f.name,
+            f.u_star.iterations,
+            f.u_star.norm(),
+            f.beta
+        );
+    }
+    let mut group = c.benchmark_group("diagnosis");
+    group.bench_function("T=20,M=2", |b| b.iter(|| black_box(run())));
+    group.finish();
+}
+
 criterion_group!(
     benches,
     bench_fk_jacobian,
@@ -345,6 +380,7 @@ criterion_group!(
     bench_u_star,
     bench_ik,
     bench_deformation_apply,
-    bench_plan
+    bench_plan,
+    bench_diagnosis
 );
 criterion_main!(benches);

@@ -1,0 +1,1172 @@
+//! Algorithm 2 of the paper, the diagnosis half: which of the robot's features
+//! would explain a correction if they had moved with an object.
+//!
+//! An object stood at `o` while the robot learned and stands at `o~` now;
+//! `Delta = o - o~` (training minus now). The robot shifts its trajectory and
+//! the human's deformed one by `Delta` (every end-effector position moves by
+//! `Delta`, its orientation stays), so that they pass the object where the
+//! features learned it, and asks for each feature alone (Assumption 1: one
+//! feature at a time) the smallest correction of the shifted trajectory that
+//! changes the feature as the human's did (eq. 13):
+//!
+//! ```text
+//! u*_Delta,i = argmin ||u||^2  s.t.  Phi_i(xi_R + Delta + mu A^-1 u) = Phi_i(xi_H + Delta)
+//! beta_Delta,i = k / (2 lambda (||u_H||^2 - ||u*_Delta,i||^2))        (eq. 12)
+//! ```
+//!
+//! A large `beta_Delta,i` says feature i is a function of the moved object.
+//! [`realign`] then moves the feature with the object (eq. 14).
+//!
+//! The shift is computed by inverse kinematics per waypoint; see
+//! [`shift_trajectory`] for the seeding rule and for what happens when a
+//! shifted pose is out of reach.
+
+use crate::confidence::{confidence, ConfidenceKind, ConfidenceOptions};
+use crate::correction::{optimal_correction, Correction, CorrectionOptions, Status};
+use crate::deformation::Deformation;
+use crate::error::{check_finite, Error, Result};
+use crate::features::{Feature, FeatureKind, FeatureSet};
+use crate::kinematics::{Frames, IkOptions, Robot};
+use crate::trajectory::Trajectory;
+use nalgebra::{Isometry3, Matrix6, Matrix6xX, Vector3, Vector6};
+
+/// A trajectory moved by `Delta` in the end-effector's position.
+#[derive(Debug, Clone)]
+pub struct Shifted {
+    /// The shifted trajectory. Waypoints listed in `unreachable` hold the
+    /// best iterate found, which does NOT reach its target pose.
+    pub xi: Trajectory,
+    /// Waypoints whose shifted pose inverse kinematics could not reach
+    /// (ascending). Empty when every waypoint was reached to the IK tolerances.
+    pub unreachable: Vec<usize>,
+    /// Largest distance, over all waypoints, between the end effector of the
+    /// shifted waypoint and its target (original position + Delta), in metres,
+    /// measured by forward kinematics.
+    pub max_position_error: f64,
+    /// Largest rotation angle, over all waypoints, between the end-effector
+    /// orientation of the shifted waypoint and the original one, in radians.
+    pub max_orientation_error: f64,
+}
+
+impl Shifted {
+    /// True when every waypoint reached its shifted pose.
+    pub fn reachable(&self) -> bool {
+        self.unreachable.is_empty()
+    }
+}
+
+/// Largest accepted |Delta|, in metres (positions elsewhere in the crate are
+/// limited to 1 km as well).
+const MAX_DELTA: f64 = 1e3;
+
+fn check_delta(delta: &Vector3<f64>) -> Result<()> {
+    check_finite("delta", delta.as_slice())?;
+    if delta.norm() > MAX_DELTA {
+        return Err(Error::Value {
+            arg: "delta",
+            problem: format!("|delta| = {:e} m is beyond 1 km", delta.norm()),
+        });
+    }
+    Ok(())
+}
+
+fn check_dof(robot: &Robot, xi: &Trajectory, arg: &'static str) -> Result<()> {
+    if xi.dof() != robot.dof() {
+        return Err(Error::Shape {
+            arg,
+            expected: format!("{} columns (one per joint)", robot.dof()),
+            got: format!("{}", xi.dof()),
+        });
+    }
+    Ok(())
+}
+
+/// `xi + Delta`: every waypoint moved so that its end-effector position moves
+/// by `delta` while its orientation stays, by inverse kinematics (position and
+/// orientation, within the joint limits, to the tolerances of `opts`).
+///
+/// Seeding, for continuity: waypoint 0 is seeded with itself. Every later
+/// waypoint has two candidate seeds, the waypoint itself and the previous
+/// *shifted* waypoint advanced by the original joint step
+/// (`s_{t-1} + q_t - q_{t-1}`); IK starts from the one whose end-effector pose
+/// is closer to the target (position error squared plus
+/// `(orientation_weight * angle)^2`, the cost IK minimises), and from the
+/// other if that fails. For a shift larger than a waypoint step this follows
+/// the previous shifted waypoint, so consecutive shifted waypoints stay on the
+/// same inverse-kinematics branch (the arm is redundant: IK from the
+/// unshifted waypoint could land anywhere on its self-motion manifold).
+///
+/// A waypoint that IK cannot reach from either seed is listed in
+/// [`Shifted::unreachable`]; the trajectory then holds the best iterate of a
+/// damped least-squares descent on the same cost from the better seed, so that
+/// the trajectory is complete, but it must not be taken for `xi + Delta`
+/// there: check [`Shifted::reachable`].
+///
+/// # Errors
+/// [`Error::Shape`] if `xi` does not have one column per joint,
+/// [`Error::NonFinite`] or [`Error::Value`] for a non-finite `delta` or one
+/// beyond 1 km, [`Error::Value`] for invalid IK options.
+pub fn shift_trajectory(
+    robot: &Robot,
+    xi: &Trajectory,
+    delta: &Vector3<f64>,
+    opts: &IkOptions,
+) -> Result<Shifted> {
+    check_dof(robot, xi, "xi")?;
+    check_delta(delta)?;
+    shift(robot, xi, delta, opts, None)
+}
+
+/// The shift of `xi`, optionally relative to an already shifted reference
+/// trajectory `(xi_ref, shifted_ref)` with the same number of waypoints:
+/// waypoints equal to the reference's are copied from its shift (so they map
+/// to exactly the same shifted waypoint, and inherit its reachability), and
+/// the others' continuation seed is `shifted_ref_t + (q_t - xi_ref_t)`.
+fn shift(
+    robot: &Robot,
+    xi: &Trajectory,
+    delta: &Vector3<f64>,
+    opts: &IkOptions,
+    reference: Option<(&Trajectory, &Shifted)>,
+) -> Result<Shifted> {
+    let n = xi.n_waypoints();
+    let dof = robot.dof();
+    let mut out = xi.clone();
+    let mut unreachable = Vec::new();
+    let mut frames = robot.new_frames();
+    let mut targets: Vec<Isometry3<f64>> = Vec::with_capacity(n);
+    let mut predicted = vec![0.0; dof];
+
+    for t in 0..n {
+        let q = xi.waypoint(t);
+        robot.forward(q, &mut frames);
+        let mut target = *frames.ee();
+        target.translation.vector += delta;
+        targets.push(target);
+
+        // The continuation seed, if there is one.
+        let have_prediction = match reference {
+            Some((xr, sr)) => {
+                if xr.waypoint(t) == q {
+                    out.waypoint_mut(t).copy_from_slice(sr.xi.waypoint(t));
+                    if sr.unreachable.contains(&t) {
+                        unreachable.push(t);
+                    }
+                    continue;
+                }
+                for (((p, s), a), b) in predicted
+                    .iter_mut()
+                    .zip(sr.xi.waypoint(t))
+                    .zip(q)
+                    .zip(xr.waypoint(t))
+                {
+                    *p = s + (a - b);
+                }
+                true
+            }
+            None if t > 0 => {
+                for (((p, s), a), b) in predicted
+                    .iter_mut()
+                    .zip(out.waypoint(t - 1))
+                    .zip(q)
+                    .zip(xi.waypoint(t - 1))
+                {
+                    *p = s + (a - b);
+                }
+                true
+            }
+            None => false,
+        };
+        let mut seeds: Vec<&[f64]> = vec![q];
+        if have_prediction {
+            robot.clamp_to_limits(&mut predicted);
+            let own = pose_cost(robot, q, &target, opts, &mut frames);
+            let cont = pose_cost(robot, &predicted, &target, opts, &mut frames);
+            if cont < own {
+                seeds.insert(0, &predicted);
+            } else {
+                seeds.push(&predicted);
+            }
+        }
+
+        let rotation = target.rotation.to_rotation_matrix();
+        let mut solved = None;
+        for seed in &seeds {
+            match robot.ik(&target.translation.vector, Some(&rotation), seed, opts) {
+                Ok(sol) => {
+                    solved = Some(sol.q);
+                    break;
+                }
+                Err(Error::Unreachable(_)) => {}
+                Err(other) => return Err(other),
+            }
+        }
+        let q_new = match solved {
+            Some(q_new) => q_new,
+            None => {
+                unreachable.push(t);
+                best_effort(robot, &target, seeds[0], opts, &mut frames)
+            }
+        };
+        out.waypoint_mut(t).copy_from_slice(&q_new);
+    }
+
+    // Errors measured independently, by forward kinematics of the result.
+    let (mut max_position_error, mut max_orientation_error) = (0.0_f64, 0.0_f64);
+    for (t, target) in targets.iter().enumerate() {
+        robot.forward(out.waypoint(t), &mut frames);
+        let ee = frames.ee();
+        max_position_error =
+            max_position_error.max((ee.translation.vector - target.translation.vector).norm());
+        max_orientation_error = max_orientation_error.max(ee.rotation.angle_to(&target.rotation));
+    }
+    Ok(Shifted {
+        xi: out,
+        unreachable,
+        max_position_error,
+        max_orientation_error,
+    })
+}
+
+/// `|p_target - p(q)|^2 + (w angle)^2`: the cost `Robot::ik` minimises.
+fn pose_cost(
+    robot: &Robot,
+    q: &[f64],
+    target: &Isometry3<f64>,
+    opts: &IkOptions,
+    frames: &mut Frames,
+) -> f64 {
+    robot.forward(q, frames);
+    pose_error(frames.ee(), target, opts.orientation_weight).1
+}
+
+/// The weighted task-space error (position; w * rotation vector) from `ee` to
+/// `target`, and its squared norm.
+fn pose_error(ee: &Isometry3<f64>, target: &Isometry3<f64>, w: f64) -> (Vector6<f64>, f64) {
+    let p = target.translation.vector - ee.translation.vector;
+    let r = (target.rotation * ee.rotation.inverse()).scaled_axis() * w;
+    let e = Vector6::new(p.x, p.y, p.z, r.x, r.y, r.z);
+    (e, e.norm_squared())
+}
+
+/// The best configuration a damped least-squares descent on the IK cost finds
+/// from `seed` (clamped into the limits), for a target IK could not reach.
+/// `Robot::ik` does not hand back its failed iterate, hence this.
+fn best_effort(
+    robot: &Robot,
+    target: &Isometry3<f64>,
+    seed: &[f64],
+    opts: &IkOptions,
+    frames: &mut Frames,
+) -> Vec<f64> {
+    const MAX_POSITION_STEP: f64 = 0.2;
+    const MAX_ROTATION_STEP: f64 = 0.5;
+    const MAX_JOINT_STEP: f64 = 0.5;
+    let n = robot.dof();
+    let w = opts.orientation_weight;
+    let mut q = seed.to_vec();
+    robot.clamp_to_limits(&mut q);
+    let mut trial = q.clone();
+    let mut jac = Matrix6xX::zeros(n);
+    robot.forward(&q, frames);
+    let (mut err, mut cost) = pose_error(frames.ee(), target, w);
+    let mut lambda = opts.damping.max(1e-6);
+    for _ in 0..opts.max_iterations {
+        frames.jacobian_into(robot, &mut jac);
+        for c in 0..n {
+            for r in 3..6 {
+                jac[(r, c)] *= w;
+            }
+        }
+        let mut e = err;
+        let (pn, rn) = (e.fixed_rows::<3>(0).norm(), e.fixed_rows::<3>(3).norm());
+        if pn > MAX_POSITION_STEP {
+            e.fixed_rows_mut::<3>(0).scale_mut(MAX_POSITION_STEP / pn);
+        }
+        if rn > MAX_ROTATION_STEP * w {
+            e.fixed_rows_mut::<3>(3).scale_mut(MAX_ROTATION_STEP * w / rn);
+        }
+        let a: Matrix6<f64> = &jac * jac.transpose() + Matrix6::identity() * (lambda * lambda);
+        let Some(chol) = a.cholesky() else { break };
+        let dq = jac.transpose() * chol.solve(&e);
+        let largest = dq.amax();
+        let scale = if largest > MAX_JOINT_STEP {
+            MAX_JOINT_STEP / largest
+        } else {
+            1.0
+        };
+        for (i, v) in trial.iter_mut().enumerate() {
+            *v = q[i] + scale * dq[i];
+        }
+        robot.clamp_to_limits(&mut trial);
+        robot.forward(&trial, frames);
+        let (e_trial, c_trial) = pose_error(frames.ee(), target, w);
+        if c_trial.is_finite() && c_trial < cost {
+            std::mem::swap(&mut q, &mut trial);
+            err = e_trial;
+            cost = c_trial;
+            lambda = (lambda * 0.5).max(1e-6);
+        } else {
+            // Leave `frames` at the current iterate for the next Jacobian.
+            robot.forward(&q, frames);
+            lambda *= 4.0;
+            if lambda > 1e3 {
+                break;
+            }
+        }
+    }
+    q
+}
+
+/// Options of [`diagnose`].
+#[derive(Debug, Clone)]
+pub struct DiagnosisOptions {
+    /// lambda, k and beta_max of eq. (12), as for beta-hat.
+    pub confidence: ConfidenceOptions,
+    /// The u* solver (eq. 13).
+    pub correction: CorrectionOptions,
+    /// The inverse kinematics of the shifts.
+    pub ik: IkOptions,
+    /// A feature whose shifted value changes by at most this much
+    /// (`|Phi_i(xi_H + Delta) - Phi_i(xi_R + Delta)|`) counts as unchanged: its
+    /// u* is 0 without a solve, so that a 1e-12 wobble of a far-away feature is
+    /// not chased along its vanishing gradient. Default 1e-3.
+    pub feature_tolerance: f64,
+}
+
+impl Default for DiagnosisOptions {
+    fn default() -> Self {
+        Self {
+            confidence: ConfidenceOptions::default(),
+            correction: CorrectionOptions::default(),
+            ik: IkOptions::default(),
+            feature_tolerance: 1e-3,
+        }
+    }
+}
+
+/// The diagnosis of one feature.
+#[derive(Debug, Clone)]
+pub struct FeatureDiagnosis {
+    pub name: String,
+    /// Phi_i(xi_R) and Phi_i(xi_H), where the trajectories are.
+    pub phi_r: f64,
+    pub phi_h: f64,
+    /// Phi_i(xi_R + Delta) and Phi_i(xi_H + Delta).
+    pub phi_r_shifted: f64,
+    pub phi_h_shifted: f64,
+    /// u*_Delta,i of eq. (13) on the base xi_R + Delta, with its status. For a
+    /// feature that changed by at most `feature_tolerance`, u = 0 (converged,
+    /// 0 iterations, residual = the change).
+    pub u_star: Correction,
+    /// beta_Delta,i of eq. (12). 0.0 when u* did not converge: an unsolved u*
+    /// is no explanation, and the status stays visible in `u_star`.
+    pub beta: f64,
+    /// The branch of the confidence convention that gave `beta`; `None` when
+    /// u* did not converge (and `beta` is 0).
+    pub beta_kind: Option<ConfidenceKind>,
+}
+
+/// The result of [`diagnose`].
+#[derive(Debug, Clone)]
+pub struct Diagnosis {
+    pub delta: Vector3<f64>,
+    /// One entry per feature of the set, in its order.
+    pub features: Vec<FeatureDiagnosis>,
+    /// xi_R + Delta and xi_H + Delta as used.
+    pub xi_r_shifted: Trajectory,
+    pub xi_h_shifted: Trajectory,
+    /// Waypoints of xi_R + Delta and xi_H + Delta that IK could not reach.
+    /// When not empty, the shifted trajectories (and so every phi_*_shifted,
+    /// u* and beta) are computed on best-effort waypoints that are not at
+    /// their shifted poses: see [`Diagnosis::reachable`].
+    pub unreachable_r: Vec<usize>,
+    pub unreachable_h: Vec<usize>,
+    /// Largest end-effector position error of either shift, in metres.
+    pub max_position_error: f64,
+}
+
+impl Diagnosis {
+    /// True when both shifted trajectories reached every shifted pose.
+    pub fn reachable(&self) -> bool {
+        self.unreachable_r.is_empty() && self.unreachable_h.is_empty()
+    }
+
+    /// The diagnosis of the feature named `name`.
+    pub fn feature(&self, name: &str) -> Option<&FeatureDiagnosis> {
+        self.features.iter().find(|f| f.name == name)
+    }
+}
+
+/// Algorithm 2's "diagnose misalignment" box for one push `u_h` at waypoint
+/// `index` of `xi_r` and one object shift `delta` (training minus now).
+///
+/// xi_H = deform(xi_R, u_H, index); both are shifted by `delta`. xi_H + Delta
+/// is shifted relative to xi_R + Delta: the waypoints the push did not move
+/// map to exactly the same shifted waypoints, and the moved ones are seeded
+/// from their xi_R + Delta counterparts plus the push's joint offset. The
+/// deformation of the shifted problem acts on xi_R + Delta; because shifting is
+/// nonlinear, xi_H + Delta is not exactly (xi_R + Delta) deformed by u_H, and
+/// `||u*_Delta||` may exceed `||u_H||` (the confidence's `Excess` branch).
+///
+/// # Errors
+/// Shape errors for a trajectory or push of the wrong size, NonFinite or
+/// Value errors for `delta`, a zero push, a negative `feature_tolerance`, or
+/// invalid options; those of [`optimal_correction`] and
+/// [`crate::confidence::confidence`].
+pub fn diagnose(
+    fs: &FeatureSet,
+    xi_r: &Trajectory,
+    u_h: &[f64],
+    deformation: &Deformation,
+    index: usize,
+    delta: &Vector3<f64>,
+    opts: &DiagnosisOptions,
+) -> Result<Diagnosis> {
+    fs.check_trajectory(xi_r)?;
+    check_delta(delta)?;
+    if !(opts.feature_tolerance.is_finite() && opts.feature_tolerance >= 0.0) {
+        return Err(Error::Value {
+            arg: "feature_tolerance",
+            problem: format!("must be finite and >= 0, got {}", opts.feature_tolerance),
+        });
+    }
+    let xi_h = deformation.apply(xi_r, u_h, index)?;
+    if u_h.iter().all(|v| *v == 0.0) {
+        return Err(Error::Value {
+            arg: "u_h",
+            problem: "is the zero vector: there is no correction to explain".into(),
+        });
+    }
+    let robot = fs.robot();
+    let shifted_r = shift(robot, xi_r, delta, &opts.ik, None)?;
+    let shifted_h = shift(robot, &xi_h, delta, &opts.ik, Some((xi_r, &shifted_r)))?;
+
+    let phi_r = fs.phi(xi_r)?;
+    let phi_h = fs.phi(&xi_h)?;
+    let phi_rs = fs.phi(&shifted_r.xi)?;
+    let phi_hs = fs.phi(&shifted_h.xi)?;
+
+    let mut features = Vec::with_capacity(fs.len());
+    for (i, f) in fs.features().iter().enumerate() {
+        let change = phi_hs[i] - phi_rs[i];
+        let u_star = if change.abs() <= opts.feature_tolerance {
+            Correction {
+                u: vec![0.0; robot.dof()],
+                status: Status::Converged,
+                iterations: 0,
+                residual: change.abs(),
+            }
+        } else {
+            optimal_correction(
+                fs,
+                &shifted_r.xi,
+                &[phi_hs[i]],
+                deformation,
+                index,
+                &[i],
+                &opts.correction,
+            )?
+        };
+        let (beta, beta_kind) = if u_star.converged() {
+            let c = confidence(u_h, &u_star.u, &opts.confidence)?;
+            (c.beta, Some(c.kind))
+        } else {
+            (0.0, None)
+        };
+        features.push(FeatureDiagnosis {
+            name: f.name.clone(),
+            phi_r: phi_r[i],
+            phi_h: phi_h[i],
+            phi_r_shifted: phi_rs[i],
+            phi_h_shifted: phi_hs[i],
+            u_star,
+            beta,
+            beta_kind,
+        });
+    }
+    Ok(Diagnosis {
+        delta: *delta,
+        features,
+        max_position_error: shifted_r.max_position_error.max(shifted_h.max_position_error),
+        xi_r_shifted: shifted_r.xi,
+        xi_h_shifted: shifted_h.xi,
+        unreachable_r: shifted_r.unreachable,
+        unreachable_h: shifted_h.unreachable,
+    })
+}
+
+/// Realignment (eq. 14), `phi~_i(R~, o~) = phi_i(R, o - Delta)`, for analytic
+/// proximity features: a new FeatureSet (same robot) in which each feature of
+/// `features` (indices into `fs`) refers to its own private copy of `object`,
+/// named `"<object>@<feature>"` and placed at `new_position`; every other
+/// feature, and every existing object, is unchanged. So a feature found to
+/// move with the object follows it, while other features tied to the same
+/// object in training stay put. Realigning an already realigned feature again
+/// (its object is `"<base>@<feature>"`) moves its private object.
+///
+/// For a proximity feature, `phi(xi + Delta)` with the object at `o` equals
+/// the feature at `xi` with the object at `o - Delta`, so `new_position` is
+/// the object's training position minus Delta, i.e. where it stands now.
+///
+/// # Errors
+/// * [`Error::UnknownName`] if `object` is not an object of `fs`.
+/// * [`Error::Value`] if `features` is empty or out of range, if a listed
+///   feature is a proximity feature of another object, or is not a proximity
+///   feature: a learned feature (or a height, upright or efficiency one) would
+///   need the shifted-state wrapper `phi(R, o - Delta)` evaluated through a
+///   shifted robot state, which is not built yet. Also if the set holds a
+///   learned feature at all: it reads every object position, so adding an
+///   object would change its input.
+/// * [`Error::Value`] if the private name is already taken by another object,
+///   and the position errors of [`FeatureSet::new`].
+pub fn realign(
+    fs: &FeatureSet,
+    features: &[usize],
+    object: &str,
+    new_position: [f64; 3],
+) -> Result<FeatureSet> {
+    let names = fs.object_names();
+    if !names.iter().any(|n| n == object) {
+        return Err(Error::UnknownName {
+            kind: "object",
+            name: object.into(),
+            hint: format!(" (objects: {names:?})"),
+        });
+    }
+    if features.is_empty() {
+        return Err(Error::Value {
+            arg: "features",
+            problem: "at least one feature to realign is needed".into(),
+        });
+    }
+    if let Some(&bad) = features.iter().find(|&&i| i >= fs.len()) {
+        return Err(Error::Value {
+            arg: "features",
+            problem: format!("feature index {bad} out of range for {} features", fs.len()),
+        });
+    }
+    let wrapper = "realigning it needs the shifted-state wrapper phi~(R~, o~) = phi(R, o - Delta), \
+                   which is not built yet";
+    for &i in features {
+        let f = &fs.features()[i];
+        match &f.kind {
+            FeatureKind::Proximity { object: o, .. } if o == object => {}
+            FeatureKind::Proximity { object: o, .. } => {
+                return Err(Error::Value {
+                    arg: "features",
+                    problem: format!("feature '{}' refers to object '{o}', not '{object}'", f.name),
+                })
+            }
+            FeatureKind::Learned(_) => {
+                return Err(Error::Value {
+                    arg: "features",
+                    problem: format!("feature '{}' is learned: {wrapper}", f.name),
+                })
+            }
+            _ => {
+                return Err(Error::Value {
+                    arg: "features",
+                    problem: format!(
+                        "feature '{}' is not a proximity feature of '{object}': {wrapper}",
+                        f.name
+                    ),
+                })
+            }
+        }
+    }
+    if let Some(f) = fs
+        .features()
+        .iter()
+        .find(|f| matches!(f.kind, FeatureKind::Learned(_)))
+    {
+        return Err(Error::Value {
+            arg: "features",
+            problem: format!(
+                "the set holds learned feature '{}', which reads every object position: a private \
+                 object would change its input; {wrapper}",
+                f.name
+            ),
+        });
+    }
+
+    let mut objects: Vec<(String, [f64; 3])> = names
+        .iter()
+        .zip(fs.objects())
+        .map(|(n, p)| (n.clone(), [p.x, p.y, p.z]))
+        .collect();
+    let mut out: Vec<Feature> = fs.features().to_vec();
+    for (i, feature) in out.iter_mut().enumerate() {
+        if !features.contains(&i) {
+            continue;
+        }
+        let private = if object.ends_with(&format!("@{}", feature.name)) {
+            object.to_string()
+        } else {
+            format!("{object}@{}", feature.name)
+        };
+        if private == object {
+            // Already private: move it, unless an unlisted feature shares it.
+            if let Some(other) = fs.features().iter().enumerate().find(|(k, g)| {
+                !features.contains(k)
+                    && matches!(&g.kind, FeatureKind::Proximity { object: o, .. } if o == object)
+            }) {
+                return Err(Error::Value {
+                    arg: "object",
+                    problem: format!(
+                        "object '{object}' is also used by feature '{}', which is not realigned",
+                        other.1.name
+                    ),
+                });
+            }
+            let slot = objects
+                .iter_mut()
+                .find(|(n, _)| *n == private)
+                .expect("checked above");
+            slot.1 = new_position;
+        } else {
+            if names.contains(&private) {
+                return Err(Error::Value {
+                    arg: "object",
+                    problem: format!("the private object name '{private}' is already an object of the set"),
+                });
+            }
+            objects.push((private.clone(), new_position));
+        }
+        if let FeatureKind::Proximity { object: o, .. } = &mut feature.kind {
+            *o = private;
+        }
+    }
+    FeatureSet::new(fs.robot().clone(), out, objects)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::correction::optimal_correction;
+    use crate::mlp::Mlp;
+    use crate::test_support::{panda, PANDA_HOME};
+    use nalgebra::Rotation3;
+
+    /// The gripper pointing straight down (Panda grasp frame).
+    fn down() -> Rotation3<f64> {
+        Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)))
+    }
+
+    const T: usize = 20;
+    const LAPTOP_TRAIN: [f64; 3] = [0.55, 0.0, 0.10];
+    const LAPTOP_TEST: [f64; 3] = [0.46, 0.40, 0.10];
+    const VASE: [f64; 3] = [0.30, -0.35, 0.16];
+
+    fn delta() -> Vector3<f64> {
+        Vector3::from(LAPTOP_TRAIN) - Vector3::from(LAPTOP_TEST)
+    }
+
+    /// The laptop-moved scenario: the joint-space line between IK solutions of
+    /// two poses over the table, gripper down, passing over the laptop's new
+    /// position; the robot's features were learned with the laptop at
+    /// LAPTOP_TRAIN.
+    fn scenario(
+        start: [f64; 3],
+        goal: [f64; 3],
+        laptop_test: [f64; 3],
+    ) -> (FeatureSet, FeatureSet, Trajectory) {
+        let robot = panda();
+        let o = IkOptions::default();
+        let a = robot
+            .ik(&Vector3::from(start), Some(&down()), &PANDA_HOME, &o)
+            .unwrap()
+            .q;
+        let b = robot.ik(&Vector3::from(goal), Some(&down()), &a, &o).unwrap().q;
+        let xi = Trajectory::straight_line(&a, &b, T).unwrap();
+        let features = vec![
+            Feature::proximity("laptop", "laptop", 0.15, false),
+            Feature::proximity("vase", "vase", 0.10, false),
+        ];
+        let train = FeatureSet::new(
+            robot.clone(),
+            features.clone(),
+            vec![("laptop".into(), LAPTOP_TRAIN), ("vase".into(), VASE)],
+        )
+        .unwrap();
+        let test = FeatureSet::new(
+            robot,
+            features,
+            vec![("laptop".into(), laptop_test), ("vase".into(), VASE)],
+        )
+        .unwrap();
+        (train, test, xi)
+    }
+
+    /// u_H = J_v^T F at `index`.
+    fn push(robot: &Robot, q: &[f64], force: Vector3<f64>) -> Vec<f64> {
+        let j = robot.jacobian(q).unwrap();
+        (0..robot.dof())
+            .map(|c| j[(0, c)] * force.x + j[(1, c)] * force.y + j[(2, c)] * force.z)
+            .collect()
+    }
+
+    /// A push "away from `o`": u_H = J_v^T F at `index`, F of `newtons` along the
+    /// direction from `o` to the end effector averaged over the waypoints the
+    /// push moves (weighted by the deformation's shape).
+    fn away_push(
+        robot: &Robot,
+        xi: &Trajectory,
+        d: &Deformation,
+        index: usize,
+        o: [f64; 3],
+        newtons: f64,
+    ) -> Vec<f64> {
+        let s = d.shape(index).unwrap();
+        let mut dir = Vector3::zeros();
+        for (k, w) in s.weights.iter().enumerate() {
+            let p = robot
+                .ee_pose(xi.waypoint(s.first + k))
+                .unwrap()
+                .translation
+                .vector;
+            dir += (p - Vector3::from(o)).normalize() * *w;
+        }
+        push(robot, xi.waypoint(index), dir.normalize() * newtons)
+    }
+
+    fn closest(robot: &Robot, xi: &Trajectory, o: [f64; 3], last: usize) -> usize {
+        let o = Vector3::from(o);
+        (1..=last)
+            .min_by(|&a, &b| {
+                let da = (robot.ee_pose(xi.waypoint(a)).unwrap().translation.vector - o).norm();
+                let db = (robot.ee_pose(xi.waypoint(b)).unwrap().translation.vector - o).norm();
+                da.total_cmp(&db)
+            })
+            .unwrap()
+    }
+
+    fn norm(v: &[f64]) -> f64 {
+        v.iter().map(|x| x * x).sum::<f64>().sqrt()
+    }
+
+    /// beta-hat of Algorithm 1 over all features that changed (as
+    /// `corrigible.loop.Learner.detect` does).
+    fn beta_hat(
+        fs: &FeatureSet,
+        xi: &Trajectory,
+        u_h: &[f64],
+        d: &Deformation,
+        index: usize,
+    ) -> (f64, Correction) {
+        let xi_h = d.apply(xi, u_h, index).unwrap();
+        let (pr, ph) = (fs.phi(xi).unwrap(), fs.phi(&xi_h).unwrap());
+        let changed: Vec<usize> = (0..fs.len()).filter(|&i| (ph[i] - pr[i]).abs() > 1e-3).collect();
+        let c = if changed.is_empty() {
+            optimal_correction(
+                fs,
+                xi,
+                &pr,
+                d,
+                index,
+                &(0..fs.len()).collect::<Vec<_>>(),
+                &Default::default(),
+            )
+            .unwrap()
+        } else {
+            let target: Vec<f64> = changed.iter().map(|&i| ph[i]).collect();
+            optimal_correction(fs, xi, &target, d, index, &changed, &Default::default()).unwrap()
+        };
+        assert!(c.converged(), "{c:?}");
+        (
+            confidence(u_h, &c.u, &ConfidenceOptions::default()).unwrap().beta,
+            c,
+        )
+    }
+
+    #[test]
+    fn shift_moves_every_end_effector_by_delta_and_keeps_orientation() {
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let robot = fs.robot();
+        let o = IkOptions::default();
+        for d in [
+            delta(),
+            Vector3::new(0.0, 0.0, 0.1),
+            Vector3::new(-0.05, 0.02, -0.03),
+        ] {
+            let s = shift_trajectory(robot, &xi, &d, &o).unwrap();
+            assert!(s.reachable(), "{:?}", s.unreachable);
+            assert_eq!(s.xi.n_waypoints(), T);
+            for t in 0..T {
+                let before = robot.ee_pose(xi.waypoint(t)).unwrap();
+                let after = robot.ee_pose(s.xi.waypoint(t)).unwrap();
+                let moved = after.translation.vector - before.translation.vector;
+                assert!(
+                    (moved - d).norm() < o.position_tolerance,
+                    "waypoint {t}: moved {moved}"
+                );
+                assert!(after.rotation.angle_to(&before.rotation) < o.orientation_tolerance);
+                for (v, (lo, hi)) in s.xi.waypoint(t).iter().zip(robot.joint_limits()) {
+                    assert!(v >= lo && v <= hi);
+                }
+            }
+            assert!(s.max_position_error < o.position_tolerance);
+            assert!(s.max_orientation_error < o.orientation_tolerance);
+            // Continuity: consecutive shifted waypoints stay about as close as the originals.
+            let step = norm(
+                &xi.waypoint(1)
+                    .iter()
+                    .zip(xi.waypoint(0))
+                    .map(|(a, b)| a - b)
+                    .collect::<Vec<_>>(),
+            );
+            for t in 1..T {
+                let d: Vec<f64> =
+                    s.xi.waypoint(t)
+                        .iter()
+                        .zip(s.xi.waypoint(t - 1))
+                        .map(|(a, b)| a - b)
+                        .collect();
+                assert!(
+                    norm(&d) < 3.0 * step + 0.05,
+                    "jump of {} rad at waypoint {t}",
+                    norm(&d)
+                );
+            }
+        }
+        // A zero shift returns the trajectory (IK converges at its seed).
+        let s = shift_trajectory(robot, &xi, &Vector3::zeros(), &o).unwrap();
+        assert_eq!(s.xi, xi);
+    }
+
+    #[test]
+    fn shift_reports_unreachable_waypoints() {
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let robot = fs.robot();
+        let s = shift_trajectory(robot, &xi, &Vector3::new(3.0, 0.0, 0.0), &IkOptions::default()).unwrap();
+        assert_eq!(s.unreachable, (0..T).collect::<Vec<_>>());
+        assert!(!s.reachable());
+        // The best iterate reaches toward the target (Panda reach is about 0.85 m).
+        assert!(
+            s.max_position_error > 2.0 && s.max_position_error < 3.0,
+            "{}",
+            s.max_position_error
+        );
+        for q in s.xi.waypoints() {
+            for (v, (lo, hi)) in q.iter().zip(robot.joint_limits()) {
+                assert!(v >= lo && v <= hi);
+            }
+        }
+        let p0 = robot.ee_pose(xi.waypoint(0)).unwrap().translation.vector;
+        let p1 = robot.ee_pose(s.xi.waypoint(0)).unwrap().translation.vector;
+        assert!(
+            p1.x > p0.x + 0.1,
+            "the best iterate did not move toward the target: {p0} -> {p1}"
+        );
+    }
+
+    #[test]
+    fn shift_rejects_bad_input() {
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let robot = fs.robot();
+        let o = IkOptions::default();
+        let bad = Vector3::new(f64::NAN, 0.0, 0.0);
+        assert!(matches!(
+            shift_trajectory(robot, &xi, &bad, &o),
+            Err(Error::NonFinite { arg: "delta" })
+        ));
+        let far = Vector3::new(1e4, 0.0, 0.0);
+        assert!(matches!(
+            shift_trajectory(robot, &xi, &far, &o),
+            Err(Error::Value { arg: "delta", .. })
+        ));
+        let narrow = Trajectory::new(3, 2, vec![0.0; 6]).unwrap();
+        assert!(matches!(
+            shift_trajectory(robot, &narrow, &delta(), &o),
+            Err(Error::Shape { .. })
+        ));
+        let bad_opts = IkOptions {
+            position_tolerance: -1.0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            shift_trajectory(robot, &xi, &delta(), &bad_opts),
+            Err(Error::Value { .. })
+        ));
+    }
+
+    /// The paper's experiment: the human pushes the cup away from the laptop's
+    /// new position. Without the shift no feature explains it; with Delta the
+    /// laptop feature does and the vase feature does not.
+    #[test]
+    fn the_laptop_feature_explains_the_push_once_shifted() {
+        let (fs, test, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let robot = fs.robot();
+        let d = Deformation::windowed(T, 0.05, 5).unwrap();
+        let index = closest(robot, &xi, LAPTOP_TEST, d.last_index());
+        let u_h = away_push(robot, &xi, &d, index, LAPTOP_TEST, 5.0);
+
+        let (beta_plain, _) = beta_hat(&fs, &xi, &u_h, &d, index);
+        let diag = diagnose(&fs, &xi, &u_h, &d, index, &delta(), &DiagnosisOptions::default()).unwrap();
+        assert!(
+            diag.reachable(),
+            "{:?} {:?}",
+            diag.unreachable_r,
+            diag.unreachable_h
+        );
+        assert!(diag.max_position_error < 1e-5);
+        let laptop = diag.feature("laptop").unwrap();
+        let vase = diag.feature("vase").unwrap();
+        eprintln!(
+            "index {index}, ||u_H|| = {:.3}, beta-hat {beta_plain:.4}\n{laptop:?}\n{vase:?}",
+            norm(&u_h)
+        );
+        // Phi table like the paper's: small where the trajectories are, larger shifted.
+        assert!(laptop.phi_r < 0.5 && laptop.phi_r_shifted > 5.0 * laptop.phi_r.max(0.1));
+        assert!(
+            laptop.phi_h_shifted < laptop.phi_r_shifted,
+            "the push moves away from the laptop"
+        );
+        assert!(vase.phi_r_shifted < 1e-2 && vase.phi_h_shifted < 1e-2);
+        assert_eq!(vase.u_star.norm(), 0.0);
+        assert!(laptop.u_star.converged() && laptop.u_star.residual < 1e-8);
+        assert!(
+            laptop.beta > 20.0 * vase.beta,
+            "laptop {} vs vase {}",
+            laptop.beta,
+            vase.beta
+        );
+        assert!(laptop.beta > 10.0 && vase.beta < 0.5);
+        assert!(beta_plain < 0.5, "unshifted beta-hat {beta_plain}");
+        // u* of the laptop is nearly the push itself.
+        assert!(laptop.u_star.norm() > 0.9 * norm(&u_h));
+
+        // Realign the laptop feature to the laptop's new position: now beta-hat is large.
+        let realigned = realign(&fs, &[0], "laptop", LAPTOP_TEST).unwrap();
+        assert_eq!(realigned.object_names(), ["laptop", "vase", "laptop@laptop"]);
+        let (beta_after, c) = beta_hat(&realigned, &xi, &u_h, &d, index);
+        eprintln!("beta-hat after realign {beta_after:.4}, ||u*|| = {:.4}", c.norm());
+        assert!(beta_after > 10.0 && beta_after > 20.0 * beta_plain);
+        // And the realigned feature is the one the human has (laptop at its test position).
+        let (a, b) = (realigned.phi(&xi).unwrap(), test.phi(&xi).unwrap());
+        assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12);
+    }
+
+    /// A push the features cannot explain even shifted: the laptop beside the
+    /// path at the cup's height, and a push straight up (for a height feature
+    /// the robot lacks).
+    #[test]
+    fn a_height_push_is_explained_by_no_feature() {
+        let test_pos = [0.47, 0.56, 0.215];
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], test_pos);
+        let robot = fs.robot();
+        let d = Deformation::windowed(T, 0.05, 5).unwrap();
+        let index = closest(robot, &xi, test_pos, d.last_index());
+        let u_h = push(robot, xi.waypoint(index), Vector3::new(0.0, 0.0, 5.0));
+        // Trained beside the path's shifted image, at the same height.
+        let shift = Vector3::new(0.08, -0.46, 0.0);
+        let train_pos: [f64; 3] = (Vector3::from(test_pos) + shift).into();
+        let mut fs = fs;
+        fs.set_object("laptop", train_pos).unwrap();
+        let diag = diagnose(&fs, &xi, &u_h, &d, index, &shift, &DiagnosisOptions::default()).unwrap();
+        assert!(diag.reachable());
+        for f in &diag.features {
+            eprintln!("{f:?}");
+            assert!(f.u_star.converged(), "{f:?}");
+            assert!(f.beta < 0.5, "{}: beta {}", f.name, f.beta);
+        }
+        // Realigning the laptop does not help either: the laptop feature cannot explain it.
+        let realigned = realign(&fs, &[0], "laptop", test_pos).unwrap();
+        let (beta_after, _) = beta_hat(&realigned, &xi, &u_h, &d, index);
+        eprintln!("beta-hat after realign {beta_after:.4}");
+        assert!(beta_after < 0.5, "{beta_after}");
+    }
+
+    #[test]
+    fn unconverged_u_star_gives_zero_beta_and_keeps_its_status() {
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let robot = fs.robot();
+        let d = Deformation::windowed(T, 0.05, 5).unwrap();
+        let index = closest(robot, &xi, LAPTOP_TEST, d.last_index());
+        let p = robot.ee_pose(xi.waypoint(index)).unwrap().translation.vector;
+        let u_h = push(
+            robot,
+            xi.waypoint(index),
+            (p - Vector3::from(LAPTOP_TEST)).normalize() * 10.0,
+        );
+        let opts = DiagnosisOptions {
+            correction: CorrectionOptions {
+                max_iterations: 0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let diag = diagnose(&fs, &xi, &u_h, &d, index, &delta(), &opts).unwrap();
+        let laptop = diag.feature("laptop").unwrap();
+        assert_eq!(laptop.u_star.status, Status::MaxIterations);
+        assert_eq!(laptop.beta, 0.0);
+        assert_eq!(laptop.beta_kind, None);
+        // The vase needed no solve.
+        let vase = diag.feature("vase").unwrap();
+        assert!(vase.u_star.converged() && vase.beta > 0.0 && vase.beta_kind.is_some());
+    }
+
+    #[test]
+    fn diagnose_rejects_bad_input() {
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let d = Deformation::windowed(T, 0.05, 5).unwrap();
+        let o = DiagnosisOptions::default();
+        let u = [1.0; 7];
+        assert!(matches!(
+            diagnose(&fs, &xi, &[0.0; 7], &d, 6, &delta(), &o),
+            Err(Error::Value { arg: "u_h", .. })
+        ));
+        assert!(matches!(
+            diagnose(&fs, &xi, &[1.0; 6], &d, 6, &delta(), &o),
+            Err(Error::Shape { .. })
+        ));
+        assert!(diagnose(&fs, &xi, &u, &d, 19, &delta(), &o).is_err());
+        let nan = Vector3::new(0.0, f64::NAN, 0.0);
+        assert!(matches!(
+            diagnose(&fs, &xi, &u, &d, 6, &nan, &o),
+            Err(Error::NonFinite { .. })
+        ));
+        let bad = DiagnosisOptions {
+            feature_tolerance: -1.0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            diagnose(&fs, &xi, &u, &d, 6, &delta(), &bad),
+            Err(Error::Value {
+                arg: "feature_tolerance",
+                ..
+            })
+        ));
+        let d10 = Deformation::windowed(10, 0.05, 5).unwrap();
+        assert!(matches!(
+            diagnose(&fs, &xi, &u, &d10, 1, &delta(), &o),
+            Err(Error::Shape { .. })
+        ));
+    }
+
+    /// phi~(xi) = phi(xi + Delta): the realigned feature where the object
+    /// stands now equals the trained one on the shifted trajectory.
+    #[test]
+    fn realigned_feature_equals_the_old_one_on_the_shifted_trajectory() {
+        let robot = panda();
+        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        // A second feature on the laptop, trained with it too, which is not realigned.
+        let fs = FeatureSet::new(
+            robot.clone(),
+            vec![
+                fs.features()[0].clone(),
+                fs.features()[1].clone(),
+                Feature::proximity("laptop_wide", "laptop", 0.3, true),
+                Feature::height("height", 0.0, 0.5),
+            ],
+            vec![("laptop".into(), LAPTOP_TRAIN), ("vase".into(), VASE)],
+        )
+        .unwrap();
+        let realigned = realign(&fs, &[0], "laptop", LAPTOP_TEST).unwrap();
+        assert_eq!(realigned.names(), fs.names());
+        let shifted = shift_trajectory(&robot, &xi, &delta(), &IkOptions::default()).unwrap();
+        assert!(shifted.reachable());
+        let new = realigned.waypoint_values(&xi).unwrap();
+        let old_shifted = fs.waypoint_values(&shifted.xi).unwrap();
+        let old = fs.waypoint_values(&xi).unwrap();
+        let m = fs.len();
+        for t in 0..T {
+            let (a, b) = (new[t * m], old_shifted[t * m]);
+            // |d phi / d p| <= 1 / (sigma sqrt(e)) ~ 4 per metre; IK is within 1e-5 m.
+            assert!((a - b).abs() < 1e-4, "waypoint {t}: {a} vs {b}");
+            for k in 1..m {
+                assert_eq!(new[t * m + k], old[t * m + k], "feature {k} must not change");
+            }
+        }
+        // The near-the-new-position value is large, the old one small.
+        let phi_new = realigned.phi(&xi).unwrap()[0];
+        let phi_old = fs.phi(&xi).unwrap()[0];
+        assert!(phi_new > 5.0 * phi_old, "{phi_new} vs {phi_old}");
+
+        // Realigning again moves the private object, not a new copy of it.
+        let again = realign(&realigned, &[0], "laptop@laptop", [0.4, 0.3, 0.1]).unwrap();
+        assert_eq!(again.object_names(), realigned.object_names());
+        assert_eq!(again.objects()[2], Vector3::new(0.4, 0.3, 0.1));
+        assert_eq!(again.objects()[0], Vector3::from(LAPTOP_TRAIN));
+    }
+
+    #[test]
+    fn realign_errors_are_honest() {
+        let robot = panda();
+        let (fs, _, _) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let p = LAPTOP_TEST;
+        assert!(matches!(
+            realign(&fs, &[0], "desk", p),
+            Err(Error::UnknownName { kind: "object", .. })
+        ));
+        assert!(matches!(
+            realign(&fs, &[], "laptop", p),
+            Err(Error::Value { arg: "features", .. })
+        ));
+        assert!(matches!(
+            realign(&fs, &[5], "laptop", p),
+            Err(Error::Value { arg: "features", .. })
+        ));
+        match realign(&fs, &[1], "laptop", p) {
+            Err(Error::Value { problem, .. }) => assert!(problem.contains("'vase'"), "{problem}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            realign(&fs, &[0], "laptop", [f64::NAN, 0.0, 0.0]),
+            Err(Error::NonFinite { .. })
+        ));
+        let dim = crate::features::raw_state_dim(7, 1);
+        let learned = FeatureSet::new(
+            robot.clone(),
+            vec![Feature::learned("mlp", Mlp::random(&[dim, 8, 1], 3))],
+            vec![("laptop".into(), LAPTOP_TRAIN)],
+        )
+        .unwrap();
+        match realign(&learned, &[0], "laptop", p) {
+            Err(Error::Value { problem, .. }) => {
+                assert!(
+                    problem.contains("learned") && problem.contains("not built yet"),
+                    "{problem}"
+                )
+            }
+            other => panic!("{other:?}"),
+        }
+        let mixed = FeatureSet::new(
+            robot.clone(),
+            vec![
+                Feature::proximity("laptop", "laptop", 0.15, false),
+                Feature::learned("mlp", Mlp::random(&[dim, 8, 1], 3)),
+            ],
+            vec![("laptop".into(), LAPTOP_TRAIN)],
+        )
+        .unwrap();
+        assert!(matches!(
+            realign(&mixed, &[0], "laptop", p),
+            Err(Error::Value { .. })
+        ));
+        let height = FeatureSet::new(
+            robot,
+            vec![Feature::height("h", 0.0, 0.5)],
+            vec![("laptop".into(), LAPTOP_TRAIN)],
+        )
+        .unwrap();
+        assert!(matches!(
+            realign(&height, &[0], "laptop", p),
+            Err(Error::Value { .. })
+        ));
+        // The private name taken by another object.
+        let clash = FeatureSet::new(
+            panda(),
+            vec![Feature::proximity("laptop", "laptop", 0.15, false)],
+            vec![
+                ("laptop".into(), LAPTOP_TRAIN),
+                ("laptop@laptop".into(), LAPTOP_TEST),
+            ],
+        )
+        .unwrap();
+        assert!(matches!(
+            realign(&clash, &[0], "laptop", p),
+            Err(Error::Value { arg: "object", .. })
+        ));
+    }
+}
