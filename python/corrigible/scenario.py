@@ -153,6 +153,27 @@ class _Table:
             raise self._fail(key, "must be finite")
         return a
 
+    def numbers(self, key: str, default: Any = ...) -> np.ndarray | None:
+        """A list of finite numbers of any length (a joint configuration)."""
+        if key not in self.data and default is not ...:
+            self.seen.add(key)
+            return default
+        v = self.get(key, list)
+        if not v or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise self._fail(key, f"must be a non-empty list of numbers, got {v!r}")
+        a = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise self._fail(key, "must be finite")
+        return a
+
+    def weights(self, key: str) -> dict[str, float]:
+        """A table {feature name: finite number}."""
+        v = self.get(key, dict, {})
+        for n, w in v.items():
+            if not isinstance(w, (int, float)) or isinstance(w, bool) or not np.isfinite(w):
+                raise self._fail(f"{key}.{n}", f"must be a finite number, got {w!r}")
+        return {n: float(w) for n, w in v.items()}
+
     def table(self, key: str, default: Any = ...) -> _Table:
         self.seen.add(key)
         if key not in self.data:
@@ -199,16 +220,14 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     robot = top.table("robot")
     urdf = robot.get("urdf", str, "franka_panda/panda.urdf")
     ee_link = robot.get("ee_link", str, "panda_grasptarget")
-    start, start_q = robot.vector("start", 3, None), robot.get("start_q", list, None)
-    goal, goal_q = robot.vector("goal", 3, None), robot.get("goal_q", list, None)
+    start, start_q = robot.vector("start", 3, None), robot.numbers("start_q", None)
+    goal, goal_q = robot.vector("goal", 3, None), robot.numbers("goal_q", None)
     for a, b, what in ((start, start_q, "start"), (goal, goal_q, "goal")):
         if (a is None) == (b is None):
             raise ScenarioError(
                 f"{source}: robot: give exactly one of '{what}' (EE position) "
                 f"or '{what}_q' (joint configuration)"
             )
-    start_q = None if start_q is None else np.asarray(start_q, dtype=float)
-    goal_q = None if goal_q is None else np.asarray(goal_q, dtype=float)
     orientation = robot.get(
         "orientation",
         str,
@@ -305,12 +324,12 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         features.append(FeatureSpec(fname, kind, list(objs), params))
     feature_names = [f.name for f in features]
 
-    def names_known(what: str, names: list, pool: list) -> list:
+    def names_known(what: str, names: list, pool: list, where: str = "[[features]]") -> list:
         for n in names:
             if n not in pool:
                 raise ScenarioError(
                     f"{source}: {what} names feature '{n}', which is not among "
-                    f"[[features]] ({', '.join(pool) or 'none'})"
+                    f"{where} ({', '.join(map(str, pool)) or 'none'})"
                 )
         return names
 
@@ -329,15 +348,18 @@ def parse(text: str, source: str = "<string>") -> Scenario:
             "features in the training layout)"
         ),
     )
-    ltheta = learner.get("theta", dict, {})
-    names_known("learner.theta", list(ltheta), learner_features)
+    twice = sorted({n for n in learner_features if learner_features.count(n) > 1})
+    if twice:
+        raise ScenarioError(f"{source}: learner.features lists feature '{twice[0]}' twice")
+    ltheta = learner.weights("theta")
+    names_known("learner.theta", list(ltheta), learner_features, "learner.features")
     learner_theta = {n: float(ltheta.get(n, 1.0)) for n in learner_features}
     alpha = learner.get("alpha", float, 0.5, check=_positive)
     learner_effort = learner.get("effort", float, None, check=_positive)
     learner.done()
 
     human = top.table("human", default={})
-    htheta = human.get("theta", dict, {})
+    htheta = human.weights("theta")
     names_known("human.theta", list(htheta), feature_names)
     human_theta = {n: float(htheta.get(n, 0.0)) for n in feature_names}
     effort = human.get("effort", float, 1.0, check=_positive)
