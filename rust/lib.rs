@@ -1,6 +1,7 @@
 pub mod confidence;
 pub mod correction;
 pub mod deformation;
+pub mod diagnosis;
 pub mod error;
 pub mod features;
 pub mod human;
@@ -11,5 +12,6 @@ pub mod planner;
 mod python;
 #[cfg(test)]
 mod test_support;
+pub mod training;
 pub mod trajectory;
 pub mod update;

@@ -1,7 +1,8 @@
 """Type stubs for the native module corrigible._core (Rust, PyO3)."""
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from os import PathLike
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -80,6 +81,9 @@ class Feature:
     def name(self) -> str: ...
     @property
     def kind(self) -> str: ...
+    @property
+    def objects(self) -> list[str]:
+        """Names of the objects the feature refers to."""
 
 class FeatureSet:
     def __init__(
@@ -253,3 +257,105 @@ def trajectory_cost(
     feature_set: FeatureSet, theta: ArrayLike, xi: ArrayLike, smoothness: float = 1.0
 ) -> tuple[float, float, float]:
     """(total, feature, smoothness) cost of xi (T, dof)."""
+
+# ---------------------------------------------------------------- Algorithm 2: diagnosis
+
+def shift_trajectory(robot: Robot, xi: ArrayLike, delta: ArrayLike) -> tuple[F64, list[int]]:
+    """xi + delta: each end-effector position moved by delta (3,), orientation kept (IK,
+    within joint limits). Returns (xi_shifted (T, dof), unreachable waypoint indices); an
+    unreachable waypoint holds a best-effort configuration that misses its pose."""
+
+class FeatureDiagnosis:
+    """One feature's diagnosis: values where the trajectories are and shifted by delta,
+    u*_Delta (eq. 13) and beta_Delta (eq. 12)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def phi_r(self) -> float:
+        """Phi_i(xi_R)."""
+    @property
+    def phi_h(self) -> float:
+        """Phi_i(xi_H)."""
+    @property
+    def phi_r_shifted(self) -> float:
+        """Phi_i(xi_R + delta)."""
+    @property
+    def phi_h_shifted(self) -> float:
+        """Phi_i(xi_H + delta)."""
+    @property
+    def u_star(self) -> Correction:
+        """u*_Delta with its status; zero (converged) for a feature that changed by at most
+        feature_tolerance."""
+    @property
+    def beta(self) -> float:
+        """beta_Delta; 0.0 when u* did not converge."""
+    @property
+    def beta_kind(self) -> str:
+        """'finite', 'capped', 'excess', or 'unsolved (<status>)'."""
+
+class Diagnosis:
+    """Result of :func:`diagnose`. When `reachable` is False the shifted values come from
+    best-effort waypoints listed in unreachable_r / unreachable_h."""
+
+    @property
+    def delta(self) -> F64: ...
+    @property
+    def features(self) -> list[FeatureDiagnosis]: ...
+    @property
+    def betas(self) -> dict[str, float]: ...
+    @property
+    def unreachable_r(self) -> list[int]: ...
+    @property
+    def unreachable_h(self) -> list[int]: ...
+    @property
+    def reachable(self) -> bool: ...
+    @property
+    def max_position_error(self) -> float: ...
+    @property
+    def xi_r_shifted(self) -> F64: ...
+    @property
+    def xi_h_shifted(self) -> F64: ...
+
+def diagnose(
+    feature_set: FeatureSet,
+    xi_r: ArrayLike,
+    u_h: ArrayLike,
+    deformation: Deformation,
+    index: int,
+    delta: ArrayLike,
+    *,
+    lam: float = 1.0,
+    k: float | None = None,
+    feature_tolerance: float = 1e-3,
+) -> Diagnosis:
+    """Per feature (one at a time), u*_Delta = argmin ||u||^2 s.t.
+    Phi_i(xi_R + delta + deform(u)) = Phi_i(xi_H + delta), and beta_Delta."""
+def realign(
+    feature_set: FeatureSet, features: Sequence[str], object: str, new_position: ArrayLike
+) -> FeatureSet:
+    """A new FeatureSet where each named proximity feature of `object` refers to its own
+    copy "<object>@<feature>" at new_position (eq. 14); other features unchanged.
+    Learned features raise ParameterError (the shifted-state wrapper is not built)."""
+
+# ---------------------------------------------------------------- learned features (FERL)
+
+def train_feature(
+    name: str,
+    traces: Sequence[ArrayLike],
+    *,
+    hidden: Sequence[int] = (64, 64),
+    epochs: int = 100,
+    learning_rate: float = 1e-3,
+    weight_decay: float = 1e-3,
+    batch_size: int = 32,
+    seed: int = 0,
+    equal_ends: bool = True,
+    progress: Callable[[int, float], object] | None = None,
+) -> tuple[Feature, dict[str, Any]]:
+    """Learn a feature from traces (list of (L_i, D) raw states, each from HIGH to LOW
+    feature value). Returns (learned Feature normalised to [0, 1] over the training states,
+    {"losses": (epochs,) F64, "pairs": int, "epochs": int}). progress(epoch, loss) is
+    called after every epoch (epoch from 1)."""
+def raw_states(robot: Robot, qs: ArrayLike, objects: dict[str, ArrayLike] | None = None) -> F64:
+    """(N, D) raw states [q, p_ee, R_ee row-major, objects in dict order] of qs (N, dof)."""

@@ -47,7 +47,9 @@ def _run(args: argparse.Namespace) -> int:
             f"scenario '{scenario.name}': {'PyBullet GUI' if args.gui else 'headless'}"
             + ("" if not args.no_sim else ", no simulation (exact pushes)")
         )
-    result = run_scenario(scenario, simulate=not args.no_sim, gui=args.gui, progress=say)
+    result = run_scenario(
+        scenario, simulate=not args.no_sim, gui=args.gui, repair=not args.no_repair, progress=say
+    )
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
     else:
@@ -69,22 +71,33 @@ def _demo(args: argparse.Namespace) -> int:
         scenario = load(name)
         if say:
             say(f"scenario '{scenario.name}' ...")
-        results[name] = (scenario, run_scenario(scenario, simulate=not args.no_sim, progress=say))
+        results[name] = (
+            scenario,
+            run_scenario(scenario, simulate=not args.no_sim, repair=True, progress=say),
+        )
     if args.json:
         print(json.dumps({n: r.to_json() for n, (_, r) in results.items()}, indent=2))
         return 0
     for scenario, result in results.values():
         print(format_report(scenario, result))
         print()
-    print(f"{'scenario':<18} {'beta-hat':>9} {'Gamma':>7} {'true cost before':>17} {'after':>8}")
+    print(
+        f"{'scenario':<18} {'beta-hat':>9} {'decision':>11} {'repaired':>16} {'beta after':>11}"
+        f" {'true cost':>10} {'after':>8}"
+    )
     for name, (_, r) in results.items():
         c = r.corrections[0] if r.corrections else None
-        beta = f"{c.beta:9.4g}" if c else f"{'-':>9}"
-        gamma = f"{c.gamma:7.3f}" if c else f"{'-':>7}"
-        print(f"{name:<18} {beta} {gamma} {r.true_cost_before:17.4f} {r.true_cost_after:8.4f}")
-    print()
-    print("Algorithm 1 tells the three cases apart by beta-hat alone; repairing the misaligned and")
-    print("missing features (Algorithm 2) is not built yet.")
+        if c is None:
+            print(f"{name:<18} (no correction)")
+            continue
+        x = c.extra
+        fixed = ", ".join(x.get("realigned", []) + x.get("learned", [])) or "-"
+        after = x.get("beta_after")
+        print(
+            f"{name:<18} {x.get('beta_detected', c.beta):9.4g} {x.get('decision', '-'):>11} "
+            f"{fixed:>16} {after if after is None else format(after, '.4g'):>11} "
+            f"{r.true_cost_before:10.4f} {r.true_cost_after:8.4f}"
+        )
     return 0
 
 
@@ -108,6 +121,11 @@ def main(argv: list[str] | None = None) -> int:
         "--no-sim",
         action="store_true",
         help="skip PyBullet: use the human's exact push instead of sensed torques",
+    )
+    run.add_argument(
+        "--no-repair",
+        action="store_true",
+        help="Algorithm 1 only: no diagnosis, realignment or feature learning",
     )
     run.set_defaults(func=_run)
     demo = sub.add_parser("demo", help="the paper's experiment on the bundled scenarios (headless)")

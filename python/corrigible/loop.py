@@ -149,8 +149,9 @@ class Learner:
         # A feature the push left unchanged (to `feature_tolerance`) needs no
         # correction: u* need not reproduce a 1e-9 wobble of a far-away feature
         # (which could take an absurd u along its vanishing gradient).
-        changed = [n for n, a, b in zip(fs.names, phi_r, phi_h)
-                   if abs(b - a) > self.feature_tolerance]
+        changed = [
+            n for n, a, b in zip(fs.names, phi_r, phi_h) if abs(b - a) > self.feature_tolerance
+        ]
         if changed:
             target = [b for n, b in zip(fs.names, phi_h) if n in changed]
             c = optimal_correction(fs, xi_r, target, self.deformation, index, changed)
@@ -233,6 +234,7 @@ def algorithm1(
     theta0 = learner.theta_dict()
     cost0 = float(human.true_cost(xi))
     records: list[CorrectionRecord] = []
+    history: list = []  # (xi_R, u_H, index) of every push, for replay after learning a feature
     for i in range(corrections):
         index = human.choose_index(xi, learner.deformation)
         push = human.correct(xi, learner.deformation, index=index)
@@ -246,11 +248,23 @@ def algorithm1(
             f"beta-hat = {d.beta:.4g}"
         )
         extra: dict = {}
-        if not d.explained and on_low_confidence is not None:
-            context = {"xi_r": xi, "start": start, "goal": goal, "extra": extra}
-            repaired = on_low_confidence(learner, d, context)
-            if repaired is not None:
-                d = repaired
+        if on_low_confidence is not None:
+            extra["beta_detected"] = d.beta
+            if d.explained:
+                extra["decision"] = "aligned"
+            else:
+                context = {
+                    "xi_r": xi,
+                    "start": start,
+                    "goal": goal,
+                    "extra": extra,
+                    "history": list(history),
+                }
+                repaired = on_low_confidence(learner, d, context)
+                if repaired is not None:
+                    d = repaired
+                    say(f"  repaired ({extra.get('decision')}): beta-hat now {d.beta:.4g}")
+        history.append((xi, u_h, index))
         before = learner.theta.copy()
         learner.theta, gamma = learner.update(d)
         cost_before = float(human.true_cost(xi))

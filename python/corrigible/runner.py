@@ -67,6 +67,8 @@ def run_scenario(
     simulate: bool = True,
     gui: bool = False,
     on_low_confidence: LowConfidenceHook | None = None,
+    repair: bool = False,
+    policy=None,
     progress: Callable[[str], None] | None = None,
 ) -> RunResult:
     """Algorithm 1 on a scenario. With `simulate`, each plan is executed in
@@ -79,6 +81,20 @@ def run_scenario(
     learner = make_learner(scenario, robot)
     human = make_human(scenario, robot, rng)
     scene = make_scene(scenario, gui=gui) if simulate else None
+    if repair and on_low_confidence is None:
+        from .repair import Repairer, Teacher
+
+        # Algorithm 2: the robot sees where the objects are now; the simulated
+        # human teaches a missing feature when asked.
+        def trained(epoch, loss):
+            if epoch % 20 == 0:
+                say(f"  training the new feature: epoch {epoch}, loss {loss:.4f}")
+
+        on_low_confidence = Repairer(
+            scenario.positions("test"),
+            policy=policy,
+            teacher=Teacher(human, robot, progress=trained),
+        )
     execute = None
     if scene is not None:
 
@@ -105,6 +121,7 @@ def run_scenario(
     finally:
         if scene is not None:
             scene.close()
+    result.extra["learner"] = {"features": learner.names, "theta": learner.theta_dict()}
     result.extra["scenario"] = {
         "name": scenario.name,
         "source": scenario.source,
@@ -141,6 +158,7 @@ def format_report(scenario: Scenario, result: RunResult) -> str:
                 f"  {n:<10} {c.phi_r[n]:>10.4f} {c.phi_h[n]:>10.4f}  "
                 f"{c.theta_before[n]:>12.4f} -> {c.theta_after[n]:.4f}"
             )
+        out.extend(_diagnosis_lines(c.extra))
         out.append(
             f"  true cost of the plan: {c.true_cost_before:.4f} -> {c.true_cost_after:.4f}"
             f"   (replan {c.plan_status})"
@@ -152,3 +170,44 @@ def format_report(scenario: Scenario, result: RunResult) -> str:
         f"true cost: {result.true_cost_before:.4f} before, {result.true_cost_after:.4f} after"
     )
     return "\n".join(out)
+
+
+def _diagnosis_lines(extra: dict) -> list[str]:
+    """Algorithm 2's part of a correction's report, when it ran."""
+    if "decision" not in extra:
+        return []
+    out = [
+        f"  decision: {extra['decision']}"
+        + (
+            f" (beta-hat as detected {extra['beta_detected']:.4g})"
+            if "beta_detected" in extra
+            else ""
+        )
+    ]
+    diag = extra.get("diagnosis")
+    if diag and diag.get("features"):
+        out.append(
+            f"  moved object: {diag['moved_object']}, Delta = {np.round(diag['delta'], 3).tolist()}"
+        )
+        out.append(
+            f"  {'feature':<10} {'Phi(xi_R+D)':>12} {'Phi(xi_H+D)':>12} {'||u*_D||':>9} "
+            f"{'beta_Delta':>11}  explains"
+        )
+        for f in diag["features"]:
+            out.append(
+                f"  {f['name']:<10} {f['phi_r_shifted']:>12.4f} {f['phi_h_shifted']:>12.4f} "
+                f"{f['u_star_norm']:>9.4f} {f['beta_delta']:>11.4g}  "
+                f"{'yes' if f['explains'] else 'no'}"
+            )
+        if diag.get("unreachable_waypoints"):
+            out.append(f"  waypoints IK could not shift: {diag['unreachable_waypoints']}")
+    if extra.get("realigned"):
+        out.append(f"  realigned: {', '.join(extra['realigned'])}")
+    if extra.get("learned"):
+        out.append(
+            f"  learned: {', '.join(extra['learned'])} (taught: {extra.get('taught_feature')},"
+            f" final training loss {extra.get('training_loss', float('nan')):.4f})"
+        )
+    if extra.get("beta_after") is not None:
+        out.append(f"  beta-hat after the repair: {extra['beta_after']:.4g}")
+    return out

@@ -332,6 +332,15 @@ impl PyFeature {
         self.inner.name.clone()
     }
 
+    /// Names of the objects the feature refers to.
+    #[getter]
+    fn objects(&self) -> Vec<String> {
+        match &self.inner.kind {
+            FeatureKind::Proximity { object, .. } => vec![object.clone()],
+            _ => Vec::new(),
+        }
+    }
+
     #[getter]
     fn kind(&self) -> &'static str {
         match self.inner.kind {
@@ -492,7 +501,7 @@ impl PyFeatureSet {
 /// is an answer; `check()` raises ConvergenceError otherwise.
 #[pyclass(module = "corrigible", name = "Correction", frozen)]
 pub struct PyCorrection {
-    inner: correction::Correction,
+    pub(crate) inner: correction::Correction,
 }
 
 #[pymethods]

@@ -4,8 +4,10 @@
 
 mod convert;
 mod core;
+mod diagnosis;
 mod human;
 mod planner;
+mod training;
 
 use pyo3::prelude::*;
 
@@ -14,5 +16,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     core::register(m)?;
     planner::register(m)?;
     human::register(m)?;
+    training::register(m)?;
+    diagnosis::register(m)?;
     Ok(())
 }

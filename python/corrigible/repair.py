@@ -1,0 +1,246 @@
+"""Algorithm 2 of the paper: diagnose and correct a misaligned representation.
+
+When Algorithm 1's beta-hat says a push is not explained, the robot asks, for
+each object that moved since training: if the features had moved with the
+object (Delta = o_train - o_now), would one of them explain the push? It
+shifts xi_R and xi_H by Delta (inverse kinematics, orientation kept), solves
+the shifted optimal correction one feature at a time (Assumption 1), and
+reads the confidence beta_Delta of each feature. Features that explain it are
+tied to the moved object and realigned (eq. 14); if none does, the feature is
+missing and is learned from the human's traces (FERL). Either way u* and
+beta-hat are recomputed from the same push before the weights are updated.
+
+Which betas "explain" is the policy's call (:class:`AlignmentPolicy`), from the
+relevance model P(E | beta), not a constant in this file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._core import RelevanceModel
+
+
+@dataclass
+class AlignmentPolicy:
+    """How the robot decides.
+
+    threshold: P(E = 1 | beta) at or above which a beta counts as explaining.
+    risk: "normal" uses `threshold`; "strict" (safety-critical use) demands
+        `strict_threshold` before tying a feature to a moved object.
+    max_tied: how many features may be tied to one moved object (None: any).
+    relevance: the P(beta | E) model; None uses the learner's.
+    """
+
+    threshold: float = 0.5
+    risk: str = "normal"
+    strict_threshold: float = 0.9
+    max_tied: int | None = None
+    relevance: RelevanceModel | None = None
+
+    def __post_init__(self):
+        if self.risk not in ("normal", "strict"):
+            from .errors import ParameterError
+
+            raise ParameterError(f"risk: must be 'normal' or 'strict', got '{self.risk}'")
+
+    def level(self) -> float:
+        return self.strict_threshold if self.risk == "strict" else self.threshold
+
+    def explains(self, beta: float, model: RelevanceModel) -> bool:
+        return (self.relevance or model).p_relevant(beta) >= self.level()
+
+
+@dataclass
+class FeatureVerdict:
+    name: str
+    beta_delta: float
+    beta_kind: str
+    explains: bool
+    phi_r_shifted: float
+    phi_h_shifted: float
+    u_star_norm: float
+    u_star_status: str
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Repair:
+    decision: str  # "misaligned" | "missing"
+    moved_object: str | None
+    delta: list | None
+    features: list[FeatureVerdict] = field(default_factory=list)
+    realigned: list[str] = field(default_factory=list)
+    learned: list[str] = field(default_factory=list)
+    beta_after: float | None = None
+    unreachable: list[int] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {
+            "decision": self.decision,
+            "diagnosis": {
+                "moved_object": self.moved_object,
+                "delta": self.delta,
+                "features": [f.to_json() for f in self.features],
+                "unreachable_waypoints": self.unreachable,
+            },
+            "realigned": self.realigned,
+            "learned": self.learned,
+            "beta_after": self.beta_after,
+        }
+
+
+def moved_objects(feature_set, objects_now: dict, tolerance: float = 1e-6) -> dict:
+    """{name: (o_train, o_now)} for the learner's objects that are elsewhere now."""
+    out = {}
+    for name, o_train in feature_set.objects.items():
+        base = name.split("@", 1)[0]  # realigned copies are named "object@feature"
+        if "@" in name or base not in objects_now:
+            continue
+        o_now = np.asarray(objects_now[base], dtype=float)
+        if np.linalg.norm(o_now - o_train) > tolerance:
+            out[name] = (np.asarray(o_train, float), o_now)
+    return out
+
+
+@dataclass
+class Teacher:
+    """Who answers the robot's request for feature traces (FERL): here the
+    simulated human, teaching the true feature that drove its push most."""
+
+    human: object  # a SimulatedHuman
+    robot: object  # the Robot
+    n_traces: int = 10
+    n_steps: int = 25
+    epochs: int = 100
+    hidden: tuple = (64, 64)
+    seed: int = 0
+    progress: object = None  # callable(epoch, loss) or None
+
+    def feature_to_teach(self, xi_r, xi_h) -> str:
+        """The true feature whose weighted change the push made largest."""
+        fs = self.human.feature_set
+        change = np.abs(self.human.theta * (fs.phi(xi_h) - fs.phi(xi_r)))
+        return fs.names[int(np.argmax(change))]
+
+
+class Repairer:
+    """Algorithm 2 as the `on_low_confidence` hook of :func:`corrigible.loop.algorithm1`.
+
+    objects_now: where the robot now sees each object ({name: (3,)}).
+    teacher: asked for traces when no feature explains the push; None leaves a
+        missing feature unrepaired (the update then goes ahead with the low beta).
+    """
+
+    def __init__(
+        self,
+        objects_now: dict,
+        policy: AlignmentPolicy | None = None,
+        teacher: Teacher | None = None,
+        feature_tolerance: float = 1e-3,
+    ):
+        self.objects_now = {k: np.asarray(v, float) for k, v in objects_now.items()}
+        self.policy = policy or AlignmentPolicy()
+        self.teacher = teacher
+        self.feature_tolerance = feature_tolerance
+        self.learned_count = 0
+
+    def __call__(self, learner, detection, context):
+        from ._core import diagnose, realign
+
+        xi_r = context["xi_r"]
+        model = learner.relevance
+        result = Repair(decision="missing", moved_object=None, delta=None)
+        fs = learner.feature_set
+        for obj, (o_train, o_now) in moved_objects(fs, self.objects_now).items():
+            delta = o_train - o_now
+            diag = diagnose(
+                fs,
+                xi_r,
+                detection.u_h,
+                learner.deformation,
+                detection.index,
+                delta,
+                lam=learner.effort,
+                k=learner.k,
+                feature_tolerance=self.feature_tolerance,
+            )
+            verdicts = []
+            for f in diag.features:
+                solved = not f.beta_kind.startswith("unsolved")
+                verdicts.append(
+                    FeatureVerdict(
+                        name=f.name,
+                        beta_delta=float(f.beta),
+                        beta_kind=f.beta_kind,
+                        explains=solved and self.policy.explains(f.beta, model),
+                        phi_r_shifted=float(f.phi_r_shifted),
+                        phi_h_shifted=float(f.phi_h_shifted),
+                        u_star_norm=float(f.u_star.norm),
+                        u_star_status=f.u_star.status,
+                    )
+                )
+            tied = sorted((v for v in verdicts if v.explains), key=lambda v: -v.beta_delta)
+            if self.policy.max_tied is not None:
+                tied = tied[: self.policy.max_tied]
+            # Only features that refer to this object can be moved with it.
+            movable = [v.name for v in tied if _refers_to(fs, v.name, obj)]
+            if result.moved_object is None or movable:
+                result.moved_object, result.delta = obj, [float(x) for x in delta]
+                result.features = verdicts
+                result.unreachable = sorted(set(diag.unreachable_r) | set(diag.unreachable_h))
+            if movable:
+                fs = realign(fs, movable, obj, list(o_now))
+                result.realigned += movable
+        if result.realigned:
+            result.decision = "misaligned"
+            learner.feature_set = fs
+        elif self.teacher is not None:
+            self._learn(learner, detection, context, result)
+        context["extra"].update(result.to_json())
+        if result.decision == "missing" and not result.learned:
+            return None
+        repaired = learner.detect(xi_r, detection.u_h, detection.index)
+        result.beta_after = repaired.beta
+        context["extra"]["beta_after"] = repaired.beta
+        return repaired
+
+    def _learn(self, learner, detection, context, result: Repair) -> None:
+        from ._core import raw_states, train_feature
+
+        t = self.teacher
+        xi_r = context["xi_r"]
+        xi_h = learner.deformation.apply(xi_r, detection.u_h, detection.index)
+        taught = t.feature_to_teach(xi_r, xi_h)
+        traces = t.human.feature_traces(
+            taught, t.n_traces, t.n_steps, t.robot, xi_r[detection.index]
+        )
+        objects = learner.feature_set.objects
+        states = [raw_states(t.robot, tr, objects) for tr in traces]
+        self.learned_count += 1
+        name = f"learned_{self.learned_count}"
+        feature, report = train_feature(
+            name, states, hidden=t.hidden, epochs=t.epochs, seed=t.seed, progress=t.progress
+        )
+        learner.feature_set = learner.feature_set.with_feature(feature)
+        # The new weight starts at 0; the stored corrections are replayed.
+        learner.theta = np.append(learner.theta, 0.0)
+        for past_xi, past_u, past_index in context.get("history", []):
+            d = learner.detect(past_xi, past_u, past_index)
+            learner.theta, _ = learner.update(d)
+        result.learned.append(name)
+        context["extra"]["taught_feature"] = taught
+        context["extra"]["training_loss"] = float(report["losses"][-1])
+
+
+def _refers_to(fs, feature_name: str, obj: str) -> bool:
+    """Whether a feature of the set is tied to `obj` (proximity features name
+    theirs; a realigned copy is named 'obj@feature')."""
+    for f in fs.features:
+        if f.name == feature_name:
+            return bool(set(f.objects) & {obj, f"{obj}@{feature_name}"})
+    return False
