@@ -18,7 +18,7 @@ const N_TRACES: usize = 10;
 const TRACE_LEN: usize = 20;
 
 fn dim() -> usize {
-    raw_state_dim(7, 2)
+    raw_state_dim(2)
 }
 
 /// Random walks in the raw-state space (the values do not change the cost of

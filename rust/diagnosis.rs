@@ -25,7 +25,7 @@ use crate::confidence::{confidence, ConfidenceKind, ConfidenceOptions};
 use crate::correction::{optimal_correction, Correction, CorrectionOptions, Status};
 use crate::deformation::Deformation;
 use crate::error::{check_finite, Error, Result};
-use crate::features::{Feature, FeatureKind, FeatureSet};
+use crate::features::{Feature, FeatureSet};
 use crate::kinematics::{Frames, IkOptions, Robot};
 use crate::trajectory::Trajectory;
 use nalgebra::{Isometry3, Matrix6, Matrix6xX, Vector3, Vector6};
@@ -496,30 +496,20 @@ pub fn diagnose(
     })
 }
 
-/// Realignment (eq. 14), `phi~_i(R~, o~) = phi_i(R, o - Delta)`, for analytic
-/// proximity features: a new FeatureSet (same robot) in which each feature of
-/// `features` (indices into `fs`) refers to its own private copy of `object`,
-/// named `"<object>@<feature>"` and placed at `new_position`; every other
-/// feature, and every existing object, is unchanged. So a feature found to
-/// move with the object follows it, while other features tied to the same
-/// object in training stay put. Realigning an already realigned feature again
-/// (its object is `"<base>@<feature>"`) moves its private object.
-///
-/// For a proximity feature, `phi(xi + Delta)` with the object at `o` equals
-/// the feature at `xi` with the object at `o - Delta`, so `new_position` is
-/// the object's training position minus Delta, i.e. where it stands now.
+/// Realignment (eq. 14), `phi~_i(R~, o~) = phi_i(R, o - Delta)`: a new
+/// FeatureSet (same robot, same objects) in which each feature of `features`
+/// (indices into `fs`) is wrapped as `Feature::shifted(old, Delta)` with
+/// Delta = (training position of `object`) - `new_position`, i.e. the old
+/// feature evaluated with the end effector displaced by Delta. Near the new
+/// position the wrapped feature reads what the old one read near the training
+/// position, and the old feature stays inside the wrapper. Works for every
+/// per-waypoint feature, learned ones included (they read the task state).
 ///
 /// # Errors
 /// * [`Error::UnknownName`] if `object` is not an object of `fs`.
-/// * [`Error::Value`] if `features` is empty or out of range, if a listed
-///   feature is a proximity feature of another object, or is not a proximity
-///   feature: a learned feature (or a height, upright or efficiency one) would
-///   need the shifted-state wrapper `phi(R, o - Delta)` evaluated through a
-///   shifted robot state, which is not built yet. Also if the set holds a
-///   learned feature at all: it reads every object position, so adding an
-///   object would change its input.
-/// * [`Error::Value`] if the private name is already taken by another object,
-///   and the position errors of [`FeatureSet::new`].
+/// * [`Error::Value`] if `features` is empty or out of range, or names a
+///   trajectory-level feature (efficiency), and the position errors of
+///   [`FeatureSet::new`].
 pub fn realign(
     fs: &FeatureSet,
     features: &[usize],
@@ -527,13 +517,14 @@ pub fn realign(
     new_position: [f64; 3],
 ) -> Result<FeatureSet> {
     let names = fs.object_names();
-    if !names.iter().any(|n| n == object) {
+    let Some(k) = names.iter().position(|n| n == object) else {
         return Err(Error::UnknownName {
             kind: "object",
             name: object.into(),
             hint: format!(" (objects: {names:?})"),
         });
-    }
+    };
+    crate::error::check_finite("new_position", &new_position)?;
     if features.is_empty() {
         return Err(Error::Value {
             arg: "features",
@@ -546,97 +537,29 @@ pub fn realign(
             problem: format!("feature index {bad} out of range for {} features", fs.len()),
         });
     }
-    let wrapper = "realigning it needs the shifted-state wrapper phi~(R~, o~) = phi(R, o - Delta), \
-                   which is not built yet";
-    for &i in features {
-        let f = &fs.features()[i];
-        match &f.kind {
-            FeatureKind::Proximity { object: o, .. } if o == object => {}
-            FeatureKind::Proximity { object: o, .. } => {
-                return Err(Error::Value {
-                    arg: "features",
-                    problem: format!("feature '{}' refers to object '{o}', not '{object}'", f.name),
-                })
-            }
-            FeatureKind::Learned(_) => {
-                return Err(Error::Value {
-                    arg: "features",
-                    problem: format!("feature '{}' is learned: {wrapper}", f.name),
-                })
-            }
-            _ => {
-                return Err(Error::Value {
-                    arg: "features",
-                    problem: format!(
-                        "feature '{}' is not a proximity feature of '{object}': {wrapper}",
-                        f.name
-                    ),
-                })
-            }
-        }
-    }
-    if let Some(f) = fs
+    let delta = fs.objects()[k] - Vector3::from(new_position);
+    let out: Vec<Feature> = fs
         .features()
         .iter()
-        .find(|f| matches!(f.kind, FeatureKind::Learned(_)))
-    {
-        return Err(Error::Value {
-            arg: "features",
-            problem: format!(
-                "the set holds learned feature '{}', which reads every object position: a private \
-                 object would change its input; {wrapper}",
-                f.name
-            ),
-        });
-    }
-
-    let mut objects: Vec<(String, [f64; 3])> = names
+        .enumerate()
+        .map(|(i, f)| {
+            if features.contains(&i) {
+                // Realign to where the object is now: replace an earlier shift.
+                let trained = match &f.kind {
+                    crate::features::FeatureKind::Shifted { inner, .. } => (**inner).clone(),
+                    _ => f.clone(),
+                };
+                Feature::shifted(&f.name, trained, [delta.x, delta.y, delta.z])
+            } else {
+                f.clone()
+            }
+        })
+        .collect();
+    let objects = names
         .iter()
         .zip(fs.objects())
         .map(|(n, p)| (n.clone(), [p.x, p.y, p.z]))
         .collect();
-    let mut out: Vec<Feature> = fs.features().to_vec();
-    for (i, feature) in out.iter_mut().enumerate() {
-        if !features.contains(&i) {
-            continue;
-        }
-        let private = if object.ends_with(&format!("@{}", feature.name)) {
-            object.to_string()
-        } else {
-            format!("{object}@{}", feature.name)
-        };
-        if private == object {
-            // Already private: move it, unless an unlisted feature shares it.
-            if let Some(other) = fs.features().iter().enumerate().find(|(k, g)| {
-                !features.contains(k)
-                    && matches!(&g.kind, FeatureKind::Proximity { object: o, .. } if o == object)
-            }) {
-                return Err(Error::Value {
-                    arg: "object",
-                    problem: format!(
-                        "object '{object}' is also used by feature '{}', which is not realigned",
-                        other.1.name
-                    ),
-                });
-            }
-            let slot = objects
-                .iter_mut()
-                .find(|(n, _)| *n == private)
-                .expect("checked above");
-            slot.1 = new_position;
-        } else {
-            if names.contains(&private) {
-                return Err(Error::Value {
-                    arg: "object",
-                    problem: format!("the private object name '{private}' is already an object of the set"),
-                });
-            }
-            objects.push((private.clone(), new_position));
-        }
-        if let FeatureKind::Proximity { object: o, .. } = &mut feature.kind {
-            *o = private;
-        }
-    }
     FeatureSet::new(fs.robot().clone(), out, objects)
 }
 
@@ -938,7 +861,7 @@ mod tests {
 
         // Realign the laptop feature to the laptop's new position: now beta-hat is large.
         let realigned = realign(&fs, &[0], "laptop", LAPTOP_TEST).unwrap();
-        assert_eq!(realigned.object_names(), ["laptop", "vase", "laptop@laptop"]);
+        assert_eq!(realigned.object_names(), ["laptop", "vase"]);
         let (beta_after, c) = beta_hat(&realigned, &xi, &u_h, &d, index);
         eprintln!("beta-hat after realign {beta_after:.4}, ||u*|| = {:.4}", c.norm());
         assert!(beta_after > 10.0 && beta_after > 20.0 * beta_plain);
@@ -1083,11 +1006,40 @@ mod tests {
         let phi_old = fs.phi(&xi).unwrap()[0];
         assert!(phi_new > 5.0 * phi_old, "{phi_new} vs {phi_old}");
 
-        // Realigning again moves the private object, not a new copy of it.
-        let again = realign(&realigned, &[0], "laptop@laptop", [0.4, 0.3, 0.1]).unwrap();
-        assert_eq!(again.object_names(), realigned.object_names());
-        assert_eq!(again.objects()[2], Vector3::new(0.4, 0.3, 0.1));
-        assert_eq!(again.objects()[0], Vector3::from(LAPTOP_TRAIN));
+        // Realigning again replaces the shift: back at the training position
+        // the wrapped feature is the trained one.
+        let back = realign(&realigned, &[0], "laptop", LAPTOP_TRAIN).unwrap();
+        match &back.features()[0].kind {
+            crate::features::FeatureKind::Shifted { delta, .. } => assert_eq!(delta.norm(), 0.0),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(back.phi(&xi).unwrap(), fs.phi(&xi).unwrap());
+    }
+
+    /// A learned feature (a network on the task state) realigns the same way.
+    #[test]
+    fn a_learned_feature_realigns_through_the_wrapper() {
+        let robot = panda();
+        let (_, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
+        let dim = crate::features::raw_state_dim(1);
+        let fs = FeatureSet::new(
+            robot.clone(),
+            vec![Feature::learned("mlp", Mlp::random(&[dim, 8, 1], 3))],
+            vec![("laptop".into(), LAPTOP_TRAIN)],
+        )
+        .unwrap();
+        let realigned = realign(&fs, &[0], "laptop", LAPTOP_TEST).unwrap();
+        let shifted = shift_trajectory(&robot, &xi, &delta(), &IkOptions::default()).unwrap();
+        assert!(shifted.reachable());
+        let new = realigned.waypoint_values(&xi).unwrap();
+        let old = fs.waypoint_values(&shifted.xi).unwrap();
+        for t in 0..T {
+            // The network reads the EE pose: IK keeps it to 1e-5 m and 1e-4 rad.
+            assert!(
+                (new[t] - old[t]).abs() < 1e-3 * (1.0 + old[t].abs()),
+                "waypoint {t}"
+            );
+        }
     }
 
     #[test]
@@ -1107,66 +1059,20 @@ mod tests {
             realign(&fs, &[5], "laptop", p),
             Err(Error::Value { arg: "features", .. })
         ));
-        match realign(&fs, &[1], "laptop", p) {
-            Err(Error::Value { problem, .. }) => assert!(problem.contains("'vase'"), "{problem}"),
-            other => panic!("{other:?}"),
-        }
         assert!(matches!(
             realign(&fs, &[0], "laptop", [f64::NAN, 0.0, 0.0]),
             Err(Error::NonFinite { .. })
         ));
-        let dim = crate::features::raw_state_dim(7, 1);
-        let learned = FeatureSet::new(
-            robot.clone(),
-            vec![Feature::learned("mlp", Mlp::random(&[dim, 8, 1], 3))],
-            vec![("laptop".into(), LAPTOP_TRAIN)],
-        )
-        .unwrap();
-        match realign(&learned, &[0], "laptop", p) {
-            Err(Error::Value { problem, .. }) => {
-                assert!(
-                    problem.contains("learned") && problem.contains("not built yet"),
-                    "{problem}"
-                )
-            }
-            other => panic!("{other:?}"),
-        }
-        let mixed = FeatureSet::new(
-            robot.clone(),
-            vec![
-                Feature::proximity("laptop", "laptop", 0.15, false),
-                Feature::learned("mlp", Mlp::random(&[dim, 8, 1], 3)),
-            ],
-            vec![("laptop".into(), LAPTOP_TRAIN)],
-        )
-        .unwrap();
-        assert!(matches!(
-            realign(&mixed, &[0], "laptop", p),
-            Err(Error::Value { .. })
-        ));
-        let height = FeatureSet::new(
+        // A trajectory-level feature has no end effector to shift.
+        let eff = FeatureSet::new(
             robot,
-            vec![Feature::height("h", 0.0, 0.5)],
+            vec![Feature::efficiency("e", 1.0)],
             vec![("laptop".into(), LAPTOP_TRAIN)],
         )
         .unwrap();
         assert!(matches!(
-            realign(&height, &[0], "laptop", p),
+            realign(&eff, &[0], "laptop", p),
             Err(Error::Value { .. })
-        ));
-        // The private name taken by another object.
-        let clash = FeatureSet::new(
-            panda(),
-            vec![Feature::proximity("laptop", "laptop", 0.15, false)],
-            vec![
-                ("laptop".into(), LAPTOP_TRAIN),
-                ("laptop@laptop".into(), LAPTOP_TEST),
-            ],
-        )
-        .unwrap();
-        assert!(matches!(
-            realign(&clash, &[0], "laptop", p),
-            Err(Error::Value { arg: "object", .. })
         ));
     }
 }

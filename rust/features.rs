@@ -1,15 +1,21 @@
-//! Features: maps from one waypoint's state (joint configuration, end-effector
-//! pose, object positions) to [0, 1], with the gradient with respect to the
-//! joint configuration by the chain rule through the geometric Jacobian.
+//! Features: maps from one waypoint's state (end-effector pose, object
+//! positions; joint configuration for efficiency) to [0, 1], with the gradient
+//! with respect to the joint configuration by the chain rule through the
+//! geometric Jacobian.
 //!
 //! Phi(xi) sums a feature over the waypoints of a trajectory; `efficiency` is
 //! the one trajectory-level feature and sums over consecutive pairs instead.
+//!
+//! Every per-waypoint feature is a function of the end effector's task-space
+//! state, so a feature learned for one layout of the room can be realigned to
+//! another (the paper's eq. 14) by `Shifted`: the same feature evaluated with
+//! the end effector displaced by Delta.
 
 use crate::error::{check_finite, Error, Result};
 use crate::kinematics::{Frames, JointKind, Robot};
 use crate::mlp::{Mlp, MlpWorkspace};
 use crate::trajectory::Trajectory;
-use nalgebra::{DMatrix, Matrix6xX, Vector3};
+use nalgebra::{DMatrix, Matrix3, Matrix6xX, Vector3};
 
 /// What a feature measures. Values are in [0, 1]; larger means "more of it"
 /// (closer, higher, more tilted), so a positive weight makes it a cost.
@@ -32,8 +38,18 @@ pub enum FeatureKind {
     Upright { axis: Vector3<f64> },
     /// 1 - exp(-||q_{t+1} - q_t||^2 / scale) per pair of consecutive waypoints.
     Efficiency { scale: f64 },
-    /// A small network on the raw state [q, p_ee, R_ee (row-major), objects].
+    /// exp(-d^2 / (2 sigma^2)), d the distance from the end effector to the
+    /// segment between two objects: a feature tied to several objects.
+    Between { objects: [String; 2], sigma: f64 },
+    /// A small network on the task state [p_ee, R_ee (row-major), objects].
     Learned(Mlp),
+    /// `inner` evaluated with the end effector displaced by `delta`:
+    /// phi~(x) = phi(x + Delta), the realignment of eq. (14) for an object that
+    /// moved by -Delta (Delta = o_train - o_now).
+    Shifted {
+        inner: Box<Feature>,
+        delta: Vector3<f64>,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -70,6 +86,39 @@ impl Feature {
     pub fn learned(name: &str, mlp: Mlp) -> Self {
         Self::named(name, FeatureKind::Learned(mlp))
     }
+    pub fn between(name: &str, a: &str, b: &str, sigma: f64) -> Self {
+        Self::named(
+            name,
+            FeatureKind::Between {
+                objects: [a.into(), b.into()],
+                sigma,
+            },
+        )
+    }
+    /// `inner` realigned by `delta` (see `FeatureKind::Shifted`); shifting a
+    /// shifted feature adds the displacements.
+    pub fn shifted(name: &str, inner: Feature, delta: [f64; 3]) -> Self {
+        let delta = Vector3::from(delta);
+        match inner.kind {
+            FeatureKind::Shifted { inner, delta: d0 } => Self::named(
+                name,
+                FeatureKind::Shifted {
+                    inner,
+                    delta: d0 + delta,
+                },
+            ),
+            kind => Self::named(
+                name,
+                FeatureKind::Shifted {
+                    inner: Box::new(Feature {
+                        name: inner.name,
+                        kind,
+                    }),
+                    delta,
+                },
+            ),
+        }
+    }
     fn named(name: &str, kind: FeatureKind) -> Self {
         Self {
             name: name.into(),
@@ -103,7 +152,49 @@ impl Feature {
             }
             FeatureKind::Upright { axis } => positive("axis", axis.norm()),
             FeatureKind::Efficiency { scale } => positive("scale", *scale),
+            FeatureKind::Between { objects, sigma } => {
+                if objects[0] == objects[1] {
+                    return Err(Error::Value {
+                        arg: "objects",
+                        problem: format!("feature '{}': needs two different objects", self.name),
+                    });
+                }
+                positive("sigma", *sigma)
+            }
             FeatureKind::Learned(_) => Ok(()),
+            FeatureKind::Shifted { inner, delta } => {
+                check_position("delta", delta.as_slice())?;
+                if inner.is_segment() {
+                    return Err(Error::Value {
+                        arg: "features",
+                        problem: format!(
+                            "feature '{}': a trajectory-level feature ({}) cannot be shifted",
+                            self.name, inner.name
+                        ),
+                    });
+                }
+                inner.validate()
+            }
+        }
+    }
+
+    /// The object names this feature refers to, in order (learned features
+    /// read every object and list none).
+    pub fn object_names(&self) -> Vec<&str> {
+        match &self.kind {
+            FeatureKind::Proximity { object, .. } => vec![object.as_str()],
+            FeatureKind::Between { objects, .. } => vec![objects[0].as_str(), objects[1].as_str()],
+            FeatureKind::Shifted { inner, .. } => inner.object_names(),
+            _ => Vec::new(),
+        }
+    }
+
+    /// The network inside a learned (or shifted learned) feature.
+    fn mlp(&self) -> Option<&Mlp> {
+        match &self.kind {
+            FeatureKind::Learned(m) => Some(m),
+            FeatureKind::Shifted { inner, .. } => inner.mlp(),
+            _ => None,
         }
     }
 }
@@ -120,9 +211,10 @@ fn check_position(arg: &'static str, p: &[f64]) -> Result<()> {
     Ok(())
 }
 
-/// Length of the raw state a learned feature reads.
-pub fn raw_state_dim(dof: usize, n_objects: usize) -> usize {
-    dof + 3 + 9 + 3 * n_objects
+/// Length of the task state a learned feature reads: EE position, EE
+/// rotation (row-major), then each object's position.
+pub fn raw_state_dim(n_objects: usize) -> usize {
+    3 + 9 + 3 * n_objects
 }
 
 /// A robot, its features and the objects they refer to: evaluates Phi and its
@@ -133,8 +225,8 @@ pub struct FeatureSet {
     features: Vec<Feature>,
     object_names: Vec<String>,
     objects: Vec<Vector3<f64>>,
-    /// For each feature, the index of its object (proximity only).
-    object_of: Vec<Option<usize>>,
+    /// For each feature, the indices of the objects it refers to.
+    object_of: Vec<Vec<usize>>,
 }
 
 /// Preallocated buffers for evaluation; one per thread.
@@ -172,33 +264,27 @@ impl FeatureSet {
                 });
             }
             seen.push(&f.name);
-            object_of.push(match &f.kind {
-                FeatureKind::Proximity { object, .. } => Some(
-                    object_names
-                        .iter()
-                        .position(|n| n == object)
-                        .ok_or_else(|| Error::UnknownName {
-                            kind: "object",
-                            name: object.clone(),
-                            hint: format!(" (feature '{}'; objects: {:?})", f.name, object_names),
-                        })?,
-                ),
-                FeatureKind::Learned(mlp) => {
-                    let want = raw_state_dim(robot.dof(), object_names.len());
-                    if mlp.input_dim() != want {
-                        return Err(Error::Shape {
-                            arg: "features",
-                            expected: format!(
-                                "learned feature '{}' to take the {want}-value raw state",
-                                f.name
-                            ),
-                            got: format!("{} inputs", mlp.input_dim()),
-                        });
+            let mut indices = Vec::new();
+            for object in f.object_names() {
+                indices.push(object_names.iter().position(|n| n == object).ok_or_else(|| {
+                    Error::UnknownName {
+                        kind: "object",
+                        name: object.into(),
+                        hint: format!(" (feature '{}'; objects: {:?})", f.name, object_names),
                     }
-                    None
+                })?);
+            }
+            object_of.push(indices);
+            if let Some(mlp) = f.mlp() {
+                let want = raw_state_dim(object_names.len());
+                if mlp.input_dim() != want {
+                    return Err(Error::Shape {
+                        arg: "features",
+                        expected: format!("learned feature '{}' to take the {want}-value task state", f.name),
+                        got: format!("{} inputs", mlp.input_dim()),
+                    });
                 }
-                _ => None,
-            });
+            }
         }
         Ok(Self {
             robot,
@@ -260,7 +346,7 @@ impl FeatureSet {
 
     pub fn new_workspace(&self) -> Workspace {
         let dof = self.robot.dof();
-        let n_state = raw_state_dim(dof, self.objects.len());
+        let n_state = raw_state_dim(self.objects.len());
         Workspace {
             frames: self.robot.new_frames(),
             jac: Matrix6xX::zeros(dof),
@@ -269,10 +355,7 @@ impl FeatureSet {
             mlp: self
                 .features
                 .iter()
-                .map(|f| match &f.kind {
-                    FeatureKind::Learned(m) => Some(m.new_workspace()),
-                    _ => None,
-                })
+                .map(|f| f.mlp().map(Mlp::new_workspace))
                 .collect(),
         }
     }
@@ -305,89 +388,120 @@ impl FeatureSet {
             return;
         }
         self.robot.forward(q, &mut ws.frames);
-        let want_grad = grad.is_some();
-        if want_grad {
+        if grad.is_some() {
             ws.frames.jacobian_into(&self.robot, &mut ws.jac);
         }
         let ee = *ws.frames.ee();
         let p = ee.translation.vector;
-        let rot = ee.rotation.to_rotation_matrix();
+        let rot = *ee.rotation.to_rotation_matrix().matrix();
         for (k, &i) in subset.iter().enumerate() {
             let f = &self.features[i];
             if f.is_segment() {
                 continue;
             }
             let row = grad.as_deref_mut().map(|g| &mut g[k * dof..(k + 1) * dof]);
-            phi[k] += match &f.kind {
-                FeatureKind::Proximity { sigma, planar, .. } => {
-                    let o = self.objects[self.object_of[i].expect("resolved in new")];
-                    let mut d = p - o;
-                    if *planar {
-                        d.z = 0.0;
-                    }
-                    let value = (-d.norm_squared() / (2.0 * sigma * sigma)).exp();
-                    if let Some(row) = row {
-                        // d phi / d p = -phi d / sigma^2, then through the linear Jacobian.
-                        let dp = d * (-value / (sigma * sigma));
-                        linear_chain(&ws.jac, &dp, row);
-                    }
-                    value
-                }
-                FeatureKind::Height { table_z, range } => {
-                    let value = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
-                    if let Some(row) = row {
-                        let slope = 4.0 * value * (1.0 - value) / range;
-                        linear_chain(&ws.jac, &Vector3::new(0.0, 0.0, slope), row);
-                    }
-                    value
-                }
-                FeatureKind::Upright { axis } => {
-                    let a = rot * axis.normalize();
-                    if let Some(row) = row {
-                        // d a / d q_j = w_j x a, so d phi / d q_j = -((w_j x a) . z) / 2.
-                        for (j, r) in row.iter_mut().enumerate() {
-                            let w = Vector3::new(ws.jac[(3, j)], ws.jac[(4, j)], ws.jac[(5, j)]);
-                            *r = -0.5 * w.cross(&a).z;
-                        }
-                    }
-                    0.5 * (1.0 - a.z)
-                }
-                FeatureKind::Learned(mlp) => {
-                    let st = &mut ws.state;
-                    st[..dof].copy_from_slice(q);
-                    st[dof..dof + 3].copy_from_slice(p.as_slice());
-                    for a in 0..3 {
-                        for b in 0..3 {
-                            st[dof + 3 + 3 * a + b] = rot[(a, b)];
-                        }
-                    }
-                    for (m, o) in self.objects.iter().enumerate() {
-                        st[dof + 12 + 3 * m..dof + 15 + 3 * m].copy_from_slice(o.as_slice());
-                    }
-                    let mws = ws.mlp[i].as_mut().expect("workspace made for learned feature");
-                    let value = mlp.value_and_grad(&ws.state, &mut ws.state_grad, mws);
-                    if let Some(row) = row {
-                        let g = &ws.state_grad;
-                        let gp = Vector3::new(g[dof], g[dof + 1], g[dof + 2]);
-                        for j in 0..dof {
-                            let lin = ws.jac[(0, j)] * gp.x + ws.jac[(1, j)] * gp.y + ws.jac[(2, j)] * gp.z;
-                            // d R / d q_j = [w_j]x R.
-                            let w = Vector3::new(ws.jac[(3, j)], ws.jac[(4, j)], ws.jac[(5, j)]);
-                            let mut dr = 0.0;
-                            for b in 0..3 {
-                                let col = Vector3::new(rot[(0, b)], rot[(1, b)], rot[(2, b)]);
-                                let dcol = w.cross(&col);
-                                for a in 0..3 {
-                                    dr += g[dof + 3 + 3 * a + b] * dcol[a];
-                                }
-                            }
-                            row[j] = g[j] + lin + dr;
-                        }
-                    }
-                    value
-                }
-                FeatureKind::Efficiency { .. } => unreachable!("skipped above"),
+            let mut bufs = PointBuffers {
+                state: &mut ws.state,
+                state_grad: &mut ws.state_grad,
+                mlp: ws.mlp[i].as_mut(),
             };
+            phi[k] += self.point_value(&f.kind, &self.object_of[i], &p, &rot, &ws.jac, &mut bufs, row);
+        }
+    }
+
+    /// One per-waypoint feature at end-effector position `p` and rotation
+    /// `rot`; with `row`, also its gradient in q through `jac` (the Jacobian
+    /// at the real configuration: a shift moves p rigidly, so dp/dq is the same).
+    #[allow(clippy::too_many_arguments)]
+    fn point_value(
+        &self,
+        kind: &FeatureKind,
+        objs: &[usize],
+        p: &Vector3<f64>,
+        rot: &Matrix3<f64>,
+        jac: &Matrix6xX<f64>,
+        bufs: &mut PointBuffers<'_>,
+        row: Option<&mut [f64]>,
+    ) -> f64 {
+        let dof = jac.ncols();
+        match kind {
+            FeatureKind::Proximity { sigma, planar, .. } => {
+                let mut d = p - self.objects[objs[0]];
+                if *planar {
+                    d.z = 0.0;
+                }
+                let value = (-d.norm_squared() / (2.0 * sigma * sigma)).exp();
+                if let Some(row) = row {
+                    // d phi / d p = -phi d / sigma^2, then through the linear Jacobian.
+                    linear_chain(jac, &(d * (-value / (sigma * sigma))), row);
+                }
+                value
+            }
+            FeatureKind::Between { sigma, .. } => {
+                let (d, _) = to_segment(p, &self.objects[objs[0]], &self.objects[objs[1]]);
+                let value = (-d.norm_squared() / (2.0 * sigma * sigma)).exp();
+                if let Some(row) = row {
+                    // d |p - c(p)|^2 / dp = 2 (p - c) on the segment and at its ends.
+                    linear_chain(jac, &(d * (-value / (sigma * sigma))), row);
+                }
+                value
+            }
+            FeatureKind::Height { table_z, range } => {
+                let value = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
+                if let Some(row) = row {
+                    let slope = 4.0 * value * (1.0 - value) / range;
+                    linear_chain(jac, &Vector3::new(0.0, 0.0, slope), row);
+                }
+                value
+            }
+            FeatureKind::Upright { axis } => {
+                let a = rot * axis.normalize();
+                if let Some(row) = row {
+                    // d a / d q_j = w_j x a, so d phi / d q_j = -((w_j x a) . z) / 2.
+                    for (j, r) in row.iter_mut().enumerate() {
+                        *r = -0.5 * angular(jac, j).cross(&a).z;
+                    }
+                }
+                0.5 * (1.0 - a.z)
+            }
+            FeatureKind::Learned(mlp) => {
+                let st = &mut *bufs.state;
+                st[..3].copy_from_slice(p.as_slice());
+                for a in 0..3 {
+                    for b in 0..3 {
+                        st[3 + 3 * a + b] = rot[(a, b)];
+                    }
+                }
+                for (m, o) in self.objects.iter().enumerate() {
+                    st[12 + 3 * m..15 + 3 * m].copy_from_slice(o.as_slice());
+                }
+                let mws = bufs
+                    .mlp
+                    .as_deref_mut()
+                    .expect("workspace made for learned feature");
+                let value = mlp.value_and_grad(bufs.state, bufs.state_grad, mws);
+                if let Some(row) = row {
+                    let g = &*bufs.state_grad;
+                    let gp = Vector3::new(g[0], g[1], g[2]);
+                    for (j, r) in row.iter_mut().enumerate().take(dof) {
+                        // d R / d q_j = [w_j]x R.
+                        let w = angular(jac, j);
+                        let mut dr = 0.0;
+                        for b in 0..3 {
+                            let dcol = w.cross(&rot.column(b).into_owned());
+                            for a in 0..3 {
+                                dr += g[3 + 3 * a + b] * dcol[a];
+                            }
+                        }
+                        *r = linear(jac, j).dot(&gp) + dr;
+                    }
+                }
+                value
+            }
+            FeatureKind::Shifted { inner, delta } => {
+                self.point_value(&inner.kind, objs, &(p + delta), rot, jac, bufs, row)
+            }
+            FeatureKind::Efficiency { .. } => unreachable!("segment features are skipped"),
         }
     }
 
@@ -423,9 +537,7 @@ impl FeatureSet {
     /// (all but learned ones) and the arm is all revolute joints.
     pub fn has_hessian(&self, subset: &[usize]) -> bool {
         self.robot.joint_kinds().iter().all(|k| *k == JointKind::Revolute)
-            && subset
-                .iter()
-                .all(|&i| !matches!(self.features[i].kind, FeatureKind::Learned(_)))
+            && subset.iter().all(|&i| self.features[i].mlp().is_none())
     }
 
     /// Add sum_k weights[k] * Hess_q phi_k(q) over the per-waypoint features of
@@ -442,7 +554,6 @@ impl FeatureSet {
         ws: &mut Workspace,
         hess: &mut DMatrix<f64>,
     ) {
-        let dof = self.robot.dof();
         if subset.iter().all(|&i| self.features[i].is_segment()) {
             return;
         }
@@ -450,73 +561,89 @@ impl FeatureSet {
         ws.frames.jacobian_into(&self.robot, &mut ws.jac);
         let ee = *ws.frames.ee();
         let p = ee.translation.vector;
-        let rot = ee.rotation.to_rotation_matrix();
-        let jv = |j: usize| Vector3::new(ws.jac[(0, j)], ws.jac[(1, j)], ws.jac[(2, j)]);
-        let w = |j: usize| Vector3::new(ws.jac[(3, j)], ws.jac[(4, j)], ws.jac[(5, j)]);
-        // d^2 p / d q_i d q_j (i <= j), the only FK second derivative needed.
-        let p2 = |i: usize, j: usize| w(i.min(j)).cross(&jv(i.max(j)));
+        let rot = *ee.rotation.to_rotation_matrix().matrix();
         for (k, &f) in subset.iter().enumerate() {
-            let lam = weights[k];
-            if lam == 0.0 {
-                continue;
+            if weights[k] != 0.0 && !self.features[f].is_segment() {
+                let kind = &self.features[f].kind;
+                self.point_hessian(kind, &self.object_of[f], &p, &rot, &ws.jac, weights[k], hess);
             }
-            match &self.features[f].kind {
-                FeatureKind::Proximity { sigma, planar, .. } => {
-                    let o = self.objects[self.object_of[f].expect("resolved in new")];
-                    let mut d = p - o;
-                    if *planar {
-                        d.z = 0.0;
-                    }
-                    let s2 = sigma * sigma;
-                    let value = (-d.norm_squared() / (2.0 * s2)).exp();
-                    let gp = d * (-value / s2);
-                    // Hess_p phi = phi (d d^T / s^4 - I / s^2), z masked if planar.
-                    let mut a = (d * d.transpose()) * (value / (s2 * s2));
-                    for c in 0..3 {
-                        if !(*planar && c == 2) {
-                            a[(c, c)] -= value / s2;
-                        }
-                    }
-                    for i in 0..dof {
-                        let ai = a * jv(i);
-                        for j in i..dof {
-                            let h = lam * (ai.dot(&jv(j)) + gp.dot(&p2(i, j)));
-                            hess[(i, j)] += h;
-                            if i != j {
-                                hess[(j, i)] += h;
-                            }
-                        }
-                    }
-                }
-                FeatureKind::Height { table_z, range } => {
-                    let v = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
-                    let d1 = 4.0 * v * (1.0 - v) / range;
-                    let d2 = d1 * 4.0 * (1.0 - 2.0 * v) / range;
-                    for i in 0..dof {
-                        for j in i..dof {
-                            let h = lam * (d2 * jv(i).z * jv(j).z + d1 * p2(i, j).z);
-                            hess[(i, j)] += h;
-                            if i != j {
-                                hess[(j, i)] += h;
-                            }
-                        }
+        }
+    }
+
+    /// lam * Hess_q of one per-waypoint analytic feature, added to `hess`.
+    #[allow(clippy::too_many_arguments)]
+    fn point_hessian(
+        &self,
+        kind: &FeatureKind,
+        objs: &[usize],
+        p: &Vector3<f64>,
+        rot: &Matrix3<f64>,
+        jac: &Matrix6xX<f64>,
+        lam: f64,
+        hess: &mut DMatrix<f64>,
+    ) {
+        let dof = jac.ncols();
+        // d^2 p / d q_i d q_j (i <= j), the only FK second derivative needed.
+        let p2 = |i: usize, j: usize| angular(jac, i.min(j)).cross(&linear(jac, i.max(j)));
+        // lam (Jv^T A Jv + gp . d2p): the Hessian of a function of p with
+        // gradient gp and Hessian A in p.
+        let mut add_position_hessian = |gp: Vector3<f64>, a: Matrix3<f64>| {
+            for i in 0..dof {
+                let ai = a * linear(jac, i);
+                for j in i..dof {
+                    let h = lam * (ai.dot(&linear(jac, j)) + gp.dot(&p2(i, j)));
+                    hess[(i, j)] += h;
+                    if i != j {
+                        hess[(j, i)] += h;
                     }
                 }
-                FeatureKind::Upright { axis } => {
-                    let a = rot * axis.normalize();
-                    for i in 0..dof {
-                        for j in i..dof {
-                            let h = -0.5 * lam * w(i).cross(&w(j).cross(&a)).z;
-                            hess[(i, j)] += h;
-                            if i != j {
-                                hess[(j, i)] += h;
-                            }
-                        }
-                    }
-                }
-                FeatureKind::Efficiency { .. } => {}
-                FeatureKind::Learned(_) => unreachable!("has_hessian excludes learned features"),
             }
+        };
+        match kind {
+            FeatureKind::Proximity { sigma, planar, .. } => {
+                let mut d = p - self.objects[objs[0]];
+                let mut projector = Matrix3::identity();
+                if *planar {
+                    d.z = 0.0;
+                    projector[(2, 2)] = 0.0;
+                }
+                add_position_hessian(
+                    gaussian_gradient(&d, *sigma),
+                    gaussian_hessian(&d, &projector, *sigma),
+                );
+            }
+            FeatureKind::Between { sigma, .. } => {
+                let (d, projector) = to_segment(p, &self.objects[objs[0]], &self.objects[objs[1]]);
+                add_position_hessian(
+                    gaussian_gradient(&d, *sigma),
+                    gaussian_hessian(&d, &projector, *sigma),
+                );
+            }
+            FeatureKind::Height { table_z, range } => {
+                let v = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
+                let d1 = 4.0 * v * (1.0 - v) / range;
+                let d2 = d1 * 4.0 * (1.0 - 2.0 * v) / range;
+                let mut a = Matrix3::zeros();
+                a[(2, 2)] = d2;
+                add_position_hessian(Vector3::new(0.0, 0.0, d1), a);
+            }
+            FeatureKind::Upright { axis } => {
+                let a = rot * axis.normalize();
+                for i in 0..dof {
+                    for j in i..dof {
+                        let h = -0.5 * lam * angular(jac, i).cross(&angular(jac, j).cross(&a)).z;
+                        hess[(i, j)] += h;
+                        if i != j {
+                            hess[(j, i)] += h;
+                        }
+                    }
+                }
+            }
+            FeatureKind::Shifted { inner, delta } => {
+                self.point_hessian(&inner.kind, objs, &(p + delta), rot, jac, lam, hess)
+            }
+            FeatureKind::Efficiency { .. } => {}
+            FeatureKind::Learned(_) => unreachable!("has_hessian excludes learned features"),
         }
     }
 
@@ -634,6 +761,50 @@ impl FeatureSet {
     }
 }
 
+/// Buffers a learned feature evaluates into.
+struct PointBuffers<'a> {
+    state: &'a mut [f64],
+    state_grad: &'a mut [f64],
+    mlp: Option<&'a mut MlpWorkspace>,
+}
+
+fn linear(jac: &Matrix6xX<f64>, j: usize) -> Vector3<f64> {
+    Vector3::new(jac[(0, j)], jac[(1, j)], jac[(2, j)])
+}
+
+fn angular(jac: &Matrix6xX<f64>, j: usize) -> Vector3<f64> {
+    Vector3::new(jac[(3, j)], jac[(4, j)], jac[(5, j)])
+}
+
+/// p - c for the closest point c of the segment [a, b], and the projector P
+/// with Hess_p |p - c|^2 = 2 P (I - u u^T) inside the segment, I at its ends.
+fn to_segment(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+    let ab = b - a;
+    let len2 = ab.norm_squared();
+    let t = if len2 > 0.0 { (p - a).dot(&ab) / len2 } else { 0.0 };
+    if t <= 0.0 {
+        (p - a, Matrix3::identity())
+    } else if t >= 1.0 {
+        (p - b, Matrix3::identity())
+    } else {
+        let u = ab / len2.sqrt();
+        (p - (a + ab * t), Matrix3::identity() - u * u.transpose())
+    }
+}
+
+/// Gradient in p of exp(-|d|^2 / 2 s^2) where d = p - c(p) has Jacobian P.
+fn gaussian_gradient(d: &Vector3<f64>, sigma: f64) -> Vector3<f64> {
+    let s2 = sigma * sigma;
+    d * (-(-d.norm_squared() / (2.0 * s2)).exp() / s2)
+}
+
+/// Its Hessian in p: phi (d d^T / s^4 - P / s^2).
+fn gaussian_hessian(d: &Vector3<f64>, projector: &Matrix3<f64>, sigma: f64) -> Matrix3<f64> {
+    let s2 = sigma * sigma;
+    let value = (-d.norm_squared() / (2.0 * s2)).exp();
+    (d * d.transpose()) * (value / (s2 * s2)) - projector * (value / s2)
+}
+
 /// row = Jv^T dp: a Cartesian gradient pulled back to the joints.
 fn linear_chain(jac: &Matrix6xX<f64>, dp: &Vector3<f64>, row: &mut [f64]) {
     for (j, r) in row.iter_mut().enumerate() {
@@ -690,9 +861,11 @@ mod tests {
             .collect()
     }
 
+    /// Every kind: indices 0-5 as listed, then a multi-object feature and
+    /// shifted (realigned) copies of an analytic and a learned feature.
     fn all_kinds(robot: &Robot) -> FeatureSet {
-        let dof = robot.dof();
-        let mlp = Mlp::random(&[raw_state_dim(dof, 2), 16, 8, 1], 7);
+        let mlp = Mlp::random(&[raw_state_dim(2), 16, 8, 1], 7);
+        let shift = [0.05, -0.1, 0.02];
         FeatureSet::new(
             robot.clone(),
             vec![
@@ -701,7 +874,14 @@ mod tests {
                 Feature::height("table", -0.2, 1.5),
                 Feature::upright("cup", [1.0, 0.0, 0.0]),
                 Feature::efficiency("efficiency", 0.5),
-                Feature::learned("learned", mlp),
+                Feature::learned("learned", mlp.clone()),
+                Feature::between("between", "laptop", "vase", 0.2),
+                Feature::shifted(
+                    "laptop_moved",
+                    Feature::proximity("p", "laptop", 0.15, false),
+                    shift,
+                ),
+                Feature::shifted("learned_moved", Feature::learned("l", mlp), shift),
             ],
             vec![
                 ("laptop".into(), [0.45, 0.1, 0.2]),
@@ -709,6 +889,46 @@ mod tests {
             ],
         )
         .unwrap()
+    }
+
+    #[test]
+    fn shifted_and_between_match_their_closed_forms() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let mut ws = fs.new_workspace();
+        let p = robot.ee_pose(&PANDA_HOME).unwrap().translation.vector;
+        let mut phi = [0.0; 3];
+        fs.add_waypoint(&PANDA_HOME, &[6, 7, 0], &mut ws, &mut phi, None);
+        // Shifted: the proximity evaluated with the end effector moved by the shift.
+        let laptop = Vector3::new(0.45, 0.1, 0.2);
+        let shifted = p + Vector3::new(0.05, -0.1, 0.02);
+        assert!((phi[1] - (-(shifted - laptop).norm_squared() / (2.0 * 0.15 * 0.15)).exp()).abs() < 1e-14);
+        // Between: distance to the segment laptop-vase.
+        let vase = Vector3::new(0.3, -0.3, 0.1);
+        let ab = vase - laptop;
+        let t = ((p - laptop).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
+        let d2 = (p - (laptop + ab * t)).norm_squared();
+        assert!((phi[0] - (-d2 / (2.0 * 0.04)).exp()).abs() < 1e-14);
+        // Wrapping a wrapper adds the shifts; a segment feature cannot be shifted.
+        let twice = Feature::shifted(
+            "x",
+            Feature::shifted("y", Feature::height("h", 0.0, 1.0), [0.1, 0.0, 0.0]),
+            [0.0, 0.2, 0.0],
+        );
+        match twice.kind {
+            FeatureKind::Shifted { delta, .. } => assert_eq!(delta, Vector3::new(0.1, 0.2, 0.0)),
+            other => panic!("{other:?}"),
+        }
+        let bad = FeatureSet::new(
+            robot,
+            vec![Feature::shifted(
+                "e",
+                Feature::efficiency("e", 1.0),
+                [0.1, 0.0, 0.0],
+            )],
+            vec![],
+        );
+        assert!(matches!(bad, Err(Error::Value { .. })));
     }
 
     #[test]
@@ -799,11 +1019,10 @@ mod tests {
         let robot = panda();
         let fs = all_kinds(&robot);
         let subset: Vec<usize> = (0..fs.len())
-            .filter(|&i| {
-                !matches!(fs.features()[i].kind, FeatureKind::Learned(_)) && !fs.features()[i].is_segment()
-            })
+            .filter(|&i| fs.has_hessian(&[i]) && !fs.features()[i].is_segment())
             .collect();
-        assert!(fs.has_hessian(&subset) && !fs.has_hessian(&[5]));
+        assert_eq!(subset, vec![0, 1, 2, 3, 6, 7]);
+        assert!(!fs.has_hessian(&[5]) && !fs.has_hessian(&[8]));
         let m = subset.len();
         let dof = robot.dof();
         let mut ws = fs.new_workspace();

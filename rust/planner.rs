@@ -1154,9 +1154,8 @@ mod tests {
         let line = Trajectory::straight_line(&PANDA_HOME, &goal, 10).unwrap();
         let z = robot.ee_pose(line.waypoint(5)).unwrap().translation.vector.z;
         let clamped_height = |table_z: f64| {
-            let dof = robot.dof();
-            let mut w = nalgebra::DMatrix::zeros(1, crate::features::raw_state_dim(dof, 0));
-            w[(0, dof + 2)] = 1.0;
+            let mut w = nalgebra::DMatrix::zeros(1, crate::features::raw_state_dim(0));
+            w[(0, 2)] = 1.0; // the end effector's height
             let mut mlp =
                 crate::mlp::Mlp::new(vec![(w, nalgebra::DVector::from_element(1, -table_z))], 0.01).unwrap();
             mlp.set_normalization(0.0, 0.5).unwrap();

@@ -203,8 +203,8 @@ pub fn train_feature_until(
 
 /// The raw states a learned feature of a [`crate::features::FeatureSet`] on
 /// `robot` with objects `objects` (in the set's order) reads at each
-/// configuration of `qs`: `[q, p_ee, R_ee row-major, object positions]`, of
-/// length [`raw_state_dim`]`(dof, objects.len())`.
+/// configuration of `qs`: the task state `[p_ee, R_ee row-major, object
+/// positions]`, of length [`raw_state_dim`]`(objects.len())`.
 ///
 /// # Errors
 ///
@@ -230,8 +230,7 @@ pub fn raw_states(robot: &Robot, qs: &[Vec<f64>], objects: &[[f64; 3]]) -> Resul
             robot.forward(q, &mut frames);
             let ee = frames.ee();
             let rot = ee.rotation.to_rotation_matrix();
-            let mut s = Vec::with_capacity(raw_state_dim(dof, objects.len()));
-            s.extend_from_slice(q);
+            let mut s = Vec::with_capacity(raw_state_dim(objects.len()));
             s.extend_from_slice(ee.translation.vector.as_slice());
             for a in 0..3 {
                 for b in 0..3 {
@@ -1079,12 +1078,11 @@ mod tests {
         let pose = robot.ee_pose(&qs[3]).unwrap();
         let rot = pose.rotation.to_rotation_matrix();
         let s = &states[3];
-        assert_eq!(s.len(), raw_state_dim(dof, 2));
-        assert_eq!(&s[..dof], qs[3].as_slice());
-        assert_eq!(&s[dof..dof + 3], pose.translation.vector.as_slice());
-        assert_eq!(s[dof + 3 + 1], rot[(0, 1)]);
-        assert_eq!(s[dof + 3 + 5], rot[(1, 2)]);
-        assert_eq!(&s[dof + 12..], &[0.45, 0.1, 0.2, 0.3, -0.3, 0.1]);
+        assert_eq!(s.len(), raw_state_dim(2));
+        assert_eq!(&s[..3], pose.translation.vector.as_slice());
+        assert_eq!(s[3 + 1], rot[(0, 1)]);
+        assert_eq!(s[3 + 5], rot[(1, 2)]);
+        assert_eq!(&s[12..], &[0.45, 0.1, 0.2, 0.3, -0.3, 0.1]);
 
         // Train on two traces (one reversed) so the feature is not trivial, then
         // the FeatureSet's learned value at q (a 2-waypoint trajectory q, q

@@ -165,11 +165,11 @@ def test_realign_makes_the_old_feature_explain_the_push(laptop_case):
     realigned = corrigible.realign(fs, ["laptop"], "laptop", laptop.test)
     assert isinstance(realigned, corrigible.FeatureSet)
     assert realigned.names == fs.names
-    objects = realigned.objects
-    assert sorted(objects) == ["laptop", "laptop@laptop", "vase"]
-    np.testing.assert_allclose(objects["laptop@laptop"], laptop.test)
-    np.testing.assert_allclose(objects["laptop"], laptop.train)  # the trained object stays put
-    assert sorted(fs.objects) == ["laptop", "vase"]  # the input set is unchanged
+    # The old feature is wrapped, shifted by Delta; the objects stay where training saw them.
+    assert realigned.features[0].kind == "shifted"
+    np.testing.assert_allclose(realigned.features[0].shift, laptop.train - laptop.test)
+    np.testing.assert_allclose(realigned.objects["laptop"], laptop.train)
+    assert fs.features[0].kind == "proximity"  # the input set is unchanged
     # phi~(xi) = phi(xi + Delta), to IK precision.
     shifted, unreachable = corrigible.shift_trajectory(robot, xi_r, laptop.train - laptop.test)
     assert unreachable == []
@@ -194,10 +194,20 @@ def test_realign_only_moves_the_named_features(panda, xi):
     a, b = fs.waypoint_values(xi), new.waypoint_values(xi)
     np.testing.assert_array_equal(a[:, 1:], b[:, 1:])
     assert not np.allclose(a[:, 0], b[:, 0])
-    # Realigning the realigned feature again moves its private copy.
-    again = corrigible.realign(new, ["laptop"], "laptop@laptop", [0.3, 0.3, 0.2])
-    assert sorted(again.objects) == sorted(new.objects)
-    np.testing.assert_allclose(again.objects["laptop@laptop"], [0.3, 0.3, 0.2])
+    # Realigning the realigned feature again replaces its shift.
+    again = corrigible.realign(new, ["laptop"], "laptop", [0.3, 0.3, 0.2])
+    np.testing.assert_allclose(again.features[0].shift, [0.2, -0.3, 0.0])
+
+
+def test_a_learned_feature_realigns(panda, xi):
+    dim = F.raw_state_dim(1)
+    rng = np.random.default_rng(0)
+    layers = [(rng.normal(size=(8, dim)), np.zeros(8)), (rng.normal(size=(1, 8)), np.zeros(1))]
+    fs = corrigible.FeatureSet(panda, [F.Learned("mlp", layers)], {"laptop": [0.5, 0.0, 0.2]})
+    new = corrigible.realign(fs, ["mlp"], "laptop", [0.47, 0.03, 0.2])
+    shifted, unreachable = corrigible.shift_trajectory(panda, xi, [0.03, -0.03, 0.0])
+    assert unreachable == []
+    np.testing.assert_allclose(new.waypoint_values(xi), fs.waypoint_values(shifted), atol=1e-4)
 
 
 # ---------------------------------------------------------------- bad input
@@ -233,19 +243,12 @@ def test_bad_input_is_a_corrigible_error(panda, xi, feature_set):
         corrigible.realign(feature_set, ["lamp"], "laptop", good)
     with pytest.raises(UnknownNameError, match="desk"):
         corrigible.realign(feature_set, ["laptop"], "desk", good)
-    with pytest.raises(ParameterError, match="'vase'"):
-        # The vase feature is not the laptop's.
-        corrigible.realign(feature_set, ["vase"], "laptop", good)
     with pytest.raises(ShapeError, match="new_position"):
         corrigible.realign(feature_set, ["laptop"], "laptop", [0.1, 0.2])
     with pytest.raises(ParameterError):
         corrigible.realign(feature_set, [], "laptop", good)
 
-    dim = F.raw_state_dim(7, 1)
-    rng = np.random.default_rng(0)
-    layers = [(rng.normal(size=(8, dim)), np.zeros(8)), (rng.normal(size=(1, 8)), np.zeros(1))]
-    learned = corrigible.FeatureSet(panda, [F.Learned("mlp", layers)], {"laptop": good})
-    with pytest.raises(ParameterError, match="shifted-state wrapper") as err:
-        corrigible.realign(learned, ["mlp"], "laptop", good)
+    efficiency = corrigible.FeatureSet(panda, [F.Efficiency("e")], {"laptop": good})
+    with pytest.raises(ParameterError) as err:
+        corrigible.realign(efficiency, ["e"], "laptop", good)
     assert isinstance(err.value, corrigible.Error)
-    assert "learned" in str(err.value)

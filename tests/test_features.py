@@ -23,9 +23,9 @@ def numpy_mlp(x, layers, slope):
 
 
 def raw_state(robot, q, objects: dict):
-    """[q, p_ee, R_ee row-major, object positions in dict order]."""
+    """[p_ee, R_ee row-major, object positions in dict order]."""
     p, r = robot.ee_pose(q)
-    parts = [np.asarray(q, float), p, r.reshape(-1)]
+    parts = [p, r.reshape(-1)]
     parts += [np.asarray(v, float) for v in objects.values()]
     return np.concatenate(parts)
 
@@ -163,15 +163,15 @@ def test_efficiency_sums_over_consecutive_pairs(panda, xi):
 
 
 def test_raw_state_dim():
-    assert F.raw_state_dim(7, 2) == 7 + 3 + 9 + 6
-    assert F.raw_state_dim(7, 0) == 19
-    assert F.raw_state_dim(3, 4) == 3 + 12 + 12
+    assert F.raw_state_dim(2) == 3 + 9 + 6
+    assert F.raw_state_dim(0) == 12
+    assert F.raw_state_dim(4) == 12 + 12
 
 
 @pytest.mark.parametrize("slope", [0.01, 0.2])
 def test_learned_value_equals_numpy_forward_pass(panda, xi, objects, slope):
     rng = np.random.default_rng(4)
-    n_in = F.raw_state_dim(DOF, len(objects))
+    n_in = F.raw_state_dim(len(objects))
     layers = random_layers(rng, [n_in, 8, 6, 1])
     raws = [numpy_mlp(raw_state(panda, q, objects), layers, slope) for q in xi]
     # A range that keeps every waypoint inside (0, 1): no clamping.
@@ -188,7 +188,7 @@ def test_learned_value_equals_numpy_forward_pass(panda, xi, objects, slope):
 
 def test_learned_output_is_clamped_to_unit_interval(panda, xi, objects):
     rng = np.random.default_rng(5)
-    n_in = F.raw_state_dim(DOF, len(objects))
+    n_in = F.raw_state_dim(len(objects))
     layers = random_layers(rng, [n_in, 10, 1], scale=3.0)
     raws = np.array([numpy_mlp(raw_state(panda, q, objects), layers, 0.01) for q in xi])
     # The median of the raw outputs as the midpoint of a narrow range: some
@@ -209,7 +209,7 @@ def test_learned_output_is_clamped_to_unit_interval(panda, xi, objects):
 
 def test_learned_feature_reads_the_object_positions(panda, xi, objects):
     rng = np.random.default_rng(6)
-    n_in = F.raw_state_dim(DOF, len(objects))
+    n_in = F.raw_state_dim(len(objects))
     layers = random_layers(rng, [n_in, 5, 1])
     fs = corrigible.FeatureSet(panda, [F.Learned("net", layers, output_range=(-50, 50))],
                                objects)
@@ -221,7 +221,7 @@ def test_learned_feature_reads_the_object_positions(panda, xi, objects):
 
 
 def test_learned_default_range_is_zero_to_one(panda, objects):
-    n_in = F.raw_state_dim(DOF, len(objects))
+    n_in = F.raw_state_dim(len(objects))
     # A constant network: raw = b.
     layers = [(np.zeros((1, n_in)), np.array([0.375]))]
     fs = corrigible.FeatureSet(panda, [F.Learned("c", layers)], objects)
@@ -233,7 +233,7 @@ def test_learned_default_range_is_zero_to_one(panda, objects):
 
 def all_kinds(panda, objects):
     rng = np.random.default_rng(7)
-    n_in = F.raw_state_dim(DOF, len(objects))
+    n_in = F.raw_state_dim(len(objects))
     layers = random_layers(rng, [n_in, 8, 6, 1])
     return corrigible.FeatureSet(
         panda,

@@ -302,7 +302,7 @@ def test_the_low_confidence_hook_runs_exactly_for_the_unexplained_pushes(mixed, 
     def hook(learner, d, context):
         seen.append(d)
         assert not d.explained and d.p_relevant < 0.5
-        assert set(context) == {"xi_r", "start", "goal", "extra"}
+        assert set(context) == {"xi_r", "start", "goal", "extra", "history"}
         context["extra"]["diagnosed"] = len(seen)
         return None  # keep the detection as it is
 

@@ -41,20 +41,19 @@ def test_raw_states_layout(panda, objects):
     rng = np.random.default_rng(0)
     qs = SEED + 0.2 * rng.standard_normal((5, 7))
     s = corrigible.raw_states(panda, qs, objects)
-    assert s.shape == (5, F.raw_state_dim(7, 2))
+    assert s.shape == (5, F.raw_state_dim(2))
     for q, row in zip(qs, s):
         p, rot = panda.ee_pose(q)
-        np.testing.assert_array_equal(row[:7], q)
-        np.testing.assert_allclose(row[7:10], p, atol=1e-15)
-        np.testing.assert_allclose(row[10:19], rot.reshape(-1), atol=1e-15)  # row-major
-        np.testing.assert_array_equal(row[19:], [*objects["laptop"], *objects["vase"]])
-    # Objects in dict order; none at all gives dof + 12 columns.
+        np.testing.assert_allclose(row[:3], p, atol=1e-15)
+        np.testing.assert_allclose(row[3:12], rot.reshape(-1), atol=1e-15)  # row-major
+        np.testing.assert_array_equal(row[12:], [*objects["laptop"], *objects["vase"]])
+    # Objects in dict order; none at all gives 12 columns.
     swapped = corrigible.raw_states(
         panda, qs, {"vase": objects["vase"], "laptop": objects["laptop"]}
     )
-    np.testing.assert_array_equal(swapped[:, 19:22], s[:, 22:25])
-    assert corrigible.raw_states(panda, qs).shape == (5, 19)
-    assert corrigible.raw_states(panda, np.zeros((0, 7))).shape == (0, 19)
+    np.testing.assert_array_equal(swapped[:, 12:15], s[:, 15:18])
+    assert corrigible.raw_states(panda, qs).shape == (5, 12)
+    assert corrigible.raw_states(panda, np.zeros((0, 7))).shape == (0, 12)
 
     with pytest.raises(errors.ShapeError):
         corrigible.raw_states(panda, qs[:, :6], objects)

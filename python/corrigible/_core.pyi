@@ -71,6 +71,10 @@ class Feature:
     @staticmethod
     def efficiency(name: str, scale: float = 1.0) -> Feature: ...
     @staticmethod
+    def between(name: str, a: str, b: str, sigma: float) -> Feature: ...
+    @staticmethod
+    def shifted(name: str, inner: Feature, delta: ArrayLike) -> Feature: ...
+    @staticmethod
     def learned(
         name: str,
         layers: Sequence[tuple[ArrayLike, ArrayLike]],
@@ -84,6 +88,9 @@ class Feature:
     @property
     def objects(self) -> list[str]:
         """Names of the objects the feature refers to."""
+    @property
+    def shift(self) -> F64 | None:
+        """Delta of a realigned ('shifted') feature, else None."""
 
 class FeatureSet:
     def __init__(
@@ -334,9 +341,9 @@ def diagnose(
 def realign(
     feature_set: FeatureSet, features: Sequence[str], object: str, new_position: ArrayLike
 ) -> FeatureSet:
-    """A new FeatureSet where each named proximity feature of `object` refers to its own
-    copy "<object>@<feature>" at new_position (eq. 14); other features unchanged.
-    Learned features raise ParameterError (the shifted-state wrapper is not built)."""
+    """A new FeatureSet where each named feature is wrapped as itself evaluated with the
+    end effector displaced by Delta = o_train(object) - new_position (eq. 14); objects and
+    other features unchanged. Works for learned features too."""
 
 # ---------------------------------------------------------------- learned features (FERL)
 

@@ -48,7 +48,7 @@ def Learned(
     leaky_slope: float = 0.01,
     output_range: tuple[float, float] = (0.0, 1.0),
 ) -> Feature:
-    """A small MLP on the raw state [q, p_ee, R_ee (row-major), object positions],
+    """A small MLP on the task state [p_ee, R_ee (row-major), object positions],
     given its layers [(W (out, in), b (out,)), ...]. Hidden layers are LeakyReLU,
     the last is linear with one output, mapped to [0, 1] by `output_range`."""
     return Feature.learned(
@@ -59,9 +59,30 @@ def Learned(
     )
 
 
-def raw_state_dim(dof: int, n_objects: int) -> int:
-    """Input size of a learned feature: q, EE position, EE rotation, objects."""
-    return dof + 3 + 9 + 3 * n_objects
+def Between(name: str, a: str, b: str, sigma: float) -> Feature:  # noqa: N802
+    """exp(-d^2 / (2 sigma^2)), d the distance from the end effector to the segment
+    between objects `a` and `b`: a feature tied to two objects."""
+    return Feature.between(name, a, b, float(sigma))
 
 
-__all__ = ["Efficiency", "Height", "Learned", "Proximity", "Upright", "raw_state_dim"]
+def Shifted(name: str, inner: Feature, delta) -> Feature:  # noqa: N802
+    """`inner` evaluated with the end effector displaced by `delta`: the
+    realignment phi~(x) = phi(x + Delta) of eq. (14) (Delta = o_train - o_now)."""
+    return Feature.shifted(name, inner, np.asarray(delta, float))
+
+
+def raw_state_dim(n_objects: int) -> int:
+    """Input size of a learned feature: EE position, EE rotation, objects."""
+    return 3 + 9 + 3 * n_objects
+
+
+__all__ = [
+    "Between",
+    "Efficiency",
+    "Height",
+    "Learned",
+    "Proximity",
+    "Shifted",
+    "Upright",
+    "raw_state_dim",
+]

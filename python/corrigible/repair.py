@@ -95,13 +95,13 @@ class Repair:
 
 
 def moved_objects(feature_set, objects_now: dict, tolerance: float = 1e-6) -> dict:
-    """{name: (o_train, o_now)} for the learner's objects that are elsewhere now."""
+    """{name: (o_train, o_now)} for the learner's objects that are elsewhere now
+    (the learner's FeatureSet keeps objects where training saw them)."""
     out = {}
     for name, o_train in feature_set.objects.items():
-        base = name.split("@", 1)[0]  # realigned copies are named "object@feature"
-        if "@" in name or base not in objects_now:
+        if name not in objects_now:
             continue
-        o_now = np.asarray(objects_now[base], dtype=float)
+        o_now = np.asarray(objects_now[name], dtype=float)
         if np.linalg.norm(o_now - o_train) > tolerance:
             out[name] = (np.asarray(o_train, float), o_now)
     return out
@@ -148,6 +148,8 @@ class Repairer:
         self.teacher = teacher
         self.feature_tolerance = feature_tolerance
         self.learned_count = 0
+        # Objects whose features were already realigned to where they are now.
+        self.aligned: dict[str, np.ndarray] = {}
 
     def __call__(self, learner, detection, context):
         from ._core import diagnose, realign
@@ -157,6 +159,8 @@ class Repairer:
         result = Repair(decision="missing", moved_object=None, delta=None)
         fs = learner.feature_set
         for obj, (o_train, o_now) in moved_objects(fs, self.objects_now).items():
+            if obj in self.aligned and np.allclose(self.aligned[obj], o_now):
+                continue
             delta = o_train - o_now
             diag = diagnose(
                 fs,
@@ -187,8 +191,7 @@ class Repairer:
             tied = sorted((v for v in verdicts if v.explains), key=lambda v: -v.beta_delta)
             if self.policy.max_tied is not None:
                 tied = tied[: self.policy.max_tied]
-            # Only features that refer to this object can be moved with it.
-            movable = [v.name for v in tied if _refers_to(fs, v.name, obj)]
+            movable = [v.name for v in tied]
             if result.moved_object is None or movable:
                 result.moved_object, result.delta = obj, [float(x) for x in delta]
                 result.features = verdicts
@@ -196,6 +199,7 @@ class Repairer:
             if movable:
                 fs = realign(fs, movable, obj, list(o_now))
                 result.realigned += movable
+                self.aligned[obj] = o_now
         if result.realigned:
             result.decision = "misaligned"
             learner.feature_set = fs
@@ -236,11 +240,3 @@ class Repairer:
         context["extra"]["taught_feature"] = taught
         context["extra"]["training_loss"] = float(report["losses"][-1])
 
-
-def _refers_to(fs, feature_name: str, obj: str) -> bool:
-    """Whether a feature of the set is tied to `obj` (proximity features name
-    theirs; a realigned copy is named 'obj@feature')."""
-    for f in fs.features:
-        if f.name == feature_name:
-            return bool(set(f.objects) & {obj, f"{obj}@{feature_name}"})
-    return False

@@ -294,6 +294,22 @@ impl PyFeature {
             inner: features::Feature::upright(name, [axis.0, axis.1, axis.2]),
         }
     }
+    /// exp(-d^2 / 2 sigma^2), d the distance to the segment between two objects.
+    #[staticmethod]
+    #[pyo3(signature = (name, a, b, sigma))]
+    fn between(name: &str, a: &str, b: &str, sigma: f64) -> Self {
+        Self {
+            inner: features::Feature::between(name, a, b, sigma),
+        }
+    }
+    /// `inner` evaluated with the end effector displaced by `delta` (eq. 14).
+    #[staticmethod]
+    fn shifted(name: &str, inner: &PyFeature, delta: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let d = vector(delta, "delta", Some(3))?;
+        Ok(Self {
+            inner: features::Feature::shifted(name, inner.inner.clone(), [d[0], d[1], d[2]]),
+        })
+    }
     #[staticmethod]
     #[pyo3(signature = (name, scale=1.0))]
     fn efficiency(name: &str, scale: f64) -> Self {
@@ -335,9 +351,15 @@ impl PyFeature {
     /// Names of the objects the feature refers to.
     #[getter]
     fn objects(&self) -> Vec<String> {
+        self.inner.object_names().into_iter().map(String::from).collect()
+    }
+
+    /// For a realigned feature, the displacement Delta it is evaluated with.
+    #[getter]
+    fn shift<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<f64>>> {
         match &self.inner.kind {
-            FeatureKind::Proximity { object, .. } => vec![object.clone()],
-            _ => Vec::new(),
+            FeatureKind::Shifted { delta, .. } => Some(PyArray1::from_slice(py, delta.as_slice())),
+            _ => None,
         }
     }
 
@@ -349,6 +371,8 @@ impl PyFeature {
             FeatureKind::Upright { .. } => "upright",
             FeatureKind::Efficiency { .. } => "efficiency",
             FeatureKind::Learned(_) => "learned",
+            FeatureKind::Between { .. } => "between",
+            FeatureKind::Shifted { .. } => "shifted",
         }
     }
 

@@ -237,9 +237,10 @@ fn diagnose(
     Ok(PyDiagnosis { inner })
 }
 
-/// A new FeatureSet in which each named proximity feature of `object` refers
-/// to its own copy of the object, "<object>@<feature>", at `new_position`
-/// (eq. 14: the feature moves with the object); everything else unchanged.
+/// A new FeatureSet in which each named feature is realigned to `object`'s
+/// `new_position` (eq. 14): wrapped as the old feature evaluated with the end
+/// effector displaced by Delta = o_train - new_position. Everything else,
+/// objects included, is unchanged.
 #[pyfunction]
 fn realign(
     py: Python<'_>,

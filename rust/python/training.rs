@@ -148,7 +148,7 @@ fn raw_states<'py>(
         .map(|r| v[r * dof..(r + 1) * dof].to_vec())
         .collect();
     let states = training::raw_states(&robot.inner, &qs, &positions).or_raise(py)?;
-    let d = raw_state_dim(dof, positions.len());
+    let d = raw_state_dim(positions.len());
     Ok(to_array2(py, states.len(), d, states.concat()))
 }
 
