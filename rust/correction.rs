@@ -406,6 +406,7 @@ impl<'a> CorrectionProblem<'a> {
         // step the closed-form least-norm one.
         let mut hess = DMatrix::identity(n, n).scale(2.0);
         let mut iterations = 0;
+        let (mut stalled, mut feasible_norm2) = (0usize, f64::INFINITY);
         let mut try_u = DVector::zeros(n);
         let mut try_jac = DMatrix::zeros(m, n);
         let mut try_g = DVector::zeros(m);
@@ -430,6 +431,23 @@ impl<'a> CorrectionProblem<'a> {
             let res = ga.amax();
             if res <= opts.tolerance && !constrained && in_row_space(&u, &ja) {
                 break met;
+            }
+            // Features with kinks (a learned network's LeakyReLU units, its
+            // [0, 1] clamp) have no smooth KKT point to find: there the test is
+            // that the constraints stay met while ||u|| stops shrinking.
+            if res <= opts.tolerance {
+                let n2 = u.norm_squared();
+                stalled = if n2 >= feasible_norm2 * (1.0 - 1e-12) {
+                    stalled + 1
+                } else {
+                    0
+                };
+                feasible_norm2 = feasible_norm2.min(n2);
+                if stalled >= STALL_ITERATIONS {
+                    break met;
+                }
+            } else {
+                stalled = 0;
             }
             let Some((d, lambda, restoring)) = (if constrained {
                 qp_step(&ja, &ga, &u, &hess, bounds.as_deref(), opts.u_norm_max)
@@ -542,6 +560,10 @@ impl<'a> CorrectionProblem<'a> {
         })
     }
 }
+
+/// Feasible iterations without any decrease of ||u|| after which a point is
+/// accepted as the (nonsmooth) minimum.
+const STALL_ITERATIONS: usize = 5;
 
 /// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
 fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {

@@ -29,10 +29,11 @@
 //! SplitMix64 stream (the initial weights come from [`Mlp::random`] with the
 //! same seed), so a run is deterministic given the seed.
 //!
-//! Inputs are standardised internally (each raw-state coordinate by the mean
-//! and standard deviation over the training states; constant coordinates, like
-//! fixed objects, only by the mean) and the standardisation is folded into the
-//! first layer afterwards, so the returned network takes the raw state as is.
+//! Inputs are standardised internally (centred per coordinate, scaled by one
+//! standard deviation per physical group: EE position, EE rotation, each
+//! object; constant groups, like fixed objects, only centred) and the
+//! standardisation is folded into the first layer afterwards, so the returned
+//! network takes the task state as is.
 //! Finally the raw output is mapped to [0, 1] by min-max over all training
 //! states ([`Mlp::set_normalization`]): the highest training state gets 1, the
 //! lowest 0, so, like every feature of the crate, larger means "more of it".
@@ -333,9 +334,18 @@ fn standardisation(states: &[&[f64]], dim: usize) -> (Vec<f64>, Vec<f64>) {
             *q += (v - m) * (v - m) / n;
         }
     }
-    for (q, m) in scale.iter_mut().zip(&mean) {
-        let sd = q.sqrt();
-        *q = if sd > 1e-9 * (1.0 + m.abs()) { sd } else { 1.0 };
+    // One scale per physical group (EE position, EE rotation, each object):
+    // within a group, coordinates keep their relative sizes, so a direction
+    // that barely varies in the traces is not blown up into a strong input.
+    let mut groups = vec![0..3.min(dim), 3.min(dim)..12.min(dim)];
+    groups.extend((12..dim).step_by(3).map(|a| a..(a + 3).min(dim)));
+    for g in groups {
+        let var = g.clone().map(|k| scale[k]).sum::<f64>() / g.len().max(1) as f64;
+        let sd = var.sqrt();
+        let m = g.clone().map(|k| mean[k].abs()).fold(0.0, f64::max);
+        for k in g {
+            scale[k] = if sd > 1e-9 * (1.0 + m) { sd } else { 1.0 };
+        }
     }
     (mean, scale)
 }
