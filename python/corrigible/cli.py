@@ -48,7 +48,12 @@ def _run(args: argparse.Namespace) -> int:
             + ("" if not args.no_sim else ", no simulation (exact pushes)")
         )
     result = run_scenario(
-        scenario, simulate=not args.no_sim, gui=args.gui, repair=not args.no_repair, progress=say
+        scenario,
+        simulate=not args.no_sim,
+        gui=args.gui,
+        repair=not args.no_repair,
+        progress=say,
+        relevance=_relevance(args),
     )
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
@@ -62,7 +67,8 @@ DEMO_SCENARIOS = ("vase", "laptop_moved", "missing_feature")
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from .runner import format_report, run_scenario
+    from .figures import format_table, table
+    from .runner import run_scenario
     from .scenario import load
 
     say = _progress(args.json)
@@ -73,13 +79,30 @@ def _demo(args: argparse.Namespace) -> int:
             say(f"scenario '{scenario.name}' ...")
         results[name] = (
             scenario,
-            run_scenario(scenario, simulate=not args.no_sim, repair=True, progress=say),
+            run_scenario(
+                scenario,
+                simulate=not args.no_sim,
+                repair=True,
+                progress=say,
+                relevance=_relevance(args),
+            ),
         )
+    figures = _demo_figures(results, args.out, say)
     if args.json:
-        print(json.dumps({n: r.to_json() for n, (_, r) in results.items()}, indent=2))
+        out = {
+            n: {**r.to_json(), "table": table(r), "figures": [str(f) for f in figures.get(n, [])]}
+            for n, (_, r) in results.items()
+        }
+        print(json.dumps(out, indent=2))
         return 0
     for scenario, result in results.values():
-        print(format_report(scenario, result))
+        moved = [o.name for o in scenario.objects if o.moved]
+        print(
+            f"== {scenario.name}: objects moved since training: {', '.join(moved) or 'none'}; "
+            f"robot's features: {', '.join(scenario.learner_features)}; human's: "
+            f"{', '.join(f.name for f in scenario.features)}"
+        )
+        print(format_table(result))
         print()
     print(
         f"{'scenario':<18} {'beta-hat':>9} {'decision':>11} {'repaired':>16} {'beta after':>11}"
@@ -95,9 +118,56 @@ def _demo(args: argparse.Namespace) -> int:
         after = x.get("beta_after")
         print(
             f"{name:<18} {x.get('beta_detected', c.beta):9.4g} {x.get('decision', '-'):>11} "
-            f"{fixed:>16} {after if after is None else format(after, '.4g'):>11} "
+            f"{fixed:>16} {'-' if after is None else format(after, '.4g'):>11} "
             f"{r.true_cost_before:10.4f} {r.true_cost_after:8.4f}"
         )
+    if figures:
+        print()
+        print(f"figures ({args.out}):")
+        for paths in figures.values():
+            for f in paths:
+                print(f"  {f}")
+    return 0
+
+
+def _demo_figures(results: dict, out: str, say) -> dict:
+    """{scenario: [PNG paths]} written by corrigible.figures; {} without matplotlib."""
+    try:
+        from .figures import write_figures
+
+        written = {}
+        for name, (_, r) in results.items():
+            if say:
+                say(f"figures of '{name}' ...")
+            written[name] = write_figures(r, out, name)
+        return written
+    except ImportError as e:
+        print(f"corrigible demo: no figures: {e}", file=sys.stderr)
+        return {}
+
+
+def _relevance(args: argparse.Namespace):
+    """The RelevanceModel of `--calibration FILE`, or None (the built-in one)."""
+    if getattr(args, "calibration", None) is None:
+        return None
+    from .calibrate import Calibration
+
+    return Calibration.load(args.calibration).relevance_model()
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import DEFAULT_SCENARIOS, calibrate, format_report
+
+    names = args.scenarios or list(DEFAULT_SCENARIOS)
+    print(
+        f"corrigible calibrate: simulating {args.n} corrections per class on {', '.join(names)}",
+        file=sys.stderr,
+    )
+    options = {} if args.rationality is None else {"rationality": args.rationality}
+    cal = calibrate(names, n=args.n, seed=args.seed, irrelevant=args.irrelevant, **options)
+    print(format_report(cal))
+    cal.save(args.out)
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -127,11 +197,43 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="Algorithm 1 only: no diagnosis, realignment or feature learning",
     )
+    run.add_argument(
+        "--calibration", metavar="FILE", help="use the P(beta | E) fitted by `corrigible calibrate`"
+    )
     run.set_defaults(func=_run)
     demo = sub.add_parser("demo", help="the paper's experiment on the bundled scenarios (headless)")
     demo.add_argument("--json", action="store_true", help="print one JSON object")
     demo.add_argument("--no-sim", action="store_true", help="skip PyBullet (exact pushes)")
+    demo.add_argument(
+        "--out",
+        default="corrigible-demo",
+        metavar="DIR",
+        help="where to write the figures (PNG; default: ./corrigible-demo)",
+    )
+    demo.add_argument(
+        "--calibration", metavar="FILE", help="use the P(beta | E) fitted by `corrigible calibrate`"
+    )
     demo.set_defaults(func=_demo)
+    cal = sub.add_parser(
+        "calibrate",
+        help="fit P(beta | E) to simulated relevant and irrelevant corrections (threshold)",
+    )
+    cal.add_argument(
+        "scenarios", nargs="*", metavar="SCENARIO", help="bundled names or paths (default: 3)"
+    )
+    cal.add_argument("--n", type=int, default=50, help="corrections per class and scenario")
+    cal.add_argument("--seed", type=int, default=0, help="random seed")
+    cal.add_argument(
+        "--out", default="calibration.json", metavar="FILE", help="where to write the JSON"
+    )
+    cal.add_argument("--rationality", type=float, default=None, help="the human's Boltzmann beta_H")
+    cal.add_argument(
+        "--irrelevant",
+        choices=("auto", "features", "random"),
+        default="auto",
+        help="source of irrelevant corrections (see corrigible.calibrate)",
+    )
+    cal.set_defaults(func=_calibrate)
     args = parser.parse_args(argv)
     from .errors import Error
 

@@ -78,6 +78,9 @@ class Repair:
     learned: list[str] = field(default_factory=list)
     beta_after: float | None = None
     unreachable: list[int] = field(default_factory=list)
+    kind: str | None = None  # "moved" or "new:<object>"
+    pairings: list | None = None  # P(o~ = o^i) when the pairing was inferred
+    added: list[str] = field(default_factory=list)  # shifted copies for new objects
 
     def to_json(self) -> dict:
         return {
@@ -87,8 +90,11 @@ class Repair:
                 "delta": self.delta,
                 "features": [f.to_json() for f in self.features],
                 "unreachable_waypoints": self.unreachable,
+                "kind": self.kind,
+                "pairings": self.pairings,
             },
             "realigned": self.realigned,
+            "added": self.added,
             "learned": self.learned,
             "beta_after": self.beta_after,
         }
@@ -131,7 +137,10 @@ class Teacher:
 class Repairer:
     """Algorithm 2 as the `on_low_confidence` hook of :func:`corrigible.loop.algorithm1`.
 
-    objects_now: where the robot now sees each object ({name: (3,)}).
+    objects_now: where the robot now sees each object ({name: (3,)}); names it
+        never saw in training are new inference objects.
+    identities_known: False when the robot sees positions but not which object
+        is which (the paper's object uncertainty remark).
     teacher: asked for traces when no feature explains the push; None leaves a
         missing feature unrepaired (the update then goes ahead with the low beta).
     """
@@ -142,65 +151,52 @@ class Repairer:
         policy: AlignmentPolicy | None = None,
         teacher: Teacher | None = None,
         feature_tolerance: float = 1e-3,
+        identities_known: bool = True,
     ):
         self.objects_now = {k: np.asarray(v, float) for k, v in objects_now.items()}
         self.policy = policy or AlignmentPolicy()
         self.teacher = teacher
         self.feature_tolerance = feature_tolerance
         self.learned_count = 0
-        # Objects whose features were already realigned to where they are now.
+        self.identities_known = identities_known
+        # Pairings already repaired, so a later push does not shift them twice.
         self.aligned: dict[str, np.ndarray] = {}
 
     def __call__(self, learner, detection, context):
-        from ._core import diagnose, realign
+        from ._core import realign
 
         xi_r = context["xi_r"]
-        model = learner.relevance
         result = Repair(decision="missing", moved_object=None, delta=None)
         fs = learner.feature_set
-        for obj, (o_train, o_now) in moved_objects(fs, self.objects_now).items():
-            if obj in self.aligned and np.allclose(self.aligned[obj], o_now):
-                continue
+        for obj, o_train, o_now, kind, pairings in self._candidates(learner, detection, xi_r):
             delta = o_train - o_now
-            diag = diagnose(
-                fs,
-                xi_r,
-                detection.u_h,
-                learner.deformation,
-                detection.index,
-                delta,
-                lam=learner.effort,
-                k=learner.k,
-                feature_tolerance=self.feature_tolerance,
-            )
-            verdicts = []
-            for f in diag.features:
-                solved = not f.beta_kind.startswith("unsolved")
-                verdicts.append(
-                    FeatureVerdict(
-                        name=f.name,
-                        beta_delta=float(f.beta),
-                        beta_kind=f.beta_kind,
-                        explains=solved and self.policy.explains(f.beta, model),
-                        phi_r_shifted=float(f.phi_r_shifted),
-                        phi_h_shifted=float(f.phi_h_shifted),
-                        u_star_norm=float(f.u_star.norm),
-                        u_star_status=f.u_star.status,
-                    )
-                )
+            verdicts, diag = self._diagnose(learner, fs, detection, xi_r, delta)
             tied = sorted((v for v in verdicts if v.explains), key=lambda v: -v.beta_delta)
             if self.policy.max_tied is not None:
                 tied = tied[: self.policy.max_tied]
-            movable = [v.name for v in tied]
-            if result.moved_object is None or movable:
+            names = [v.name for v in tied]
+            if result.moved_object is None or names:
                 result.moved_object, result.delta = obj, [float(x) for x in delta]
                 result.features = verdicts
                 result.unreachable = sorted(set(diag.unreachable_r) | set(diag.unreachable_h))
-            if movable:
-                fs = realign(fs, movable, obj, list(o_now))
-                result.realigned += movable
-                self.aligned[obj] = o_now
-        if result.realigned:
+                result.kind, result.pairings = kind, pairings
+            if not names:
+                continue
+            if kind == "moved":
+                fs = realign(fs, names, obj, list(o_now))
+                result.realigned += names
+            else:
+                # A new object that behaves like `obj`: add shifted copies
+                # (phi_{M+1}) and keep the originals for the object itself.
+                theta = list(learner.theta)
+                for n in names:
+                    copy = f"{n}@{kind.split(':', 1)[1]}"
+                    fs = fs.with_feature(_shifted_copy(fs, n, copy, delta))
+                    theta.append(float(learner.theta[fs.names.index(n)]))
+                    result.added.append(copy)
+                learner.theta = np.asarray(theta)
+            self.aligned[f"{obj}->moved" if kind == "moved" else f"*->{kind}"] = o_now
+        if result.realigned or result.added:
             result.decision = "misaligned"
             learner.feature_set = fs
         elif self.teacher is not None:
@@ -212,6 +208,100 @@ class Repairer:
         result.beta_after = repaired.beta
         context["extra"]["beta_after"] = repaired.beta
         return repaired
+
+    def _diagnose(self, learner, fs, detection, xi_r, delta):
+        from ._core import diagnose
+
+        diag = diagnose(
+            fs,
+            xi_r,
+            detection.u_h,
+            learner.deformation,
+            detection.index,
+            delta,
+            lam=learner.effort,
+            k=learner.k,
+            feature_tolerance=self.feature_tolerance,
+        )
+        verdicts = []
+        for f in diag.features:
+            solved = not f.beta_kind.startswith("unsolved")
+            verdicts.append(
+                FeatureVerdict(
+                    name=f.name,
+                    beta_delta=float(f.beta),
+                    beta_kind=f.beta_kind,
+                    explains=solved and self.policy.explains(f.beta, learner.relevance),
+                    phi_r_shifted=float(f.phi_r_shifted),
+                    phi_h_shifted=float(f.phi_h_shifted),
+                    u_star_norm=float(f.u_star.norm),
+                    u_star_status=f.u_star.status,
+                )
+            )
+        return verdicts, diag
+
+    def _candidates(self, learner, detection, xi_r):
+        """(training object, o_train, o_now, kind, pairings) to diagnose.
+
+        kind is "moved" (a known object elsewhere now) or "new:<name>" (an
+        object never seen in training, tried against every training object).
+        With unknown identities every observed position that matches no
+        training position is paired with every training object, and the pairing
+        P(o~ = o^i), from the betas, picks which one it is.
+        """
+        trained = {n: np.asarray(p, float) for n, p in learner.feature_set.objects.items()}
+        done = lambda key, pos: key in self.aligned and np.allclose(self.aligned[key], pos)  # noqa: E731
+        if self.identities_known:
+            out = []
+            for name, (o_train, o_now) in moved_objects(
+                learner.feature_set, self.objects_now
+            ).items():
+                if not done(f"{name}->moved", o_now):
+                    out.append((name, o_train, o_now, "moved", None))
+            for new, pos in self.objects_now.items():
+                if new in trained or done(f"*->new:{new}", pos):
+                    continue
+                best = self._pair(learner, detection, xi_r, pos, trained)
+                if best is not None:
+                    name, pairings = best
+                    out.append((name, trained[name], pos, f"new:{new}", pairings))
+            return out
+        seen = [
+            p
+            for p in self.objects_now.values()
+            if not any(np.allclose(p, t, atol=1e-6) for t in trained.values())
+        ]
+        out = []
+        for pos in seen:
+            best = self._pair(learner, detection, xi_r, pos, trained)
+            if best is None:
+                continue
+            name, pairings = best
+            # Is the paired training object still where it was? Then this is a new one.
+            still_there = any(
+                np.allclose(trained[name], p, atol=1e-6) for p in self.objects_now.values()
+            )
+            kind = f"new:unnamed@{np.round(pos, 3).tolist()}" if still_there else "moved"
+            out.append((name, trained[name], pos, kind, pairings))
+        return out
+
+    def _pair(self, learner, detection, xi_r, pos, trained):
+        """The training object an observed position most likely is, with
+        P(o~ = o^i) proportional to the best P(E=1 | beta_Delta) of any feature."""
+        if not trained:
+            return None
+        model = self.policy.relevance or learner.relevance
+        scores = {}
+        for name, o_train in trained.items():
+            verdicts, _ = self._diagnose(
+                learner, learner.feature_set, detection, xi_r, o_train - pos
+            )
+            scores[name] = max((model.p_relevant(v.beta_delta) for v in verdicts), default=0.0)
+        total = sum(scores.values())
+        probs = {n: (v / total if total > 0 else 1.0 / len(scores)) for n, v in scores.items()}
+        best = max(probs, key=probs.get)
+        pairings = [{"object": n, "p": float(p)} for n, p in sorted(probs.items())]
+        return best, pairings
 
     def _learn(self, learner, detection, context, result: Repair) -> None:
         from ._core import raw_states, train_feature
@@ -240,3 +330,12 @@ class Repairer:
         context["extra"]["taught_feature"] = taught
         context["extra"]["training_loss"] = float(report["losses"][-1])
 
+
+def _shifted_copy(fs, name: str, copy: str, delta):
+    """Feature `name` of `fs` shifted by `delta`, as a new feature `copy`."""
+    from ._core import Feature
+
+    for f in fs.features:
+        if f.name == name:
+            return Feature.shifted(copy, f, np.asarray(delta, float))
+    raise KeyError(name)

@@ -15,10 +15,33 @@ from .scenario import Scenario, build_features, endpoints
 PUSH_SECONDS = 0.25
 
 
+def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10, seed: int = 0):
+    """The robot's features as FERL would have learned them in training: for
+    each learner feature, traces from the simulated human in the training
+    layout, and a network trained on them (`[learner] model = "learned"`)."""
+    from ._core import FeatureSet, raw_states, train_feature
+    from .human import SimulatedHuman
+
+    train = scenario.positions("train")
+    truth = build_features(scenario, scenario.learner_features, "train", robot)
+    teacher = SimulatedHuman(truth, np.ones(len(truth)), rng=np.random.default_rng(seed))
+    start, goal = endpoints(scenario, robot)
+    learned = []
+    for i, name in enumerate(scenario.learner_features):
+        traces = teacher.feature_traces(name, n_traces, 25, robot, (start + goal) / 2)
+        states = [raw_states(robot, t, train) for t in traces]
+        feature, _ = train_feature(name, states, seed=seed + i)
+        learned.append(feature)
+    return FeatureSet(robot, learned, train)
+
+
 def make_learner(scenario: Scenario, robot: Robot) -> Learner:
     """The robot as it left training: the scenario's learner features, frozen at
     the objects' training positions, with the learner's weights."""
-    fs = build_features(scenario, scenario.learner_features, "train", robot)
+    if scenario.learner_model == "learned":
+        fs = learn_training_features(scenario, robot)
+    else:
+        fs = build_features(scenario, scenario.learner_features, "train", robot)
     deform = Deformation(scenario.waypoints, scenario.mu, window=scenario.window)
     theta = [scenario.learner_theta[n] for n in scenario.learner_features]
     effort = (
@@ -70,6 +93,7 @@ def run_scenario(
     repair: bool = False,
     policy=None,
     progress: Callable[[str], None] | None = None,
+    relevance=None,
 ) -> RunResult:
     """Algorithm 1 on a scenario. With `simulate`, each plan is executed in
     PyBullet and u_H is what the arm's torque sensing measured during the push;
@@ -79,6 +103,8 @@ def run_scenario(
     robot = Robot.from_urdf(scenario.urdf, scenario.ee_link)
     start, goal = endpoints(scenario, robot)
     learner = make_learner(scenario, robot)
+    if relevance is not None:  # a calibrated P(beta | E) (corrigible.calibrate)
+        learner.relevance = relevance
     human = make_human(scenario, robot, rng)
     scene = make_scene(scenario, gui=gui) if simulate else None
     if repair and on_low_confidence is None:
@@ -90,11 +116,19 @@ def run_scenario(
             if epoch % 20 == 0:
                 say(f"  training the new feature: epoch {epoch}, loss {loss:.4f}")
 
+        if policy is None:
+            from .repair import AlignmentPolicy
+
+            policy = AlignmentPolicy(**scenario.policy)
         on_low_confidence = Repairer(
             scenario.positions("test"),
             policy=policy,
             teacher=Teacher(human, robot, progress=trained),
+            identities_known=scenario.learner_identities == "known",
         )
+    # What the figures need (corrigible.figures); kept off the JSON.
+    recorder = _Recorder(learner)
+    on_low_confidence = recorder.wrap(on_low_confidence)
     execute = None
     if scene is not None:
 
@@ -128,7 +162,89 @@ def run_scenario(
         "simulated": simulate,
         "moved": [o.name for o in scenario.objects if o.moved],
     }
+    result.artifacts = recorder.artifacts(
+        result, robot=robot, scenario=scenario, start=start, goal=goal, human=human, policy=policy
+    )
     return result
+
+
+class _Recorder:
+    """Keeps, as Algorithm 1 runs, what the figures draw: each push's xi_R, u_H and
+    the features the robot judged it with (learner.detect calls made by the loop
+    itself, not by the repair hook), without changing what the loop does."""
+
+    def __init__(self, learner: Learner):
+        self.learner = learner
+        self.features_before = learner.feature_set
+        self.pushes: list[dict] = []
+        self._in_hook = False
+        detect = learner.detect
+
+        def recording_detect(xi_r, u_h, index, feature_set=None):
+            d = detect(xi_r, u_h, index, feature_set)
+            if not self._in_hook:
+                self.pushes.append(
+                    {
+                        "xi_r": np.array(xi_r, dtype=float),
+                        "u_h": np.array(u_h, dtype=float),
+                        "index": int(index),
+                        "feature_set": feature_set or learner.feature_set,
+                        "detection": d,
+                    }
+                )
+            return d
+
+        learner.detect = recording_detect
+
+    def wrap(self, hook: LowConfidenceHook | None) -> LowConfidenceHook | None:
+        if hook is None:
+            return None
+
+        def wrapped(learner, detection, context):
+            self._in_hook = True
+            try:
+                return hook(learner, detection, context)
+            finally:
+                self._in_hook = False
+
+        return wrapped
+
+    def artifacts(self, result: RunResult, **kw) -> dict:
+        from ._core import shift_trajectory
+        from .errors import Error
+
+        learner = self.learner
+        corrections = []
+        for i, (p, c) in enumerate(zip(self.pushes, result.corrections)):
+            xi_r = p["xi_r"]
+            nxt = self.pushes[i + 1]["xi_r"] if i + 1 < len(self.pushes) else result.xi_after
+            item = {
+                **p,
+                "xi_h": learner.deformation.apply(xi_r, p["u_h"], p["index"]),
+                "xi_after": np.array(nxt, dtype=float),
+                "delta": None,
+                "xi_r_shifted": None,
+                "xi_h_shifted": None,
+            }
+            delta = (c.extra.get("diagnosis") or {}).get("delta")
+            if delta is not None:
+                item["delta"] = np.asarray(delta, dtype=float)
+                try:
+                    item["xi_r_shifted"] = shift_trajectory(kw["robot"], xi_r, delta)[0]
+                    item["xi_h_shifted"] = shift_trajectory(kw["robot"], item["xi_h"], delta)[0]
+                except Error:
+                    pass
+            corrections.append(item)
+        return {
+            **kw,
+            "human_features": kw["human"].feature_set,
+            "features_before": self.features_before,
+            "features_after": learner.feature_set,
+            "relevance": learner.relevance,
+            "xi_before": result.xi_before,
+            "xi_after": result.xi_after,
+            "corrections": corrections,
+        }
 
 
 def format_report(scenario: Scenario, result: RunResult) -> str:

@@ -26,7 +26,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on Python < 3.11 only
     import tomli as tomllib
 
-FEATURE_KINDS = ("proximity", "height", "upright", "efficiency")
+FEATURE_KINDS = ("proximity", "between", "height", "upright", "efficiency")
 SHAPES = ("box", "cylinder", "sphere")
 ORIENTATIONS = {
     # The gripper pointing straight down at the table (Panda's grasp frame).
@@ -38,13 +38,18 @@ ORIENTATIONS = {
 class ObjectSpec:
     name: str
     shape: str
-    train: np.ndarray
+    train: np.ndarray | None  # None: new at test time
     test: np.ndarray
     size: np.ndarray
 
     @property
     def moved(self) -> bool:
-        return bool(np.linalg.norm(self.train - self.test) > 1e-9)
+        return self.train is not None and bool(np.linalg.norm(self.train - self.test) > 1e-9)
+
+    @property
+    def new(self) -> bool:
+        """Present now but never seen in training."""
+        return self.train is None
 
 
 @dataclass
@@ -84,6 +89,8 @@ class Scenario:
     corrections: int
     one_feature_at_a_time: bool
     smoothness: float
+    learner_identities: str = "known"
+    policy: dict = field(default_factory=dict)
     source: str = "<string>"
     raw: dict = field(default_factory=dict, repr=False)
 
@@ -94,8 +101,13 @@ class Scenario:
         raise ScenarioError(f"{self.source}: no object named '{name}'")
 
     def positions(self, layout: str) -> dict[str, list[float]]:
-        """Object positions in the 'train' or the 'test' layout."""
-        return {o.name: list(map(float, getattr(o, layout))) for o in self.objects}
+        """Object positions in the 'train' or the 'test' layout (objects new at
+        test time are absent from 'train')."""
+        return {
+            o.name: list(map(float, getattr(o, layout)))
+            for o in self.objects
+            if getattr(o, layout) is not None
+        }
 
     def feature(self, name: str) -> FeatureSpec:
         for f in self.features:
@@ -271,8 +283,11 @@ def parse(text: str, source: str = "<string>") -> Scenario:
                 None if v in SHAPES else f"unknown shape '{v}' (known: {', '.join(SHAPES)})"
             ),
         )
-        train = t.vector("train", 3)
+        train = t.vector("train", 3, None)
         test = t.vector("test", 3, None)
+        if train is None and test is None:
+            raise ScenarioError(f"{source}: object '{oname}' needs 'train', 'test' or both "
+                                "(an object with only 'test' is new: never seen in training)")
         size = t.vector("size", 3, None)
         if size is None:
             size = np.array([0.15, 0.10, 0.02]) if shape == "box" else np.array([0.04, 0.15, 0.0])
@@ -311,6 +326,12 @@ def parse(text: str, source: str = "<string>") -> Scenario:
                 )
             params["sigma"] = t.get("sigma", float, 0.15, check=_positive)
             params["planar"] = t.get("planar", bool, False)
+        elif kind == "between":
+            if len(objs) != 2 or objs[0] == objs[1]:
+                raise ScenarioError(
+                    f"{source}: between feature '{fname}' needs two different objects, got {objs}"
+                )
+            params["sigma"] = t.get("sigma", float, 0.1, check=_positive)
         elif kind == "height":
             params["table_z"] = t.get("table_z", float, 0.0)
             params["range"] = t.get("range", float, 0.5, check=_positive)
@@ -342,12 +363,25 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         str,
         "frozen",
         check=lambda v: (
-            None
-            if v == "frozen"
-            else f"'{v}' is not available yet (only 'frozen': analytic copies of the true "
-            "features in the training layout)"
+            None if v in ("frozen", "learned") else f"must be 'frozen' or 'learned', got '{v}'"
         ),
     )
+    identities = learner.get(
+        "identities",
+        str,
+        "known",
+        check=lambda v: (
+            None if v in ("known", "unknown") else f"must be 'known' or 'unknown', got '{v}'"
+        ),
+    )
+    new_objects = {o.name for o in objects if o.new}
+    for n in learner_features:
+        used = new_objects.intersection(next(f for f in features if f.name == n).objects)
+        if used:
+            raise ScenarioError(
+                f"{source}: learner.features: '{n}' refers to object '{sorted(used)[0]}', which "
+                "was not there in training (it has no 'train' position)"
+            )
     twice = sorted({n for n in learner_features if learner_features.count(n) > 1})
     if twice:
         raise ScenarioError(f"{source}: learner.features lists feature '{twice[0]}' twice")
@@ -377,6 +411,25 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     )
     one_at_a_time = human.get("one_feature_at_a_time", bool, False)
     human.done()
+
+    pol = top.table("policy", default={})
+    policy = {
+        "threshold": pol.get(
+            "threshold", float, 0.5, check=lambda v: None if 0 < v < 1 else "must be in (0, 1)"
+        ),
+        "risk": pol.get(
+            "risk",
+            str,
+            "normal",
+            check=lambda v: (
+                None if v in ("normal", "strict") else f"must be 'normal' or 'strict', got '{v}'"
+            ),
+        ),
+        "max_tied": pol.get(
+            "max_tied", int, None, check=lambda v: None if v >= 1 else "must be >= 1"
+        ),
+    }
+    pol.done()
 
     planner = top.table("planner", default={})
     smoothness = planner.get("smoothness", float, 1.0, check=_positive)
@@ -411,6 +464,8 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         corrections=corrections,
         one_feature_at_a_time=one_at_a_time,
         smoothness=smoothness,
+        learner_identities=identities,
+        policy=policy,
         source=source,
         raw=data,
     )
@@ -463,6 +518,8 @@ def build_features(scenario: Scenario, names: list[str], layout: str, robot):
             made.append(
                 F.Proximity(n, spec.objects[0], spec.params["sigma"], spec.params["planar"])
             )
+        elif spec.kind == "between":
+            made.append(F.Between(n, spec.objects[0], spec.objects[1], spec.params["sigma"]))
         elif spec.kind == "height":
             made.append(F.Height(n, spec.params["table_z"], spec.params["range"]))
         elif spec.kind == "upright":
