@@ -396,7 +396,9 @@ def test_cli_lists_the_bundled_scenarios():
     p = corrigible_cli("scenarios")
     assert p.returncode == 0, p.stderr
     names = [line.split()[0] for line in p.stdout.splitlines() if line.strip()]
-    assert names == ["laptop_moved", "missing_feature", "vase"]
+    assert names == [
+        "between", "laptop_moved", "missing_feature", "new_object", "unknown_identity", "vase"
+    ]
 
 
 def test_cli_unknown_scenario():

@@ -9,7 +9,7 @@ import pytest
 from corrigible.errors import ScenarioError
 from corrigible.scenario import bundled, endpoints, load, parse
 
-BUNDLED = ("laptop_moved", "missing_feature", "vase")
+BUNDLED = ("between", "laptop_moved", "missing_feature", "new_object", "unknown_identity", "vase")
 
 # A complete scenario that leaves as much as possible to the defaults.
 MINIMAL = """
@@ -67,7 +67,7 @@ def fails(text: str, *words: str) -> str:
 # ---------------------------------------------------------------- what parses
 
 
-def test_the_three_scenarios_are_bundled():
+def test_the_bundled_scenarios_are_all_there():
     assert set(bundled()) == set(BUNDLED)
 
 
