@@ -456,6 +456,10 @@ impl<'a> CorrectionProblem<'a> {
             }) else {
                 break Status::Infeasible;
             };
+            if !d.iter().all(|v| v.is_finite()) {
+                // Targets far outside any feature's range blow the step up.
+                break Status::Infeasible;
+            }
             let mut d = d;
             let d_norm = d.norm();
             // A crude trust region: multipliers from a nearly flat gradient can
@@ -993,6 +997,15 @@ mod tests {
                 assert!(*v >= lo - 1e-7 && *v <= hi + 1e-7, "{v} outside [{lo}, {hi}]");
             }
         }
+    }
+
+    #[test]
+    fn an_absurd_target_is_infeasible_not_infinite() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let c = optimal_correction(&fs, &xi, &[4e298], &d, 6, &[0], &CorrectionOptions::default()).unwrap();
+        assert_eq!(c.status, Status::Infeasible);
+        assert!(c.u.iter().all(|v| v.is_finite()) && c.residual.is_finite());
     }
 
     #[test]
