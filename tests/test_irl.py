@@ -55,3 +55,17 @@ def test_bad_input():
         maxent_irl(np.full((2, 3), np.nan), np.ones((4, 3)))
     with pytest.raises(ParameterError):
         maxent_irl(np.ones((2, 3)), np.ones((4, 3)), l2=0.0)
+
+
+def test_a_scenario_can_start_from_irl_weights():
+    # `[learner] initial = "irl"`: theta-hat from the simulated human's
+    # demonstrations in the training layout ranks the features as the human does.
+    from corrigible.runner import run_scenario
+    from corrigible.scenario import bundled, parse
+
+    text = bundled()["vase"].replace("[learner]\n", '[learner]\ninitial = "irl"\n', 1)
+    scenario = parse(text, "vase-irl")
+    assert scenario.learner_initial == "irl"
+    r = run_scenario(scenario, simulate=False)
+    theta = r.theta_before
+    assert theta["vase"] > theta["laptop"] > 0  # the human's weights are vase 4, laptop 1

@@ -132,3 +132,45 @@ def learn_weights(
     demo_phi = np.array([feature_set.phi(xi) for xi in demonstrations])
     sample_phi = np.array([feature_set.phi(xi) for xi in samples])
     return maxent_irl(demo_phi, sample_phi, **kwargs)
+
+
+def weights_from_demonstrations(
+    feature_set,
+    human,
+    start,
+    goal,
+    n_waypoints: int,
+    rng: np.random.Generator,
+    *,
+    n_demonstrations: int = 5,
+    n_samples: int = 40,
+    bump_torque: float = 10.0,
+    smoothness: float = 1.0,
+) -> IrlResult:
+    """Offline IRL end to end: `human` (a SimulatedHuman) demonstrates
+    start -> goal, the Monte Carlo sample is plans for random weights each also
+    bent by three random pushes (so Z is not estimated from smooth plans
+    alone: those beat every demonstration on smoothness, which is not a
+    feature), and eq. (2) gives theta-hat for `feature_set`."""
+    from ._core import Deformation, plan
+
+    def plan_fn(fs, theta, a, b, t):
+        return plan(fs, theta, a, b, t, smoothness=smoothness).xi
+
+    demos = human.demonstrate(start, goal, n_waypoints, plan_fn, n=n_demonstrations)
+    deformation = Deformation(n_waypoints, 0.05, window=5)
+
+    def bend(xi, rng):
+        for _ in range(3):
+            index = int(rng.integers(0, deformation.last_index + 1))
+            xi = deformation.apply(xi, rng.normal(0.0, bump_torque, xi.shape[1]), index)
+        return xi
+
+    samples = sample_trajectories(
+        lambda theta: plan_fn(feature_set, theta, start, goal, n_waypoints),
+        len(feature_set),
+        n_samples,
+        rng,
+        deform=bend,
+    )
+    return learn_weights(feature_set, demos, samples)

@@ -35,6 +35,37 @@ def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10
     return FeatureSet(robot, learned, train)
 
 
+def irl_weights(scenario: Scenario, robot: Robot, feature_set) -> np.ndarray:
+    """theta-hat by offline IRL (eq. 2) from the simulated human's
+    demonstrations in the training layout, with the robot's features; negative
+    weights are clipped to 0 (features are costs)."""
+    from .human import SimulatedHuman
+    from .irl import weights_from_demonstrations
+
+    rng = np.random.default_rng(scenario.seed)
+    truth = build_features(scenario, scenario.learner_features, "train", robot)
+    theta_star = [scenario.human_theta[n] for n in scenario.learner_features]
+    human = SimulatedHuman(
+        truth,
+        theta_star,
+        effort=scenario.human_effort,
+        rationality=scenario.human_rationality or 50.0,
+        rng=rng,
+    )
+    start, goal = endpoints(scenario, robot)
+    result = weights_from_demonstrations(
+        feature_set,
+        human,
+        start,
+        goal,
+        scenario.waypoints,
+        rng,
+        n_demonstrations=scenario.learner_demonstrations,
+        smoothness=scenario.smoothness,
+    ).check()
+    return np.maximum(result.theta, 0.0)
+
+
 def make_learner(scenario: Scenario, robot: Robot) -> Learner:
     """The robot as it left training: the scenario's learner features, frozen at
     the objects' training positions, with the learner's weights."""
@@ -43,7 +74,10 @@ def make_learner(scenario: Scenario, robot: Robot) -> Learner:
     else:
         fs = build_features(scenario, scenario.learner_features, "train", robot)
     deform = Deformation(scenario.waypoints, scenario.mu, window=scenario.window)
-    theta = [scenario.learner_theta[n] for n in scenario.learner_features]
+    if scenario.learner_initial == "irl":
+        theta = irl_weights(scenario, robot, fs)
+    else:
+        theta = [scenario.learner_theta[n] for n in scenario.learner_features]
     effort = (
         scenario.learner_effort if scenario.learner_effort is not None else scenario.human_effort
     )

@@ -90,6 +90,8 @@ class Scenario:
     one_feature_at_a_time: bool
     smoothness: float
     learner_identities: str = "known"
+    learner_initial: str = "given"  # "irl": theta from offline IRL on demonstrations
+    learner_demonstrations: int = 5
     policy: dict = field(default_factory=dict)
     source: str = "<string>"
     raw: dict = field(default_factory=dict, repr=False)
@@ -286,8 +288,10 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         train = t.vector("train", 3, None)
         test = t.vector("test", 3, None)
         if train is None and test is None:
-            raise ScenarioError(f"{source}: object '{oname}' needs 'train', 'test' or both "
-                                "(an object with only 'test' is new: never seen in training)")
+            raise ScenarioError(
+                f"{source}: object '{oname}' needs 'train', 'test' or both "
+                "(an object with only 'test' is new: never seen in training)"
+            )
         size = t.vector("size", 3, None)
         if size is None:
             size = np.array([0.15, 0.10, 0.02]) if shape == "box" else np.array([0.04, 0.15, 0.0])
@@ -385,6 +389,15 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     twice = sorted({n for n in learner_features if learner_features.count(n) > 1})
     if twice:
         raise ScenarioError(f"{source}: learner.features lists feature '{twice[0]}' twice")
+    initial = learner.get(
+        "initial",
+        str,
+        "given",
+        check=lambda v: None if v in ("given", "irl") else f"must be 'given' or 'irl', got '{v}'",
+    )
+    demonstrations = learner.get(
+        "demonstrations", int, 5, check=lambda v: None if v >= 1 else "must be >= 1"
+    )
     ltheta = learner.weights("theta")
     names_known("learner.theta", list(ltheta), learner_features, "learner.features")
     learner_theta = {n: float(ltheta.get(n, 1.0)) for n in learner_features}
@@ -465,6 +478,8 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         one_feature_at_a_time=one_at_a_time,
         smoothness=smoothness,
         learner_identities=identities,
+        learner_initial=initial,
+        learner_demonstrations=demonstrations,
         policy=policy,
         source=source,
         raw=data,
