@@ -64,8 +64,8 @@ fn bench_train(c: &mut Criterion) {
 fn bench_eval(c: &mut Criterion) {
     let mut g = c.benchmark_group("mlp");
     for (label, sizes) in [
-        ("25-64-64-1", vec![dim(), 64, 64, 1]),
-        ("25-128-128-128-1", vec![dim(), 128, 128, 128, 1]),
+        ("18-64-64-1", vec![dim(), 64, 64, 1]),
+        ("18-128-128-128-1", vec![dim(), 128, 128, 128, 1]),
     ] {
         let mut mlp = Mlp::random(&sizes, 1);
         mlp.set_normalization(-1e3, 1e3).expect("valid range");
