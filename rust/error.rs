@@ -44,6 +44,18 @@ pub fn check_finite(arg: &'static str, values: &[f64]) -> Result<()> {
     }
 }
 
+/// Fail with `Error::Value` unless `v` is finite and positive.
+pub fn check_positive(arg: &'static str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::Value {
+            arg,
+            problem: format!("must be positive and finite, got {v}"),
+        })
+    }
+}
+
 /// Fail with `Error::Shape` unless `values` has exactly `expected` entries.
 pub fn check_len(arg: &'static str, values: &[f64], expected: usize) -> Result<()> {
     if values.len() == expected {

@@ -22,7 +22,7 @@ use nalgebra::{
     Isometry3, Matrix6, Matrix6xX, Rotation3, Translation3, Unit, UnitQuaternion, Vector3, Vector6,
 };
 
-use crate::error::{check_finite, check_len, Error, Result};
+use crate::error::{check_finite, check_len, check_positive, Error, Result};
 
 /// The kind of a movable joint in the chain. Continuous joints are
 /// `Revolute` with limits `(-inf, inf)`.
@@ -689,19 +689,9 @@ fn limits_of(joint: &urdf_rs::Joint) -> Result<(f64, f64)> {
 }
 
 fn validate_options(opts: &IkOptions) -> Result<()> {
-    let positive = |arg: &'static str, v: f64| {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            Err(Error::Value {
-                arg,
-                problem: format!("must be positive and finite, got {v}"),
-            })
-        }
-    };
-    positive("position_tolerance", opts.position_tolerance)?;
-    positive("orientation_tolerance", opts.orientation_tolerance)?;
-    positive("orientation_weight", opts.orientation_weight)?;
+    check_positive("position_tolerance", opts.position_tolerance)?;
+    check_positive("orientation_tolerance", opts.orientation_tolerance)?;
+    check_positive("orientation_weight", opts.orientation_weight)?;
     if !(opts.damping.is_finite() && opts.damping >= 0.0) {
         return Err(Error::Value {
             arg: "damping",

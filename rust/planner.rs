@@ -45,7 +45,7 @@
 //! * `MaxIterations` (iteration limit) and `Failed` (the QP solver failed)
 //!   return the best trajectory found, which is never worse than the seed.
 
-use crate::error::{check_finite, check_len, Error, Result};
+use crate::error::{check_finite, check_len, check_positive, Error, Result};
 use crate::features::{FeatureSet, Workspace};
 use crate::trajectory::Trajectory;
 use clarabel::algebra::CscMatrix;
@@ -242,20 +242,10 @@ fn check_seed(s: &Trajectory, start: &[f64], goal: &[f64], n_waypoints: usize, d
 }
 
 fn validate_options(opts: &PlannerOptions) -> Result<()> {
-    let positive = |arg: &'static str, v: f64| {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            Err(Error::Value {
-                arg,
-                problem: format!("must be positive and finite, got {v}"),
-            })
-        }
-    };
-    positive("smoothness", opts.smoothness)?;
-    positive("trust_radius", opts.trust_radius)?;
-    positive("min_trust_radius", opts.min_trust_radius)?;
-    positive("tolerance", opts.tolerance)?;
+    check_positive("smoothness", opts.smoothness)?;
+    check_positive("trust_radius", opts.trust_radius)?;
+    check_positive("min_trust_radius", opts.min_trust_radius)?;
+    check_positive("tolerance", opts.tolerance)?;
     if opts.max_iterations == 0 {
         return Err(Error::Value {
             arg: "max_iterations",
