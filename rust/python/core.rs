@@ -348,6 +348,12 @@ impl PyFeature {
         self.inner.name.clone()
     }
 
+    /// Everything that defines the feature, as plain Python values (for
+    /// saving; `corrigible.features.from_dict` rebuilds it).
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        feature_dict(py, &self.inner)
+    }
+
     /// Names of the objects the feature refers to.
     #[getter]
     fn objects(&self) -> Vec<String> {
@@ -379,6 +385,60 @@ impl PyFeature {
     fn __repr__(&self) -> String {
         format!("Feature('{}', kind='{}')", self.inner.name, self.kind())
     }
+}
+
+fn feature_dict<'py>(py: Python<'py>, f: &features::Feature) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("name", &f.name)?;
+    match &f.kind {
+        FeatureKind::Proximity {
+            object,
+            sigma,
+            planar,
+        } => {
+            d.set_item("kind", "proximity")?;
+            d.set_item("object", object)?;
+            d.set_item("sigma", sigma)?;
+            d.set_item("planar", planar)?;
+        }
+        FeatureKind::Between { objects, sigma } => {
+            d.set_item("kind", "between")?;
+            d.set_item("objects", objects.to_vec())?;
+            d.set_item("sigma", sigma)?;
+        }
+        FeatureKind::Height { table_z, range } => {
+            d.set_item("kind", "height")?;
+            d.set_item("table_z", table_z)?;
+            d.set_item("range", range)?;
+        }
+        FeatureKind::Upright { axis } => {
+            d.set_item("kind", "upright")?;
+            d.set_item("axis", axis.as_slice().to_vec())?;
+        }
+        FeatureKind::Efficiency { scale } => {
+            d.set_item("kind", "efficiency")?;
+            d.set_item("scale", scale)?;
+        }
+        FeatureKind::Learned(mlp) => {
+            d.set_item("kind", "learned")?;
+            let layers = PyList::empty(py);
+            for (w, b) in mlp.layers() {
+                let rows: Vec<Vec<f64>> = (0..w.nrows())
+                    .map(|i| w.row(i).iter().copied().collect())
+                    .collect();
+                layers.append((rows, b.iter().copied().collect::<Vec<f64>>()))?;
+            }
+            d.set_item("layers", layers)?;
+            d.set_item("leaky_slope", mlp.leaky_slope)?;
+            d.set_item("output_range", (mlp.out_lo, mlp.out_hi))?;
+        }
+        FeatureKind::Shifted { inner, delta } => {
+            d.set_item("kind", "shifted")?;
+            d.set_item("inner", feature_dict(py, inner)?)?;
+            d.set_item("delta", delta.as_slice().to_vec())?;
+        }
+    }
+    Ok(d)
 }
 
 /// A robot, its features and the object positions they refer to.

@@ -1,0 +1,86 @@
+"""Saving and loading a learner: realigned and learned features survive; damage is refused."""
+
+import json
+
+import corrigible
+import numpy as np
+import pytest
+from corrigible import features as F
+from corrigible.errors import ParameterError
+from corrigible.persist import load, save
+from corrigible.runner import make_learner
+from corrigible.scenario import endpoints
+from corrigible.scenario import load as load_scenario
+
+URDF, EE = "franka_panda/panda.urdf", "panda_grasptarget"
+
+
+@pytest.fixture(scope="module")
+def learner_and_path():
+    scenario = load_scenario("laptop_moved")
+    robot = corrigible.Robot.from_urdf(URDF, EE)
+    learner = make_learner(scenario, robot)
+    fs = corrigible.realign(learner.feature_set, ["laptop"], "laptop", [0.46, 0.40, 0.10])
+    rng = np.random.default_rng(0)
+    dim = F.raw_state_dim(len(fs.objects))
+    layers = [(rng.normal(size=(8, dim)), rng.normal(size=8)), (rng.normal(size=(1, 8)), [0.1])]
+    fs = fs.with_feature(F.Learned("learned_1", layers, 0.02, (-1.0, 2.0)))
+    fs = fs.with_feature(F.Between("gap", "laptop", "vase", 0.1))
+    learner.feature_set = fs
+    learner.theta = np.array([1.7, 0.9, 0.05, 0.3])
+    start, goal = endpoints(scenario, robot)
+    xi = np.linspace(start, goal, scenario.waypoints)
+    return learner, xi
+
+
+def test_a_saved_learner_loads_back_the_same(learner_and_path, tmp_path):
+    learner, xi = learner_and_path
+    path = tmp_path / "learner.json"
+    save(learner, path, urdf=URDF, ee_link=EE)
+    back = load(path)
+    assert back.names == learner.names
+    assert [f.kind for f in back.feature_set.features] == ["shifted", "proximity", "learned",
+                                                           "between"]
+    np.testing.assert_array_equal(back.theta, learner.theta)
+    np.testing.assert_array_equal(back.feature_set.phi(xi), learner.feature_set.phi(xi))
+    np.testing.assert_array_equal(back.feature_set.jacobian(xi), learner.feature_set.jacobian(xi))
+    assert back.deformation.window == learner.deformation.window
+    assert back.effort == learner.effort and back.alpha == learner.alpha
+    assert back.relevance.relevant == learner.relevance.relevant
+    # And it keeps working: the same detection from the same push.
+    u = np.array([1.0, -1.0, 0.5, 0.5, 0.0, 0.3, 0.0])
+    assert back.detect(xi, u, 6).beta == learner.detect(xi, u, 6).beta
+
+
+def test_damaged_files_are_refused_whole(learner_and_path, tmp_path):
+    learner, _ = learner_and_path
+    path = tmp_path / "learner.json"
+    save(learner, path, urdf=URDF, ee_link=EE)
+    text = path.read_text()
+
+    truncated = tmp_path / "truncated.json"
+    truncated.write_text(text[: len(text) // 2])
+    with pytest.raises(ParameterError, match="not valid JSON"):
+        load(truncated)
+
+    doc = json.loads(text)
+    doc["payload"]["theta"][0] = 99.0
+    edited = tmp_path / "edited.json"
+    edited.write_text(json.dumps(doc))
+    with pytest.raises(ParameterError, match="checksum"):
+        load(edited)
+
+    doc = json.loads(text)
+    doc["version"] = 999
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(doc))
+    with pytest.raises(ParameterError, match="version"):
+        load(other)
+
+    foreign = tmp_path / "foreign.json"
+    foreign.write_text(json.dumps({"hello": 1}))
+    with pytest.raises(ParameterError, match="not a corrigible learner"):
+        load(foreign)
+    with pytest.raises(ParameterError, match="cannot read"):
+        load(tmp_path / "missing.json")
+    assert not list(tmp_path.glob("*.tmp"))  # the atomic write left nothing behind
