@@ -367,10 +367,26 @@ impl<'a> CorrectionProblem<'a> {
             .collect()
     }
 
-    /// Solve for u* with the target Phi_S values.
+    /// Solve for u* with the target Phi_S values, starting from u = 0.
     pub fn solve(&mut self, target: &[f64], opts: &CorrectionOptions) -> Result<Correction> {
+        self.solve_from(target, opts, None)
+    }
+
+    /// Solve for u* starting from `initial` (u = 0 when None). A start at a
+    /// known feasible point, such as the human's own push, keeps the SQP in
+    /// the ball ||u|| <= ||initial|| (the merit only decreases from there).
+    pub fn solve_from(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        initial: Option<&[f64]>,
+    ) -> Result<Correction> {
         let m = self.n_constraints();
         let n = self.dof();
+        if let Some(u0) = initial {
+            crate::error::check_len("initial", u0, n)?;
+            check_finite("initial", u0)?;
+        }
         if target.len() != m {
             return Err(Error::Shape {
                 arg: "target",
@@ -391,7 +407,7 @@ impl<'a> CorrectionProblem<'a> {
         }
         let constrained = bounds.is_some() || opts.u_norm_max.is_some();
 
-        let mut u = DVector::zeros(n);
+        let mut u = initial.map_or_else(|| DVector::zeros(n), DVector::from_column_slice);
         let mut phi = vec![0.0; m];
         let mut jac = DMatrix::zeros(m, n);
         self.evaluate(u.as_slice(), &mut phi, &mut jac);
@@ -760,6 +776,21 @@ fn validate_options(opts: &CorrectionOptions) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// One-shot form of [`CorrectionProblem::solve`].
+#[allow(clippy::too_many_arguments)]
+pub fn optimal_correction_from(
+    fs: &FeatureSet,
+    xi_base: &Trajectory,
+    target: &[f64],
+    deformation: &Deformation,
+    index: usize,
+    subset: &[usize],
+    opts: &CorrectionOptions,
+    initial: Option<&[f64]>,
+) -> Result<Correction> {
+    CorrectionProblem::new(fs, xi_base, deformation, index, subset)?.solve_from(target, opts, initial)
 }
 
 /// One-shot form of [`CorrectionProblem::solve`].

@@ -187,6 +187,7 @@ def optimal_correction(
     gradient_tolerance: float = 1e-12,
     u_norm_max: float | None = None,
     joint_limits: bool = False,
+    initial: ArrayLike | None = None,
 ) -> Correction: ...
 def human_correction(
     feature_set: FeatureSet,
@@ -366,3 +367,52 @@ def train_feature(
     called after every epoch (epoch from 1)."""
 def raw_states(robot: Robot, qs: ArrayLike, objects: dict[str, ArrayLike] | None = None) -> F64:
     """(N, D) raw states [q, p_ee, R_ee row-major, objects in dict order] of qs (N, dof)."""
+
+# ---------------------------------------------------------------- batches (rayon, GIL released)
+# Items are stacked along a leading axis N and solved in parallel on `threads` workers (None:
+# all cores; 0 raises ParameterError); each result equals the one-by-one function's. If an
+# item fails, its error is raised (same class, "batch item <i>: " in front) for the first
+# failing item, and no partial results are returned.
+
+def batch_optimal_correction(
+    feature_set: FeatureSet,
+    xi_bases: ArrayLike,
+    targets: ArrayLike,
+    deformation: Deformation,
+    indices: ArrayLike,
+    features: Sequence[str] | None = None,
+    *,
+    threads: int | None = None,
+    max_iterations: int = 50,
+    tolerance: float = 1e-10,
+) -> list[Correction]:
+    """optimal_correction of every item: xi_bases (N, T, dof), targets (N, |S|), indices (N,)."""
+def batch_detect(
+    feature_set: FeatureSet,
+    xi_r: ArrayLike,
+    u_h: ArrayLike,
+    indices: ArrayLike,
+    deformation: Deformation,
+    *,
+    lam: float = 1.0,
+    k: float | None = None,
+    threads: int | None = None,
+) -> tuple[F64, F64, list[str]]:
+    """Per push (xi_r (N, T, dof), u_h (N, dof), indices (N,)): u* over ALL features with
+    target Phi(deform(xi_r, u_h)) and beta-hat. Unlike Learner.detect, no feature is left out
+    for changing by at most feature_tolerance. Returns (betas (N,), u_star_norms (N,),
+    u* statuses); beta is 0.0 where u* did not converge."""
+def batch_diagnose(
+    feature_set: FeatureSet,
+    xi_r: ArrayLike,
+    u_h: ArrayLike,
+    indices: ArrayLike,
+    deltas: ArrayLike,
+    deformation: Deformation,
+    *,
+    lam: float = 1.0,
+    k: float | None = None,
+    threads: int | None = None,
+    feature_tolerance: float = 1e-3,
+) -> list[Diagnosis]:
+    """diagnose of every push: xi_r (N, T, dof), u_h (N, dof), indices (N,), deltas (N, 3)."""

@@ -155,6 +155,14 @@ class Learner:
         if changed:
             target = [b for n, b in zip(fs.names, phi_h) if n in changed]
             c = optimal_correction(fs, xi_r, target, self.deformation, index, changed)
+            if not c.converged or c.norm > np.linalg.norm(u_h):
+                # u_H itself meets these targets: started there, the SQP stays
+                # within ||u|| <= ||u_H|| instead of wandering to a far-off
+                # solution of a periodic, nearly flat constraint.
+                c2 = optimal_correction(fs, xi_r, target, self.deformation, index, changed,
+                                        initial=u_h)
+                if c2.converged and (not c.converged or c2.norm < c.norm):
+                    c = c2
         else:
             c = optimal_correction(fs, xi_r, phi_r, self.deformation, index)  # u* = 0
         if c.converged:

@@ -647,10 +647,11 @@ impl PyCorrection {
 
 /// u* = argmin ||u||^2 s.t. Phi_S(xi_base + deform(u, index)) = target, S the
 /// named `features` (all when None). `target` has one value per feature of S.
+/// `initial` starts the SQP elsewhere than u = 0 (e.g. at the human's push).
 #[pyfunction]
 #[pyo3(signature = (feature_set, xi_base, target, deformation, index, features=None, *,
                     max_iterations=50, tolerance=1e-10, gradient_tolerance=1e-12,
-                    u_norm_max=None, joint_limits=false))]
+                    u_norm_max=None, joint_limits=false, initial=None))]
 #[allow(clippy::too_many_arguments)]
 fn optimal_correction(
     py: Python<'_>,
@@ -665,6 +666,7 @@ fn optimal_correction(
     gradient_tolerance: f64,
     u_norm_max: Option<f64>,
     joint_limits: bool,
+    initial: Option<&Bound<'_, PyAny>>,
 ) -> PyResult<PyCorrection> {
     let fs = &feature_set.inner;
     let xi = trajectory(xi_base, "xi_base", fs.robot().dof())?;
@@ -677,9 +679,22 @@ fn optimal_correction(
         u_norm_max,
         joint_limits,
     };
+    let initial = match initial {
+        Some(u0) => Some(vector(u0, "initial", Some(fs.robot().dof()))?),
+        None => None,
+    };
     let inner = py
         .detach(|| {
-            correction::optimal_correction(fs, &xi, &target, &deformation.inner, index, &subset, &opts)
+            correction::optimal_correction_from(
+                fs,
+                &xi,
+                &target,
+                &deformation.inner,
+                index,
+                &subset,
+                &opts,
+                initial.as_deref(),
+            )
         })
         .or_raise(py)?;
     Ok(PyCorrection { inner })
