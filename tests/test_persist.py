@@ -84,3 +84,17 @@ def test_damaged_files_are_refused_whole(learner_and_path, tmp_path):
     with pytest.raises(ParameterError, match="cannot read"):
         load(tmp_path / "missing.json")
     assert not list(tmp_path.glob("*.tmp"))  # the atomic write left nothing behind
+
+
+def test_a_learner_refuses_bad_settings(learner_and_path):
+    from corrigible.errors import NonFiniteError, ShapeError
+    from corrigible.loop import Learner
+
+    learner, _ = learner_and_path
+    fs, d = learner.feature_set, learner.deformation
+    with pytest.raises(ShapeError, match="theta"):
+        Learner(fs, [1.0], d)
+    with pytest.raises(NonFiniteError, match="theta"):
+        Learner(fs, [np.nan] * len(fs), d)
+    with pytest.raises(ParameterError, match="effort"):
+        Learner(fs, [1.0] * len(fs), d, effort=0.0)

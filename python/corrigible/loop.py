@@ -25,7 +25,7 @@ from ._core import (
     optimal_correction,
     update_weights,
 )
-from .errors import ConvergenceError
+from .errors import ConvergenceError, NonFiniteError, ParameterError, ShapeError
 
 
 @dataclass
@@ -108,7 +108,14 @@ class Learner:
         self.feature_set = feature_set
         self.theta = np.asarray(theta, dtype=float).copy()
         if self.theta.shape != (len(feature_set),):
-            raise ValueError(f"theta: expected {len(feature_set)} weights, got {self.theta.shape}")
+            raise ShapeError(
+                f"theta: expected {len(feature_set)} weights, got shape {self.theta.shape}"
+            )
+        if not np.all(np.isfinite(self.theta)):
+            raise NonFiniteError("theta: contains a non-finite value (NaN or infinity)")
+        for arg, v in (("effort", effort), ("smoothness", smoothness)):
+            if not (np.isfinite(v) and v > 0):
+                raise ParameterError(f"{arg}: must be positive and finite, got {v}")
         self.deformation = deformation
         self.alpha = alpha
         self.effort = effort
@@ -159,8 +166,9 @@ class Learner:
                 # u_H itself meets these targets: started there, the SQP stays
                 # within ||u|| <= ||u_H|| instead of wandering to a far-off
                 # solution of a periodic, nearly flat constraint.
-                c2 = optimal_correction(fs, xi_r, target, self.deformation, index, changed,
-                                        initial=u_h)
+                c2 = optimal_correction(
+                    fs, xi_r, target, self.deformation, index, changed, initial=u_h
+                )
                 if c2.converged and (not c.converged or c2.norm < c.norm):
                     c = c2
         else:
