@@ -1,3 +1,4 @@
+pub mod batch;
 pub mod confidence;
 pub mod correction;
 pub mod deformation;
@@ -10,6 +11,8 @@ pub mod mlp;
 pub mod planner;
 #[cfg(feature = "python")]
 mod python;
+#[cfg(test)]
+mod robustness;
 #[cfg(test)]
 mod test_support;
 pub mod training;

@@ -121,7 +121,7 @@ impl PyFeatureDiagnosis {
 /// False, the shifted values (and betas) come from best-effort waypoints.
 #[pyclass(module = "corrigible", name = "Diagnosis", frozen)]
 pub struct PyDiagnosis {
-    inner: diagnosis::Diagnosis,
+    pub(crate) inner: diagnosis::Diagnosis,
 }
 
 #[pymethods]

@@ -2,6 +2,7 @@
 //! arrays, validates shapes and maps crate errors to `corrigible.errors`.
 //! No algorithm lives here. One file per area; each registers its names.
 
+mod batch;
 mod convert;
 mod core;
 mod diagnosis;
@@ -18,5 +19,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     human::register(m)?;
     training::register(m)?;
     diagnosis::register(m)?;
+    batch::register(m)?;
     Ok(())
 }
