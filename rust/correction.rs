@@ -107,6 +107,8 @@ pub struct CorrectionProblem<'a> {
     qb: Vec<f64>,
     grad: Vec<f64>,
     grad_b: Vec<f64>,
+    /// One waypoint's Hessian block, reused.
+    ht: DMatrix<f64>,
 }
 
 impl<'a> CorrectionProblem<'a> {
@@ -145,6 +147,7 @@ impl<'a> CorrectionProblem<'a> {
             qb: vec![0.0; dof],
             grad: vec![0.0; m * dof],
             grad_b: vec![0.0; m * dof],
+            ht: DMatrix::zeros(dof, dof),
         };
         let moved = p.shape.range();
         let mut fixed = vec![0.0; m];
@@ -195,9 +198,28 @@ impl<'a> CorrectionProblem<'a> {
 
     /// Phi_S(xi_base + deform(u)) into `phi` and d Phi_S / d u into `jac`.
     pub fn evaluate(&mut self, u: &[f64], phi: &mut [f64], jac: &mut DMatrix<f64>) {
+        self.evaluate_with(u, phi, jac, None)
+    }
+
+    /// `evaluate`, and with `hess = (weights, h)` also overwrite `h` with
+    /// 2I + sum_k weights_k Hess_u Phi_k (analytic features only), reusing
+    /// the forward kinematics of the same pass.
+    fn evaluate_with(
+        &mut self,
+        u: &[f64],
+        phi: &mut [f64],
+        jac: &mut DMatrix<f64>,
+        mut hess: Option<(&[f64], &mut DMatrix<f64>)>,
+    ) {
         let dof = self.dof();
         phi.copy_from_slice(&self.fixed);
         jac.fill(0.0);
+        if let Some((_, h)) = hess.as_mut() {
+            h.fill(0.0);
+            for j in 0..dof {
+                h[(j, j)] = 2.0;
+            }
+        }
         for t in self.shape.range() {
             let w = self.weight(t);
             Self::deformed(self.base, t, w, u, &mut self.q);
@@ -208,6 +230,12 @@ impl<'a> CorrectionProblem<'a> {
                 for j in 0..dof {
                     jac[(k, j)] += w * self.grad[k * dof + j];
                 }
+            }
+            if let Some((weights, h)) = hess.as_mut() {
+                self.ht.fill(0.0);
+                self.fs
+                    .add_hessian_at_workspace(&self.subset, weights, &self.ws, &mut self.ht);
+                **h += &self.ht * (w * w);
             }
         }
         if self.fs.has_segment(&self.subset) {
@@ -232,12 +260,19 @@ impl<'a> CorrectionProblem<'a> {
                         jac[(k, j)] += wa * self.grad[k * dof + j] + wb * self.grad_b[k * dof + j];
                     }
                 }
+                if let Some((weights, h)) = hess.as_mut() {
+                    self.ht.fill(0.0);
+                    self.fs
+                        .add_segment_hessian(&self.q, &self.qb, &self.subset, weights, &mut self.ht);
+                    **h += &self.ht * ((wb - wa) * (wb - wa));
+                }
             }
         }
     }
 
     /// 2I + sum_k lambda_k Hess g_k, the Hessian of the Lagrangian, by
-    /// forward differences of the constraint Jacobian (n cheap evaluations:
+    /// forward differences of the constraint Jacobian, for features without an
+    /// analytic Hessian (learned ones; the others get theirs in `evaluate_with`) (n cheap evaluations:
     /// only the moved waypoints are recomputed), then shifted until positive
     /// definite so that every SQP step is a descent direction.
     fn lagrangian_hessian(
@@ -249,9 +284,6 @@ impl<'a> CorrectionProblem<'a> {
     ) -> DMatrix<f64> {
         let n = u.len();
         let m = self.n_constraints();
-        if self.fs.has_hessian(&self.subset) {
-            return self.exact_lagrangian_hessian(u, jac, active, lambda);
-        }
         let mut h = DMatrix::identity(n, n).scale(2.0);
         let mut phi = vec![0.0; m];
         let mut jp = DMatrix::zeros(m, n);
@@ -265,45 +297,6 @@ impl<'a> CorrectionProblem<'a> {
                 for i in 0..n {
                     h[(i, j)] += lambda[a] * (jp[(k, i)] - jac[(k, i)]) / step;
                 }
-            }
-        }
-        self.convexified(h, jac, active)
-    }
-
-    /// The same Hessian from the features' analytic second derivatives: the
-    /// deformation is linear in u, so each moved waypoint adds w_t^2 Hess_q.
-    fn exact_lagrangian_hessian(
-        &mut self,
-        u: &DVector<f64>,
-        jac: &DMatrix<f64>,
-        active: &[usize],
-        lambda: &DVector<f64>,
-    ) -> DMatrix<f64> {
-        let n = u.len();
-        let mut weights = vec![0.0; self.n_constraints()];
-        for (a, &k) in active.iter().enumerate() {
-            weights[k] = lambda[a];
-        }
-        let mut h = DMatrix::identity(n, n).scale(2.0);
-        let mut ht = DMatrix::zeros(n, n);
-        for t in self.shape.range() {
-            let w = self.weight(t);
-            Self::deformed(self.base, t, w, u.as_slice(), &mut self.q);
-            ht.fill(0.0);
-            self.fs
-                .add_waypoint_hessian(&self.q, &self.subset, &weights, &mut self.ws, &mut ht);
-            h += &ht * (w * w);
-        }
-        if self.fs.has_segment(&self.subset) {
-            let r = self.shape.range();
-            for t in r.start.saturating_sub(1)..r.end.min(self.base.n_waypoints() - 1) {
-                let (wa, wb) = (self.weight(t), self.weight(t + 1));
-                Self::deformed(self.base, t, wa, u.as_slice(), &mut self.q);
-                Self::deformed(self.base, t + 1, wb, u.as_slice(), &mut self.qb);
-                ht.fill(0.0);
-                self.fs
-                    .add_segment_hessian(&self.q, &self.qb, &self.subset, &weights, &mut ht);
-                h += &ht * ((wb - wa) * (wb - wa));
             }
         }
         self.convexified(h, jac, active)
@@ -426,6 +419,8 @@ impl<'a> CorrectionProblem<'a> {
         let mut try_u = DVector::zeros(n);
         let mut try_jac = DMatrix::zeros(m, n);
         let mut try_g = DVector::zeros(m);
+        let exact = self.fs.has_hessian(&self.subset);
+        let mut try_hess = DMatrix::zeros(n, n);
 
         let status = loop {
             let active: Vec<usize> = (0..m)
@@ -520,13 +515,28 @@ impl<'a> CorrectionProblem<'a> {
             let mut alpha = 1.0;
             let mut accepted = false;
             let mut correction: Option<DVector<f64>> = None;
+            // Multipliers per constraint (0 for flat ones): the Hessian of the
+            // Lagrangian at the accepted point is built during its evaluation.
+            let mut weights = vec![0.0; m];
+            for (a, &k) in active.iter().enumerate() {
+                weights[k] = lambda[a];
+            }
             for attempt in 0..41 {
                 try_u.copy_from(&u);
                 try_u.axpy(alpha, &d, 1.0);
                 if let Some(c) = correction.take() {
                     try_u += c;
                 }
-                self.evaluate(try_u.as_slice(), &mut phi, &mut try_jac);
+                if exact {
+                    self.evaluate_with(
+                        try_u.as_slice(),
+                        &mut phi,
+                        &mut try_jac,
+                        Some((&weights, &mut try_hess)),
+                    );
+                } else {
+                    self.evaluate(try_u.as_slice(), &mut phi, &mut try_jac);
+                }
                 for k in 0..m {
                     try_g[k] = phi[k] - target[k];
                 }
@@ -570,7 +580,11 @@ impl<'a> CorrectionProblem<'a> {
             std::mem::swap(&mut u, &mut try_u);
             std::mem::swap(&mut g, &mut try_g);
             std::mem::swap(&mut jac, &mut try_jac);
-            hess = self.lagrangian_hessian(&u, &jac, &active, &lambda);
+            hess = if exact {
+                self.convexified(try_hess.clone(), &jac, &active)
+            } else {
+                self.lagrangian_hessian(&u, &jac, &active, &lambda)
+            };
         };
         Ok(Correction {
             residual: g.amax(),

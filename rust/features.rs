@@ -559,6 +559,19 @@ impl FeatureSet {
         }
         self.robot.forward(q, &mut ws.frames);
         ws.frames.jacobian_into(&self.robot, &mut ws.jac);
+        self.add_hessian_at_workspace(subset, weights, ws, hess);
+    }
+
+    /// `add_waypoint_hessian` at the configuration the last `add_waypoint`
+    /// with a gradient evaluated (its frames and Jacobian are still in `ws`),
+    /// so a solver that needs both pays for forward kinematics once.
+    pub fn add_hessian_at_workspace(
+        &self,
+        subset: &[usize],
+        weights: &[f64],
+        ws: &Workspace,
+        hess: &mut DMatrix<f64>,
+    ) {
         let ee = *ws.frames.ee();
         let p = ee.translation.vector;
         let rot = *ee.rotation.to_rotation_matrix().matrix();
