@@ -4,7 +4,7 @@ xi_H with their copies shifted by Delta to where the object stood in training
 repair (Figs. 4-5), and the confidences beta-hat and beta_Delta against the
 policy's threshold (the idea of Fig. 2).
 
-Needs matplotlib (``pip install corrigible[plots]``); it draws with the Agg
+Needs matplotlib (a dependency of the package); it draws with the Agg
 canvas directly, so it works headless and leaves pyplot's backend alone.
 
     result = run_scenario(load("laptop_moved"), repair=True)
@@ -41,9 +41,9 @@ def _matplotlib():
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
-    except ImportError as e:  # pragma: no cover - matplotlib is in the test extra
+    except ImportError as e:  # pragma: no cover - matplotlib is a dependency
         raise ImportError(
-            "corrigible.figures needs matplotlib: pip install 'corrigible[plots]'"
+            "corrigible.figures needs matplotlib: pip install matplotlib"
         ) from e
     return Figure, FigureCanvasAgg
 
