@@ -17,7 +17,7 @@ Documented behaviour, found while writing these tests:
 * a negative waypoint index is rejected by PyO3's integer conversion with an
   OverflowError, before corrigible sees it.
 
-Known bugs are pinned by ``xfail(strict=True)`` tests at the end of the file.
+The extreme-value tests at the end of the file pin bugs the fuzzing once found, now fixed.
 """
 
 from __future__ import annotations
