@@ -216,6 +216,12 @@ class _Table:
             )
 
 
+def _one_of(*choices: str):
+    """A check that the value is one of `choices`."""
+    listed = " or ".join(f"'{c}'" for c in choices)
+    return lambda v: None if v in choices else f"must be {listed}, got '{v}'"
+
+
 def _positive(v: float) -> str | None:
     return None if v > 0 else f"must be positive, got {v}"
 
@@ -265,9 +271,7 @@ def parse(text: str, source: str = "<string>") -> Scenario:
             "form",
             str,
             "windowed",
-            check=lambda v: (
-                None if v in ("windowed", "whole") else f"must be 'windowed' or 'whole', got '{v}'"
-            ),
+            check=_one_of("windowed", "whole"),
         )
         == "whole"
     ):
@@ -366,17 +370,13 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         "model",
         str,
         "frozen",
-        check=lambda v: (
-            None if v in ("frozen", "learned") else f"must be 'frozen' or 'learned', got '{v}'"
-        ),
+        check=_one_of("frozen", "learned"),
     )
     identities = learner.get(
         "identities",
         str,
         "known",
-        check=lambda v: (
-            None if v in ("known", "unknown") else f"must be 'known' or 'unknown', got '{v}'"
-        ),
+        check=_one_of("known", "unknown"),
     )
     new_objects = {o.name for o in objects if o.new}
     for n in learner_features:
@@ -393,7 +393,7 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         "initial",
         str,
         "given",
-        check=lambda v: None if v in ("given", "irl") else f"must be 'given' or 'irl', got '{v}'",
+        check=_one_of("given", "irl"),
     )
     demonstrations = learner.get(
         "demonstrations", int, 5, check=lambda v: None if v >= 1 else "must be >= 1"
@@ -415,9 +415,7 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         "push",
         str,
         "force",
-        check=lambda v: (
-            None if v in ("force", "torque") else f"must be 'force' or 'torque', got '{v}'"
-        ),
+        check=_one_of("force", "torque"),
     )
     corrections = human.get(
         "corrections", int, 1, check=lambda v: None if v >= 0 else "must be >= 0"
@@ -434,9 +432,7 @@ def parse(text: str, source: str = "<string>") -> Scenario:
             "risk",
             str,
             "normal",
-            check=lambda v: (
-                None if v in ("normal", "strict") else f"must be 'normal' or 'strict', got '{v}'"
-            ),
+            check=_one_of("normal", "strict"),
         ),
         "max_tied": pol.get(
             "max_tied", int, None, check=lambda v: None if v >= 1 else "must be >= 1"

@@ -122,13 +122,7 @@ fn batch_optimal_correction(
     let fs = &feature_set.inner;
     let xis = trajectories(xi_bases, "xi_bases", fs.robot().dof())?;
     let n = xis.len();
-    let subset: Vec<usize> = match features {
-        None => (0..fs.len()).collect(),
-        Some(names) => names
-            .iter()
-            .map(|name| fs.index_of(name).or_raise(py))
-            .collect::<PyResult<_>>()?,
-    };
+    let subset = feature_set.subset(py, features)?;
     let targets = rows(targets, "targets", n, subset.len())?;
     let index = index_list(indices, n)?;
     let problems: Vec<batch::CorrectionItem> = xis

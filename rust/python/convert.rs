@@ -28,6 +28,26 @@ pub(crate) fn error_class(py: Python<'_>, class: &str, msg: String) -> PyErr {
     }
 }
 
+/// The `check()` of every solver result: the result itself when it
+/// converged, else ConvergenceError saying what, how it ended and `detail`.
+pub(crate) fn checked<T: pyo3::PyClass>(
+    slf: PyRef<'_, T>,
+    converged: bool,
+    what: &str,
+    status: &str,
+    iterations: usize,
+    detail: String,
+) -> PyResult<Py<T>> {
+    if converged {
+        return Ok(slf.into());
+    }
+    Err(error_class(
+        slf.py(),
+        "ConvergenceError",
+        format!("{what} did not converge: status {status} after {iterations} iterations ({detail})"),
+    ))
+}
+
 pub(crate) trait OrRaise<T> {
     fn or_raise(self, py: Python<'_>) -> PyResult<T>;
 }

@@ -1,6 +1,8 @@
 //! Bindings of the core: Robot, Deformation, features, u*, confidence, updates.
 
-use super::convert::{array, error_class, matrix_to_array2, raise, to_array2, trajectory, vector, OrRaise};
+use super::convert::{
+    array, checked, error_class, matrix_to_array2, raise, to_array2, trajectory, vector, OrRaise,
+};
 use crate::confidence::{self, ConfidenceKind, ConfidenceOptions};
 use crate::correction::{self, CorrectionOptions};
 use crate::deformation;
@@ -571,7 +573,7 @@ impl PyFeatureSet {
 }
 
 impl PyFeatureSet {
-    fn subset(&self, py: Python<'_>, names: Option<Vec<String>>) -> PyResult<Vec<usize>> {
+    pub(crate) fn subset(&self, py: Python<'_>, names: Option<Vec<String>>) -> PyResult<Vec<usize>> {
         match names {
             None => Ok((0..self.inner.len()).collect()),
             Some(ns) => ns.iter().map(|n| self.inner.index_of(n).or_raise(py)).collect(),
@@ -618,21 +620,14 @@ impl PyCorrection {
         self.inner.norm()
     }
     /// Return self if converged, else raise ConvergenceError with the status.
-    fn check(slf: PyRef<'_, Self>, py: Python<'_>) -> PyResult<Py<Self>> {
-        if slf.inner.converged() {
-            Ok(slf.into())
-        } else {
-            Err(error_class(
-                py,
-                "ConvergenceError",
-                format!(
-                    "optimal correction did not converge: status {}, residual {:.3e} after {} iterations",
-                    slf.inner.status.as_str(),
-                    slf.inner.residual,
-                    slf.inner.iterations
-                ),
-            ))
-        }
+    fn check(slf: PyRef<'_, Self>) -> PyResult<Py<Self>> {
+        let (ok, status, it) = (
+            slf.inner.converged(),
+            slf.inner.status.as_str(),
+            slf.inner.iterations,
+        );
+        let detail = format!("residual {:.3e}", slf.inner.residual);
+        checked(slf, ok, "optimal correction", status, it, detail)
     }
     fn __repr__(&self) -> String {
         format!(

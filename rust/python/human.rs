@@ -1,6 +1,6 @@
 //! Bindings of the simulated human's optimal correction (crate::human).
 
-use super::convert::{array, error_class, matrix_to_array2, trajectory, vector, OrRaise};
+use super::convert::{array, checked, error_class, matrix_to_array2, trajectory, vector, OrRaise};
 use super::core::{PyDeformation, PyFeatureSet};
 use crate::human::{self, HumanOptions};
 use nalgebra::DMatrix;
@@ -55,21 +55,14 @@ impl PyHumanCorrection {
         self.inner.gradient_norm
     }
     /// Return self if converged, else raise ConvergenceError with the status.
-    fn check(slf: PyRef<'_, Self>, py: Python<'_>) -> PyResult<Py<Self>> {
-        if slf.inner.converged() {
-            Ok(slf.into())
-        } else {
-            Err(error_class(
-                py,
-                "ConvergenceError",
-                format!(
-                    "human correction did not converge: status {}, gradient norm {:.3e} after {} iterations",
-                    slf.inner.status.as_str(),
-                    slf.inner.gradient_norm,
-                    slf.inner.iterations
-                ),
-            ))
-        }
+    fn check(slf: PyRef<'_, Self>) -> PyResult<Py<Self>> {
+        let (ok, status, it) = (
+            slf.inner.converged(),
+            slf.inner.status.as_str(),
+            slf.inner.iterations,
+        );
+        let detail = format!("gradient norm {:.3e}", slf.inner.gradient_norm);
+        checked(slf, ok, "human correction", status, it, detail)
     }
     fn __repr__(&self) -> String {
         format!(

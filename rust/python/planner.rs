@@ -1,6 +1,6 @@
 //! Bindings of the trajectory optimiser: `plan` and `trajectory_cost`.
 
-use super::convert::{error_class, raise, to_array2, trajectory, vector, OrRaise};
+use super::convert::{checked, raise, to_array2, trajectory, vector, OrRaise};
 use super::core::PyFeatureSet;
 use crate::error::Error;
 use crate::planner::{self, PlannerOptions};
@@ -53,21 +53,14 @@ impl PyPlan {
         self.inner.smoothness_cost
     }
     /// Return self if converged, else raise ConvergenceError with the status.
-    fn check(slf: PyRef<'_, Self>, py: Python<'_>) -> PyResult<Py<Self>> {
-        if slf.inner.converged() {
-            Ok(slf.into())
-        } else {
-            Err(error_class(
-                py,
-                "ConvergenceError",
-                format!(
-                    "trajectory optimisation did not converge: status {} after {} iterations (cost {:.6})",
-                    slf.inner.status.as_str(),
-                    slf.inner.iterations,
-                    slf.inner.cost
-                ),
-            ))
-        }
+    fn check(slf: PyRef<'_, Self>) -> PyResult<Py<Self>> {
+        let (ok, status, it) = (
+            slf.inner.converged(),
+            slf.inner.status.as_str(),
+            slf.inner.iterations,
+        );
+        let detail = format!("cost {:.6}", slf.inner.cost);
+        checked(slf, ok, "trajectory optimisation", status, it, detail)
     }
     fn __repr__(&self) -> String {
         format!(
