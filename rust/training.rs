@@ -33,7 +33,10 @@
 //! standard deviation per physical group: EE position, EE rotation, each
 //! object; constant groups, like fixed objects, only centred) and the
 //! standardisation is folded into the first layer afterwards, so the returned
-//! network takes the task state as is.
+//! network takes the task state as is. Coordinates that are constant over all
+//! training states get zero first-layer weights: the network cannot have
+//! learned anything about them, so it does not read them (a feature learned in
+//! one layout stays tied to that layout, which is what eq. 14 repairs).
 //! Finally the raw output is mapped to [0, 1] by min-max over all training
 //! states ([`Mlp::set_normalization`]): the highest training state gets 1, the
 //! lowest 0, so, like every feature of the crate, larger means "more of it".
@@ -70,6 +73,37 @@ pub struct TrainOptions {
     /// and ends equally low. When the traces do not (e.g. starts of different
     /// heights) these pairs teach something false; turn them off.
     pub equal_ends: bool,
+    /// Which parts of the task state `[p_ee, R_ee, objects]` the network
+    /// reads; the others get zero first-layer weights. The prior art learned
+    /// on the full raw state or on a subspace of it; a feature that depends on
+    /// position only learns faster without the rotation, which otherwise
+    /// picks up whatever drift the traces happen to share.
+    pub inputs: StateParts,
+}
+
+/// A choice of parts of the task state (see [`TrainOptions::inputs`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StateParts {
+    pub position: bool,
+    pub rotation: bool,
+    pub objects: bool,
+}
+
+impl StateParts {
+    pub const ALL: Self = Self {
+        position: true,
+        rotation: true,
+        objects: true,
+    };
+
+    /// Whether coordinate `k` of a task state is read.
+    fn reads(&self, k: usize) -> bool {
+        match k {
+            0..3 => self.position,
+            3..12 => self.rotation,
+            _ => self.objects,
+        }
+    }
 }
 
 impl Default for TrainOptions {
@@ -82,6 +116,7 @@ impl Default for TrainOptions {
             batch_size: 32,
             seed: 0,
             equal_ends: true,
+            inputs: StateParts::ALL,
         }
     }
 }
@@ -143,8 +178,25 @@ pub fn train_feature_until(
     validate_options(opts)?;
     let (dim, offsets) = validate_traces(traces)?;
     let states: Vec<&[f64]> = traces.iter().flatten().map(Vec::as_slice).collect();
-    let (mean, scale) = standardisation(&states, dim);
-    let x = DMatrix::from_fn(dim, states.len(), |r, c| (states[c][r] - mean[r]) / scale[r]);
+    let (mean, scale, mut constant) = standardisation(&states, dim);
+    if constant.iter().all(|&c| c) {
+        return Err(Error::Value {
+            arg: "traces",
+            problem: "no coordinate of the state changes along the traces: nothing to learn".into(),
+        });
+    }
+    // Parts not read are treated like constant coordinates: never seen.
+    for (k, c) in constant.iter_mut().enumerate() {
+        *c |= !opts.inputs.reads(k);
+    }
+    let x = DMatrix::from_fn(dim, states.len(), |r, c| {
+        // Exactly 0, not a rounding residue: Adam would blow a 1e-17 gradient up to a full step.
+        if constant[r] {
+            0.0
+        } else {
+            (states[c][r] - mean[r]) / scale[r]
+        }
+    });
     let pairs = build_pairs(&offsets, opts.equal_ends);
 
     let mut sizes = Vec::with_capacity(opts.hidden.len() + 2);
@@ -152,6 +204,23 @@ pub fn train_feature_until(
     sizes.extend_from_slice(&opts.hidden);
     sizes.push(1);
     let mut params = Params::from_mlp(&Mlp::random(&sizes, opts.seed));
+    // An input that never varied in the traces (an object that stood still,
+    // as every object does in one layout) carries no information: its
+    // centred value is 0 on every training state, so its first-layer weights
+    // would keep their random start and make the feature respond arbitrarily
+    // once that object moves. Blind the network to it instead; the gradient
+    // of those weights is then exactly 0, so they stay 0.
+    for (c, _) in constant.iter().enumerate().filter(|(_, &k)| k) {
+        params.w[0].column_mut(c).fill(0.0);
+    }
+    if constant.iter().all(|&c| c) {
+        return Err(Error::Value {
+            arg: "inputs",
+            problem: "the network would read nothing: every chosen part of the state is constant \
+                      over the traces (choose other inputs)"
+                .into(),
+        });
+    }
     let mut grad = params.zeros_like();
     let mut adam = Adam::new(&params);
     let mut scratch = Scratch::new(states.len());
@@ -319,8 +388,8 @@ fn validate_traces(traces: &[Vec<Vec<f64>>]) -> Result<(usize, Vec<std::ops::Ran
 }
 
 /// Per-coordinate mean and scale (standard deviation, 1 where it is
-/// negligible) of the states.
-fn standardisation(states: &[&[f64]], dim: usize) -> (Vec<f64>, Vec<f64>) {
+/// negligible) of the states, and which coordinates are constant.
+fn standardisation(states: &[&[f64]], dim: usize) -> (Vec<f64>, Vec<f64>, Vec<bool>) {
     let n = states.len() as f64;
     let mut mean = vec![0.0; dim];
     for s in states {
@@ -334,6 +403,11 @@ fn standardisation(states: &[&[f64]], dim: usize) -> (Vec<f64>, Vec<f64>) {
             *q += (v - m) * (v - m) / n;
         }
     }
+    let constant: Vec<bool> = scale
+        .iter()
+        .zip(&mean)
+        .map(|(var, m)| var.sqrt() <= 1e-9 * (1.0 + m.abs()))
+        .collect();
     // One scale per physical group (EE position, EE rotation, each object):
     // within a group, coordinates keep their relative sizes, so a direction
     // that barely varies in the traces is not blown up into a strong input.
@@ -347,7 +421,7 @@ fn standardisation(states: &[&[f64]], dim: usize) -> (Vec<f64>, Vec<f64>) {
             scale[k] = if sd > 1e-9 * (1.0 + m) { sd } else { 1.0 };
         }
     }
-    (mean, scale)
+    (mean, scale, constant)
 }
 
 // ---------------------------------------------------------------- pairs
@@ -908,6 +982,66 @@ mod tests {
             report.losses[0], report.losses[99]
         );
         assert!(rho >= 0.9, "Spearman {rho}");
+    }
+
+    #[test]
+    fn inputs_constant_in_training_are_not_read() {
+        // Two distractor coordinates, the last held at 0.7 in every state (an
+        // object that never moved): moving it afterwards must not change the
+        // learned value, while the distance coordinates still do.
+        let mut traces = planted_traces(6, 8, 2, 3);
+        for s in traces.iter_mut().flatten() {
+            s[4] = 0.7;
+        }
+        let (mlp, _) = train_feature(&traces, &small_opts(1), None).unwrap();
+        let s = traces[0][3].clone();
+        let mut moved = s.clone();
+        moved[4] = -2.0;
+        assert_eq!(mlp.raw(&s), mlp.raw(&moved));
+        let mut shifted = s.clone();
+        shifted[0] += 0.3;
+        assert_ne!(mlp.raw(&s), mlp.raw(&shifted));
+    }
+
+    #[test]
+    fn unread_parts_do_not_change_the_value() {
+        // A 15-D task state (one object) whose first 3 coordinates carry the
+        // planted distance: with rotation and objects left out, changing them
+        // leaves the value alone.
+        let traces: Vec<Vec<Vec<f64>>> = planted_traces(6, 8, 12, 5);
+        let opts = TrainOptions {
+            inputs: StateParts {
+                position: true,
+                rotation: false,
+                objects: false,
+            },
+            ..small_opts(2)
+        };
+        let (mlp, _) = train_feature(&traces, &opts, None).unwrap();
+        let s = traces[1][2].clone();
+        let mut other = s.clone();
+        for v in &mut other[3..] {
+            *v += 0.5;
+        }
+        assert_eq!(mlp.raw(&s), mlp.raw(&other));
+        let none = TrainOptions {
+            inputs: StateParts {
+                position: false,
+                rotation: false,
+                objects: true,
+            },
+            ..small_opts(2)
+        };
+        let mut fixed = traces.clone();
+        for st in fixed.iter_mut().flatten() {
+            for v in &mut st[12..] {
+                *v = 0.25;
+            }
+        }
+        match train_feature(&fixed, &none, None) {
+            Err(Error::Value { arg: "inputs", .. }) => {}
+            other => panic!("expected an inputs error, got {other:?}"),
+        }
     }
 
     #[test]

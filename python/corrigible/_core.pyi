@@ -359,14 +359,17 @@ def train_feature(
     batch_size: int = 32,
     seed: int = 0,
     equal_ends: bool = True,
+    inputs: Sequence[str] | None = None,
     progress: Callable[[int, float], object] | None = None,
 ) -> tuple[Feature, dict[str, Any]]:
     """Learn a feature from traces (list of (L_i, D) raw states, each from HIGH to LOW
     feature value). Returns (learned Feature normalised to [0, 1] over the training states,
-    {"losses": (epochs,) F64, "pairs": int, "epochs": int}). progress(epoch, loss) is
+    {"losses": (epochs,) F64, "pairs": int, "epochs": int}). inputs: the parts of the task
+    state read, of "position", "rotation", "objects" (None: all); unread parts and
+    coordinates constant over the traces get zero weights. progress(epoch, loss) is
     called after every epoch (epoch from 1)."""
 def raw_states(robot: Robot, qs: ArrayLike, objects: dict[str, ArrayLike] | None = None) -> F64:
-    """(N, D) raw states [q, p_ee, R_ee row-major, objects in dict order] of qs (N, dof)."""
+    """(N, D) task states [p_ee, R_ee row-major, objects in dict order] of qs (N, dof)."""
 
 # ---------------------------------------------------------------- batches (rayon, GIL released)
 # Items are stacked along a leading axis N and solved in parallel on `threads` workers (None:

@@ -74,7 +74,9 @@ def _demo(args: argparse.Namespace) -> int:
     say = _progress(args.json)
     results = {}
     for name in DEMO_SCENARIOS:
-        scenario = load(name)
+        # The paper's robot learned its features in training (FERL); --model
+        # frozen swaps in exact analytic copies, which is faster.
+        scenario = dataclasses.replace(load(name), learner_model=args.model)
         if say:
             say(f"scenario '{scenario.name}' ...")
         results[name] = (
@@ -212,6 +214,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     demo.add_argument(
         "--calibration", metavar="FILE", help="use the P(beta | E) fitted by `corrigible calibrate`"
+    )
+    demo.add_argument(
+        "--model",
+        choices=("learned", "frozen"),
+        default="learned",
+        help="the robot's features: learned from traces in training (default, as in the paper) "
+        "or frozen analytic copies (faster)",
     )
     demo.set_defaults(func=_demo)
     cal = sub.add_parser(

@@ -342,6 +342,9 @@ class SimulatedHuman:
         spread: float = 0.5,
         step: float = 0.05,
         candidates: int = 32,
+        start: str = "best",
+        end_fraction: float = 0.0,
+        wander: float = 0.0,
     ) -> list:
         """FERL-style traces for learning a feature the robot lacks.
 
@@ -359,6 +362,16 @@ class SimulatedHuman:
         stops decreasing (a flat region or a minimum). The feature is evaluated
         by the human's FeatureSet (true object positions); segment features
         (efficiency) are not functions of one configuration and are refused.
+
+        With ``start="top"`` the human first climbs (unrecorded) from that
+        draw to a local maximum of the feature, so that every trace starts
+        equally high; ``end_fraction`` > 0 ends a trace once the value falls
+        to that fraction of its start, so that traces end equally low: the
+        two assumptions of FERL's equivalence pairs (``equal_ends``), and
+        traces that stay where the feature changes rather than running on
+        through a flat region it does not rank. ``wander`` mixes a random
+        direction of that relative size into each descent step, so that
+        traces vary in what the feature does not depend on.
         """
         if feature not in self.names:
             raise UnknownNameError(f"unknown feature '{feature}' (features: {self.names})")
@@ -368,6 +381,14 @@ class SimulatedHuman:
         candidates = _count("candidates", candidates, 1)
         spread = _positive("spread", spread)
         step = _positive("step", step)
+        if start not in ("best", "top"):
+            raise ParameterError(f"start: expected 'best' or 'top', got {start!r}")
+        end_fraction = float(end_fraction)
+        if not 0.0 <= end_fraction < 1.0:
+            raise ParameterError(f"end_fraction: expected a value in [0, 1), got {end_fraction}")
+        wander = float(wander)
+        if not (np.isfinite(wander) and wander >= 0.0):
+            raise ParameterError(f"wander: expected a finite value >= 0, got {wander}")
         if robot.dof != self.dof:
             raise ShapeError(
                 f"robot: expected {self.dof} joints (as the FeatureSet), got {robot.dof}"
@@ -398,14 +419,23 @@ class SimulatedHuman:
             values = [self._feature_value_and_gradient(i, q)[0] for q in starts]
             q = starts[int(np.argmax(values))]
             value, grad = self._feature_value_and_gradient(i, q)
+            if start == "top":
+                q, value, grad = self._climb(i, q, value, grad, step, lo, hi)
+            top = value
             trace = [q]
-            while len(trace) < n_steps:
+            while len(trace) < n_steps and value > end_fraction * top:
                 g = np.linalg.norm(grad)
                 if not g > 1e-12:
                     break
+                direction = -grad / g
+                if wander > 0.0:
+                    direction = direction + wander * self.rng.standard_normal(self.dof) / np.sqrt(
+                        self.dof
+                    )
+                    direction /= np.linalg.norm(direction)
                 alpha, moved = step, False
                 for _ in range(30):
-                    q_new = np.clip(q - alpha * grad / g, lo, hi)
+                    q_new = np.clip(q + alpha * direction, lo, hi)
                     v_new, g_new = self._feature_value_and_gradient(i, q_new)
                     if v_new < value:
                         moved = True
@@ -418,6 +448,27 @@ class SimulatedHuman:
             if len(trace) >= 2:
                 traces.append(np.array(trace))
         return traces
+
+    def _climb(self, i, q, value, grad, step, lo, hi, max_steps: int = 300):
+        """Normalised gradient ascent of feature i to where it stops rising."""
+        for _ in range(max_steps):
+            g = np.linalg.norm(grad)
+            if not g > 1e-12:
+                break
+            alpha = step
+            for _ in range(20):
+                q_new = np.clip(q + alpha * grad / g, lo, hi)
+                v_new, g_new = self._feature_value_and_gradient(i, q_new)
+                if v_new > value:
+                    break
+                alpha *= 0.5
+            else:
+                break
+            rise = v_new - value
+            q, value, grad = q_new, v_new, g_new
+            if rise < 1e-5 * max(abs(value), 1e-12):
+                break
+        return q, value, grad
 
     def _is_segment(self, i: int, q: np.ndarray) -> bool:
         # FeatureSet does not expose its features' kinds. A per-waypoint

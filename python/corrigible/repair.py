@@ -120,12 +120,20 @@ class Teacher:
 
     human: object  # a SimulatedHuman
     robot: object  # the Robot
-    n_traces: int = 10
+    #: FERL asked for about 10; on missing_feature 10 traces left u* unconverged
+    #: or beta-hat at 0.54 after learning, 20 gave 1.25 and 30 gave 2.2 (the true
+    #: height feature itself gives 2.8).
+    n_traces: int = 20
     n_steps: int = 25
     epochs: int = 100
     hidden: tuple = (64, 64)
     seed: int = 0
     progress: object = None  # callable(epoch, loss) or None
+    #: Parts of the task state the new feature reads (None: all).
+    inputs: tuple | None = None
+    #: The human's traces here start wherever the feature is highest near the
+    #: push, not equally high, so FERL's equivalence pairs would teach a falsehood.
+    equal_ends: bool = False
 
     def feature_to_teach(self, xi_r, xi_h) -> str:
         """The true feature whose weighted change the push made largest."""
@@ -318,7 +326,14 @@ class Repairer:
         self.learned_count += 1
         name = f"learned_{self.learned_count}"
         feature, report = train_feature(
-            name, states, hidden=t.hidden, epochs=t.epochs, seed=t.seed, progress=t.progress
+            name,
+            states,
+            hidden=t.hidden,
+            epochs=t.epochs,
+            seed=t.seed,
+            equal_ends=t.equal_ends,
+            inputs=None if t.inputs is None else list(t.inputs),
+            progress=t.progress,
         )
         learner.feature_set = learner.feature_set.with_feature(feature)
         # The new weight starts at 0; the stored corrections are replayed.

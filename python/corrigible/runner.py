@@ -13,12 +13,23 @@ from .scenario import Scenario, build_features, endpoints
 
 #: How long the simulated human leans on the arm (seconds).
 PUSH_SECONDS = 0.25
+#: Longest trace (states) the human shows for each feature in training.
+TRAINING_TRACE_STEPS = 40
 
 
 def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10, seed: int = 0):
     """The robot's features as FERL would have learned them in training: for
     each learner feature, traces from the simulated human in the training
-    layout, and a network trained on them (`[learner] model = "learned"`)."""
+    layout, and a network trained on them (`[learner] model = "learned"`).
+
+    The traces start at the feature's top and end once it has fallen to 5 %
+    of that, wandering sideways as they descend: they start equally high and
+    end equally low (FERL's equivalence pairs hold) and stay where the feature
+    changes. Traces that run on through the flat region teach the ranking an
+    order the feature does not have there, and the network then keeps a slope
+    far from the object, as no proximity does. The network reads the parts
+    of the task state in `[learner] inputs`; the objects, which stand still
+    in one layout, it cannot read anyway (corrigible._core.train_feature)."""
     from ._core import FeatureSet, raw_states, train_feature
     from .human import SimulatedHuman
 
@@ -28,9 +39,19 @@ def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10
     start, goal = endpoints(scenario, robot)
     learned = []
     for i, name in enumerate(scenario.learner_features):
-        traces = teacher.feature_traces(name, n_traces, 25, robot, (start + goal) / 2)
+        traces = teacher.feature_traces(
+            name,
+            n_traces,
+            TRAINING_TRACE_STEPS,
+            robot,
+            (start + goal) / 2,
+            step=0.03,
+            start="top",
+            end_fraction=0.05,
+            wander=0.5,
+        )
         states = [raw_states(robot, t, train) for t in traces]
-        feature, _ = train_feature(name, states, seed=seed + i)
+        feature, _ = train_feature(name, states, seed=seed + i, inputs=scenario.learner_inputs)
         learned.append(feature)
     return FeatureSet(robot, learned, train)
 
@@ -157,7 +178,7 @@ def run_scenario(
         on_low_confidence = Repairer(
             scenario.positions("test"),
             policy=policy,
-            teacher=Teacher(human, robot, progress=trained),
+            teacher=Teacher(human, robot, progress=trained, inputs=tuple(scenario.learner_inputs)),
             identities_known=scenario.learner_identities == "known",
         )
     # What the figures need (corrigible.figures); kept off the JSON.

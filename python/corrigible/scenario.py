@@ -92,6 +92,8 @@ class Scenario:
     learner_identities: str = "known"
     learner_initial: str = "given"  # "irl": theta from offline IRL on demonstrations
     learner_demonstrations: int = 5
+    #: The parts of the task state learned features read (training and repair).
+    learner_inputs: list = field(default_factory=lambda: ["position", "rotation", "objects"])
     policy: dict = field(default_factory=dict)
     source: str = "<string>"
     raw: dict = field(default_factory=dict, repr=False)
@@ -398,6 +400,15 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     demonstrations = learner.get(
         "demonstrations", int, 5, check=lambda v: None if v >= 1 else "must be >= 1"
     )
+    parts = ("position", "rotation", "objects")
+
+    def known_parts(v):
+        bad = [x for x in v if x not in parts]
+        if bad or not v:
+            return f"must name one or more of {', '.join(parts)} (got {v!r})"
+        return None
+
+    inputs = learner.get("inputs", list, list(parts), check=known_parts)
     ltheta = learner.weights("theta")
     names_known("learner.theta", list(ltheta), learner_features, "learner.features")
     learner_theta = {n: float(ltheta.get(n, 1.0)) for n in learner_features}
@@ -476,6 +487,7 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         learner_identities=identities,
         learner_initial=initial,
         learner_demonstrations=demonstrations,
+        learner_inputs=inputs,
         policy=policy,
         source=source,
         raw=data,

@@ -4,7 +4,7 @@
 use super::convert::{array, error_class, to_array2, vector, OrRaise};
 use super::core::{PyFeature, PyRobot};
 use crate::features::{self, raw_state_dim};
-use crate::training::{self, TrainOptions};
+use crate::training::{self, StateParts, TrainOptions};
 use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
@@ -18,14 +18,18 @@ use pyo3::types::PyDict;
 ///
 /// `equal_ends` adds FERL's pairs equating the starts of all traces and their
 /// ends; leave it on only when the traces start equally high and end equally
-/// low. `progress(epoch, loss)`, if given, is called after every epoch (epoch from
+/// low. `inputs` names the parts of the task state the network reads, any of
+/// "position", "rotation", "objects" (all when None); the others, and any
+/// coordinate constant over the traces, get zero weights. `progress(epoch, loss)`, if given, is called after every epoch (epoch from
 /// 1) with the GIL held; an exception it raises stops training and
 /// propagates, as does Ctrl-C.
 #[pyfunction]
 #[pyo3(signature = (name, traces, *, hidden=vec![64, 64], epochs=100, learning_rate=1e-3,
-                    weight_decay=1e-3, batch_size=32, seed=0, equal_ends=true, progress=None),
+                    weight_decay=1e-3, batch_size=32, seed=0, equal_ends=true, inputs=None,
+                    progress=None),
            text_signature = "(name, traces, *, hidden=(64, 64), epochs=100, learning_rate=1e-3, \
-                             weight_decay=1e-3, batch_size=32, seed=0, equal_ends=True, progress=None)")]
+                             weight_decay=1e-3, batch_size=32, seed=0, equal_ends=True, inputs=None, \
+                             progress=None)")]
 #[allow(clippy::too_many_arguments)]
 fn train_feature<'py>(
     py: Python<'py>,
@@ -38,8 +42,13 @@ fn train_feature<'py>(
     batch_size: usize,
     seed: u64,
     equal_ends: bool,
+    inputs: Option<Vec<String>>,
     progress: Option<Py<PyAny>>,
 ) -> PyResult<(PyFeature, Bound<'py, PyDict>)> {
+    let parts = match inputs {
+        None => StateParts::ALL,
+        Some(names) => state_parts(py, &names)?,
+    };
     if let Some(p) = &progress {
         if !p.bind(py).is_callable() {
             return Err(PyTypeError::new_err(
@@ -77,6 +86,7 @@ fn train_feature<'py>(
         batch_size,
         seed,
         equal_ends,
+        inputs: parts,
     };
     let mut failure: Option<PyErr> = None;
     let result = py.detach(|| {
@@ -156,4 +166,35 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(train_feature, m)?)?;
     m.add_function(wrap_pyfunction!(raw_states, m)?)?;
     Ok(())
+}
+
+/// The parts of the task state named in `names` (see `train_feature`).
+fn state_parts(py: Python<'_>, names: &[String]) -> PyResult<StateParts> {
+    let mut parts = StateParts {
+        position: false,
+        rotation: false,
+        objects: false,
+    };
+    for n in names {
+        match n.as_str() {
+            "position" => parts.position = true,
+            "rotation" => parts.rotation = true,
+            "objects" => parts.objects = true,
+            other => {
+                return Err(error_class(
+                    py,
+                    "UnknownNameError",
+                    format!("inputs: unknown part '{other}' (known: position, rotation, objects)"),
+                ))
+            }
+        }
+    }
+    if names.is_empty() {
+        return Err(error_class(
+            py,
+            "ParameterError",
+            "inputs: name at least one of position, rotation, objects (or None for all)".into(),
+        ));
+    }
+    Ok(parts)
 }
