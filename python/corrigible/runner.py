@@ -15,6 +15,8 @@ from .scenario import Scenario, build_features, endpoints
 PUSH_SECONDS = 0.25
 #: Longest trace (states) the human shows for each feature in training.
 TRAINING_TRACE_STEPS = 40
+#: ... and where it ends: once the feature has fallen to this fraction of its top.
+TRAINING_TRACE_END = 0.05
 
 
 def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10, seed: int = 0):
@@ -47,7 +49,7 @@ def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10
             (start + goal) / 2,
             step=0.03,
             start="top",
-            end_fraction=0.05,
+            end_fraction=TRAINING_TRACE_END,
             wander=0.5,
         )
         states = [raw_states(robot, t, train) for t in traces]
