@@ -184,6 +184,26 @@ def test_feature_traces_go_from_high_to_low(panda, feature_set, xi):
         corrigible.SimulatedHuman(fs, [1.0]).feature_traces("efficiency", 1, 5, panda, xi[0])
 
 
+def test_top_start_traces_start_equally_high_and_end_low(panda, feature_set, xi):
+    # FERL's equivalence pairs assume every trace starts equally high and ends
+    # equally low; start="top" and end_fraction give the human such traces.
+    h = corrigible.SimulatedHuman(feature_set, THETA, rng=np.random.default_rng(2))
+    best = h.feature_traces("laptop", 6, 60, panda, xi[11], step=0.03)
+    top = h.feature_traces(
+        "laptop", 6, 60, panda, xi[11], step=0.03, start="top", end_fraction=0.05, wander=0.5
+    )
+    first = lambda ts: np.array([feature_set.waypoint_values(t)[0, 0] for t in ts])  # noqa: E731
+    # Climbed to a local maximum of exp(-d^2 / 2 sigma^2): close to its peak of 1.
+    assert first(top).min() > 0.9 and first(top).min() > first(best).min()
+    assert np.ptp(first(top)) < 0.1
+    for t in top:
+        values = feature_set.waypoint_values(t)[:, 0]
+        assert np.all(np.diff(values) < 0)
+        # Stopped once the value was at 5 % of its start, or ran out of steps.
+        assert np.all(values[:-1] > 0.05 * values[0])
+        assert values[-1] <= 0.05 * values[0] or len(t) == 60
+
+
 def test_bad_input_raises_corrigible_errors(feature_set, xi, deform, panda):
     H = corrigible.SimulatedHuman
     cases = [
@@ -203,6 +223,12 @@ def test_bad_input_raises_corrigible_errors(feature_set, xi, deform, panda):
         (errors.UnknownNameError, lambda: h.feature_traces("cup", 1, 5, panda, xi[0])),
         (errors.ParameterError, lambda: h.feature_traces("laptop", 0, 5, panda, xi[0])),
         (errors.ShapeError, lambda: h.feature_traces("laptop", 1, 5, panda, xi[0, :3])),
+        (errors.ParameterError, lambda: h.feature_traces("laptop", 1, 5, panda, xi[0], start="x")),
+        (
+            errors.ParameterError,
+            lambda: h.feature_traces("laptop", 1, 5, panda, xi[0], end_fraction=1.0),
+        ),
+        (errors.ParameterError, lambda: h.feature_traces("laptop", 1, 5, panda, xi[0], wander=-1)),
     ]
     hc = corrigible.human_correction
     cases += [

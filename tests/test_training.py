@@ -206,3 +206,32 @@ def test_errors(panda, objects):
         train("f", raw, progress=3)
     with pytest.raises(errors.ParameterError):
         train("f", [np.ones((4, 5))])  # a trace that never changes
+
+
+def test_inputs_choose_what_the_network_reads(panda, objects):
+    raw = _raw(panda, _traces(_human(panda, objects, seed=5), panda, 4), objects)
+    f, _ = corrigible.train_feature("f", raw, epochs=5, inputs=["position"])
+    fs = corrigible.FeatureSet(panda, [f], objects)
+    moved = corrigible.FeatureSet(panda, [f], {n: np.add(p, 0.3) for n, p in objects.items()})
+    q = np.stack([SEED, SEED])
+    # The objects never moved in the traces and are not read: moving them changes nothing.
+    assert fs.phi(q)[0] == moved.phi(q)[0]
+    # Turning the last joint turns the gripper about its own axis (the EE position
+    # stays to 1e-15, the rotation changes): not read, so the value stays too.
+    turned = SEED.copy()
+    turned[6] += 0.7
+    assert np.linalg.norm(panda.fk(SEED) - panda.fk(turned)) < 1e-12
+    assert np.abs(panda.ee_pose(SEED)[1] - panda.ee_pose(turned)[1]).max() > 0.1
+    v = fs.waypoint_values(np.stack([SEED, turned]))[:, 0]
+    assert v[0] == pytest.approx(v[1], abs=1e-12)
+    # With the rotation read, the same turn changes the value.
+    g, _ = corrigible.train_feature("g", raw, epochs=5)
+    w = corrigible.FeatureSet(panda, [g], objects).waypoint_values(np.stack([SEED, turned]))[:, 0]
+    assert abs(w[0] - w[1]) > 1e-6
+    train = corrigible.train_feature
+    with pytest.raises(errors.UnknownNameError, match="joints"):
+        train("f", raw, inputs=["joints"])
+    with pytest.raises(errors.ParameterError, match="inputs"):
+        train("f", raw, inputs=[])
+    with pytest.raises(errors.ParameterError, match="inputs"):
+        train("f", raw, inputs=["objects"])  # constant in every trace: nothing left to read
