@@ -12,6 +12,9 @@
 //! started), the inner one is each item's, so one bad item never hides the
 //! answers of the others.
 //!
+//! `threads = None` runs on rayon's global pool; an explicit count runs on a
+//! pool of that size started at its first use and kept for later calls.
+//!
 //! [`CorrectionProblem`]: crate::correction::CorrectionProblem
 
 use crate::confidence::{confidence, Confidence, ConfidenceOptions};
@@ -23,6 +26,7 @@ use crate::features::FeatureSet;
 use crate::trajectory::Trajectory;
 use nalgebra::Vector3;
 use rayon::prelude::*;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// One u* problem: the base trajectory, the target Phi_S values and the
 /// correction index.
@@ -40,23 +44,50 @@ pub type DiagnosisItem = (Trajectory, Vec<f64>, usize, Vector3<f64>);
 /// `corrigible.loop.Learner.detect` then counts beta-hat as 0).
 pub type Detection = (Correction, Option<Confidence>);
 
-/// A pool of `threads` workers (`None`: rayon's default, one per core or
+/// At most this many explicit thread counts keep a pool alive; others get a
+/// pool for the one call (so odd sizes cannot pile up idle threads).
+const CACHED_POOLS: usize = 8;
+
+/// Pools already started, by thread count: starting one costs about 70 us
+/// and 24-40 allocations, which a batch of small solves should not pay.
+static POOLS: OnceLock<Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>>> = OnceLock::new();
+
+fn build_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("corrigible-batch-{i}"))
+        .build()
+        .map_err(|e| Error::Value {
+            arg: "threads",
+            problem: format!("could not start a pool of {threads} threads: {e}"),
+        })
+}
+
+/// The pool of `threads` workers, started once per thread count and then
+/// reused; `None` is rayon's global pool (one worker per core, or
 /// `RAYON_NUM_THREADS`).
-fn pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
-    if threads == Some(0) {
+fn pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPool>>> {
+    let Some(threads) = threads else {
+        return Ok(None);
+    };
+    if threads == 0 {
         return Err(Error::Value {
             arg: "threads",
             problem: "must be at least 1 (or None for all cores)".into(),
         });
     }
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.unwrap_or(0))
-        .thread_name(|i| format!("corrigible-batch-{i}"))
-        .build()
-        .map_err(|e| Error::Value {
-            arg: "threads",
-            problem: format!("could not start a pool of {threads:?} threads: {e}"),
-        })
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((_, p)) = pools.iter().find(|(n, _)| *n == threads) {
+        return Ok(Some(Arc::clone(p)));
+    }
+    let p = Arc::new(build_pool(threads)?);
+    if pools.len() < CACHED_POOLS {
+        pools.push((threads, Arc::clone(&p)));
+    }
+    Ok(Some(p))
 }
 
 /// `f` over every item on a pool of `threads` workers, results in item order.
@@ -66,8 +97,13 @@ where
     T: Send,
     F: Fn(&I) -> Result<T> + Sync,
 {
-    let pool = pool(threads)?;
-    Ok(pool.install(|| items.par_iter().map(&f).collect()))
+    // Without a pool of its own the work runs on the global pool (or, when
+    // called from inside a rayon pool, on that one).
+    let work = || items.par_iter().map(&f).collect();
+    Ok(match pool(threads)? {
+        Some(p) => p.install(work),
+        None => work(),
+    })
 }
 
 /// [`optimal_correction`] of every problem, all with the same feature subset,
@@ -209,6 +245,16 @@ mod tests {
                 same(c.as_ref().unwrap(), &serial);
             }
         }
+    }
+
+    #[test]
+    fn pools_are_started_once_per_thread_count() {
+        let a = pool(Some(2)).unwrap().unwrap();
+        let b = pool(Some(2)).unwrap().unwrap();
+        assert!(Arc::ptr_eq(&a, &b));
+        assert_eq!(a.current_num_threads(), 2);
+        assert_eq!(pool(Some(1)).unwrap().unwrap().current_num_threads(), 1);
+        assert!(pool(None).unwrap().is_none(), "None is the global pool");
     }
 
     #[test]
