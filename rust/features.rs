@@ -236,6 +236,10 @@ pub struct Workspace {
     state: Vec<f64>,
     state_grad: Vec<f64>,
     mlp: Vec<Option<MlpWorkspace>>,
+    /// One waypoint's |S| x dof gradient rows and a segment's second half,
+    /// kept so `phi_subset_into` allocates nothing per call.
+    grad: Vec<f64>,
+    grad_b: Vec<f64>,
 }
 
 impl FeatureSet {
@@ -357,6 +361,9 @@ impl FeatureSet {
                 .iter()
                 .map(|f| f.mlp().map(Mlp::new_workspace))
                 .collect(),
+            // Sized by the first call that asks for a Jacobian.
+            grad: Vec::new(),
+            grad_b: Vec::new(),
         }
     }
 
@@ -744,14 +751,19 @@ impl FeatureSet {
         let dof = self.robot.dof();
         let m = subset.len();
         phi.iter_mut().for_each(|v| *v = 0.0);
-        let mut g = vec![0.0; m * dof];
-        let mut gb = vec![0.0; m * dof];
+        // Borrowed out of the workspace (mem::take does not allocate) because
+        // add_waypoint needs the rest of it; grown once, at the first Jacobian.
+        let (mut g, mut gb) = (std::mem::take(&mut ws.grad), std::mem::take(&mut ws.grad_b));
+        if jac.is_some() && g.len() < m * dof {
+            g.resize(m * dof, 0.0);
+            gb.resize(m * dof, 0.0);
+        }
         if let Some(j) = jac.as_deref_mut() {
             j.fill(0.0);
         }
         for (t, q) in xi.waypoints().enumerate() {
             let want = jac.is_some();
-            self.add_waypoint(q, subset, ws, phi, want.then_some(&mut g[..]));
+            self.add_waypoint(q, subset, ws, phi, want.then(|| &mut g[..m * dof]));
             if let Some(j) = jac.as_deref_mut() {
                 scatter(j, &g, subset, |i| !self.features[i].is_segment(), t, dof);
             }
@@ -761,7 +773,7 @@ impl FeatureSet {
                 let (qa, qb) = (xi.waypoint(t), xi.waypoint(t + 1));
                 match jac.as_deref_mut() {
                     Some(j) => {
-                        self.add_segment(qa, qb, subset, phi, Some((&mut g, &mut gb)));
+                        self.add_segment(qa, qb, subset, phi, Some((&mut g[..m * dof], &mut gb[..m * dof])));
                         let seg = |i: usize| self.features[i].is_segment();
                         add_scatter(j, &g, subset, seg, t, dof);
                         add_scatter(j, &gb, subset, seg, t + 1, dof);
@@ -770,6 +782,7 @@ impl FeatureSet {
                 }
             }
         }
+        (ws.grad, ws.grad_b) = (g, gb);
         Ok(())
     }
 }
