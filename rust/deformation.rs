@@ -189,9 +189,12 @@ impl Deformation {
     /// xi + mu A^-1 U_H for a correction `u` (one value per joint) at `index`.
     pub fn apply(&self, xi: &Trajectory, u: &[f64], index: usize) -> Result<Trajectory> {
         self.check_trajectory(xi)?;
-        let shape = self.shape(index)?;
         let mut out = xi.clone();
-        apply_shape(&mut out, &shape, u)?;
+        match &self.form {
+            // The window's weights are used in place, not copied into a Shape.
+            Form::Window(h) if index <= self.last_index() => add_weights(&mut out, index + 1, h, u)?,
+            _ => apply_shape(&mut out, &self.shape(index)?, u)?,
+        }
         Ok(out)
     }
 
@@ -210,6 +213,11 @@ impl Deformation {
 
 /// Add `shape * u` to `xi` in place.
 pub fn apply_shape(xi: &mut Trajectory, shape: &Shape, u: &[f64]) -> Result<()> {
+    add_weights(xi, shape.first, &shape.weights, u)
+}
+
+/// Waypoint `first + k` of `xi` moves by `weights[k] * u`.
+fn add_weights(xi: &mut Trajectory, first: usize, weights: &[f64], u: &[f64]) -> Result<()> {
     if u.len() != xi.dof() {
         return Err(Error::Shape {
             arg: "u",
@@ -218,8 +226,8 @@ pub fn apply_shape(xi: &mut Trajectory, shape: &Shape, u: &[f64]) -> Result<()> 
         });
     }
     check_finite("u", u)?;
-    for (k, w) in shape.weights.iter().enumerate() {
-        for (q, du) in xi.waypoint_mut(shape.first + k).iter_mut().zip(u) {
+    for (k, w) in weights.iter().enumerate() {
+        for (q, du) in xi.waypoint_mut(first + k).iter_mut().zip(u) {
             *q += w * du;
             if !q.is_finite() || q.abs() > MAX_JOINT_VALUE {
                 return Err(Error::Value {
