@@ -52,7 +52,8 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
 };
-use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use nalgebra::{DMatrix, DVector, DVectorView, DVectorViewMut, SymmetricEigen};
+use std::borrow::Cow;
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
@@ -294,44 +295,68 @@ struct BlockTridiagonal {
 
 impl BlockTridiagonal {
     /// Positive definite, by block Cholesky: S_0 = D_0, S_{i+1} = D_{i+1} - E_i^T S_i^-1 E_i.
-    fn is_positive_definite(&self) -> bool {
-        let mut s = self.diag[0].clone();
+    /// `scratch` holds four dof x dof matrices (S, X, E^T and E^T X), reused:
+    /// the factorisation works in S's storage and hands it back. E^T X is the
+    /// same gemm as `E.transpose() * X` (so the same rounding).
+    fn is_positive_definite(&self, scratch: &mut [DMatrix<f64>; 4]) -> bool {
+        let [s, x, et, ex] = scratch;
+        s.copy_from(&self.diag[0]);
         for i in 0..self.diag.len() {
-            let Some(chol) = std::mem::replace(&mut s, DMatrix::zeros(0, 0)).cholesky() else {
+            let Some(chol) = std::mem::replace(s, DMatrix::zeros(0, 0)).cholesky() else {
+                // S's storage went with the failed factorisation.
+                *s = DMatrix::zeros(self.diag[0].nrows(), self.diag[0].ncols());
                 return false;
             };
             if i + 1 < self.diag.len() {
-                let x = chol.solve(&self.off[i]);
-                s = &self.diag[i + 1] - self.off[i].transpose() * x;
+                x.copy_from(&self.off[i]);
+                chol.solve_mut(x);
+                self.off[i].transpose_to(et);
+                ex.gemm(1.0, et, x, 0.0);
+                *s = chol.unpack_dirty();
+                s.copy_from(&self.diag[i + 1]);
+                *s -= &*ex;
+            } else {
+                *s = chol.unpack_dirty();
             }
         }
         true
     }
 
-    /// out = M v.
-    fn mul(&self, v: &[f64], out: &mut [f64]) {
+    /// out = M v, with `tmp` (dof values) as scratch. The same products and
+    /// sums, in the same order, as `D v_i + E v_(i+1) + E^T v_(i-1)` on owned vectors.
+    fn mul(&self, v: &[f64], out: &mut [f64], tmp: &mut DVector<f64>) {
         let dof = self.diag[0].nrows();
-        let block = |i: usize| DVector::from_column_slice(&v[i * dof..(i + 1) * dof]);
+        let block = |i: usize| DVectorView::from_slice(&v[i * dof..(i + 1) * dof], dof);
         for i in 0..self.diag.len() {
-            let mut y = &self.diag[i] * block(i);
+            let mut y = DVectorViewMut::from_slice(&mut out[i * dof..(i + 1) * dof], dof);
+            y.gemv(1.0, &self.diag[i], &block(i), 0.0);
             if i + 1 < self.diag.len() {
-                y += &self.off[i] * block(i + 1);
+                tmp.gemv(1.0, &self.off[i], &block(i + 1), 0.0);
+                y += &*tmp;
             }
             if i > 0 {
-                y += self.off[i - 1].tr_mul(&block(i - 1));
+                tmp.gemv_tr(1.0, &self.off[i - 1], &block(i - 1), 0.0);
+                y += &*tmp;
             }
-            out[i * dof..(i + 1) * dof].copy_from_slice(y.as_slice());
         }
     }
 
     /// The upper triangle as CSC. With `dense_off` false the off-diagonal
     /// blocks are known to be diagonal and only their diagonals are stored.
-    fn upper_csc(&self, dense_off: bool) -> CscMatrix<f64> {
+    /// Written into `out`, whose vectors keep their capacity from call to call.
+    fn upper_csc_into(&self, dense_off: bool, out: &mut CscMatrix<f64>) {
         let dof = self.diag[0].nrows();
         let n = dof * self.diag.len();
-        let mut colptr = Vec::with_capacity(n + 1);
-        let mut rowval = Vec::new();
-        let mut nzval = Vec::new();
+        (out.m, out.n) = (n, n);
+        let CscMatrix {
+            colptr,
+            rowval,
+            nzval,
+            ..
+        } = out;
+        colptr.clear();
+        rowval.clear();
+        nzval.clear();
         colptr.push(0);
         for i in 0..self.diag.len() {
             for j in 0..dof {
@@ -354,7 +379,6 @@ impl BlockTridiagonal {
                 colptr.push(rowval.len());
             }
         }
-        CscMatrix::new(n, n, colptr, rowval, nzval)
     }
 }
 
@@ -387,6 +411,25 @@ struct Problem<'a> {
     scratch_phi: Vec<f64>,
     grad_a: Vec<f64>,
     grad_b: Vec<f64>,
+    /// The feature curvature blocks of the last model (per interior
+    /// waypoint, per segment), and what they are computed from; kept so
+    /// each model reuses the storage of the one before.
+    per: Vec<DMatrix<f64>>,
+    seg: Vec<DMatrix<f64>>,
+    fd: FdScratch,
+    /// B d for `predicted`, and one block of it.
+    bd: Vec<f64>,
+    block: DVector<f64>,
+    /// Scratch of `BlockTridiagonal::is_positive_definite`.
+    pd: [DMatrix<f64>; 4],
+}
+
+/// Buffers of the finite-difference curvature.
+struct FdScratch {
+    q: Vec<f64>,
+    g0: Vec<f64>,
+    g1: Vec<f64>,
+    raw: DMatrix<f64>,
 }
 
 /// Cost, Phi and Jacobian at one trajectory.
@@ -401,6 +444,34 @@ struct Point {
 impl Point {
     fn cost(&self) -> f64 {
         self.feature + self.smooth
+    }
+}
+
+/// Bounds on one step (see `Problem::step_bounds`).
+struct Bounds {
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    by_trust: Vec<(bool, bool)>,
+}
+
+/// The QP's matrices and right-hand side, reused from step to step.
+struct QpData {
+    p: CscMatrix<f64>,
+    /// [I; -I] d + s = [hi; -lo], s >= 0.
+    a: CscMatrix<f64>,
+    b: Vec<f64>,
+}
+
+impl QpData {
+    fn new(n: usize) -> Self {
+        let colptr: Vec<usize> = (0..=n).map(|c| 2 * c).collect();
+        let rowval: Vec<usize> = (0..n).flat_map(|c| [c, n + c]).collect();
+        let nzval: Vec<f64> = (0..n).flat_map(|_| [1.0, -1.0]).collect();
+        Self {
+            p: CscMatrix::new(n, n, vec![0; n + 1], Vec::new(), Vec::new()),
+            a: CscMatrix::new(2 * n, n, colptr, rowval, nzval),
+            b: Vec::with_capacity(2 * n),
+        }
     }
 }
 
@@ -444,6 +515,17 @@ impl<'a> Problem<'a> {
             scratch_phi: vec![0.0; m],
             grad_a: vec![0.0; m * dof],
             grad_b: vec![0.0; m * dof],
+            per: Vec::new(),
+            seg: Vec::new(),
+            fd: FdScratch {
+                q: vec![0.0; 2 * dof],
+                g0: vec![0.0; 2 * dof],
+                g1: vec![0.0; 2 * dof],
+                raw: DMatrix::zeros(2 * dof, 2 * dof),
+            },
+            bd: vec![0.0; (n_waypoints - 2) * dof],
+            block: DVector::zeros(dof),
+            pd: std::array::from_fn(|_| DMatrix::zeros(dof, dof)),
         }
     }
 
@@ -509,77 +591,122 @@ impl<'a> Problem<'a> {
     }
 
     /// Symmetrised forward-difference Hessian of theta^T phi at each interior
-    /// waypoint (per-waypoint features) and of each pair (segment features,
-    /// restricted to the interior waypoints of the pair).
-    fn feature_hessians(&mut self, xi: &Trajectory) -> (Vec<DMatrix<f64>>, Vec<DMatrix<f64>>) {
+    /// waypoint (per-waypoint features) into `self.per` and of each pair
+    /// (segment features, restricted to the interior waypoints of the pair)
+    /// into `self.seg`. The blocks are allocated at the first model only.
+    fn feature_hessians(&mut self, xi: &Trajectory) {
         let dof = self.dof;
         let h = CURVATURE_STEP;
-        let mut per = Vec::new();
+        // Taken out of self (no allocation) so the gradients can borrow it.
+        let (mut per, mut seg) = (std::mem::take(&mut self.per), std::mem::take(&mut self.seg));
+        let mut fd = std::mem::replace(
+            &mut self.fd,
+            FdScratch {
+                q: Vec::new(),
+                g0: Vec::new(),
+                g1: Vec::new(),
+                raw: DMatrix::zeros(0, 0),
+            },
+        );
         if !self.per_waypoint.0.is_empty() {
-            let (mut g0, mut g1) = (vec![0.0; dof], vec![0.0; dof]);
+            per.resize_with(self.n_interior(), || DMatrix::zeros(dof, dof));
+            let (q, g0, g1) = (&mut fd.q[..dof], &mut fd.g0[..dof], &mut fd.g1[..dof]);
             for t in 1..self.n_waypoints - 1 {
-                let mut q = xi.waypoint(t).to_vec();
-                self.waypoint_gradient(&q, &mut g0);
-                let mut hess = DMatrix::zeros(dof, dof);
+                q.copy_from_slice(xi.waypoint(t));
+                self.waypoint_gradient(q, g0);
                 for j in 0..dof {
                     let v = q[j];
                     q[j] = v + h;
-                    self.waypoint_gradient(&q, &mut g1);
+                    self.waypoint_gradient(q, g1);
                     q[j] = v;
                     for i in 0..dof {
-                        hess[(i, j)] = (g1[i] - g0[i]) / h;
+                        fd.raw[(i, j)] = (g1[i] - g0[i]) / h;
                     }
                 }
-                per.push((&hess + hess.transpose()) * 0.5);
+                // (H + H^T) / 2, element by element as the owned expression did it.
+                let block = &mut per[t - 1];
+                for j in 0..dof {
+                    for i in 0..dof {
+                        block[(i, j)] = (fd.raw[(i, j)] + fd.raw[(j, i)]) * 0.5;
+                    }
+                }
             }
         }
-        let mut seg = Vec::new();
         if !self.segment.0.is_empty() {
-            let (mut g0, mut g1) = (vec![0.0; 2 * dof], vec![0.0; 2 * dof]);
+            let last_pair = self.n_waypoints - 2;
+            // Only the coordinates of interior waypoints are variables.
+            let range = |t: usize| {
+                let first = if t == 0 { dof } else { 0 };
+                let last = if t == last_pair { dof } else { 2 * dof };
+                (first, last)
+            };
+            if seg.len() != self.n_waypoints - 1 {
+                seg = (0..self.n_waypoints - 1)
+                    .map(|t| {
+                        let (first, last) = range(t);
+                        DMatrix::zeros(last - first, last - first)
+                    })
+                    .collect();
+            }
+            let (pair, g0, g1) = (&mut fd.q, &mut fd.g0, &mut fd.g1);
             for t in 0..self.n_waypoints - 1 {
-                let mut pair = [xi.waypoint(t), xi.waypoint(t + 1)].concat();
-                self.segment_gradient(&pair[..dof], &pair[dof..], &mut g0);
-                let mut hess = DMatrix::zeros(2 * dof, 2 * dof);
+                pair[..dof].copy_from_slice(xi.waypoint(t));
+                pair[dof..].copy_from_slice(xi.waypoint(t + 1));
+                self.segment_gradient(&pair[..dof], &pair[dof..], g0);
                 for j in 0..2 * dof {
                     let v = pair[j];
                     pair[j] = v + h;
-                    self.segment_gradient(&pair[..dof], &pair[dof..], &mut g1);
+                    self.segment_gradient(&pair[..dof], &pair[dof..], g1);
                     pair[j] = v;
                     for i in 0..2 * dof {
-                        hess[(i, j)] = (g1[i] - g0[i]) / h;
+                        fd.raw[(i, j)] = (g1[i] - g0[i]) / h;
                     }
                 }
-                let hess = (&hess + hess.transpose()) * 0.5;
-                // Only the coordinates of interior waypoints are variables.
-                let first = if t == 0 { dof } else { 0 };
-                let last = if t + 1 == self.n_waypoints - 1 {
-                    dof
-                } else {
-                    2 * dof
-                };
-                seg.push(
-                    hess.view((first, first), (last - first, last - first))
-                        .into_owned(),
-                );
+                let (first, last) = range(t);
+                let block = &mut seg[t];
+                for j in first..last {
+                    for i in first..last {
+                        block[(i - first, j - first)] = (fd.raw[(i, j)] + fd.raw[(j, i)]) * 0.5;
+                    }
+                }
             }
         }
-        (per, seg)
+        (self.per, self.seg, self.fd) = (per, seg, fd);
     }
 
     /// The smoothness Hessian plus the feature curvature blocks (each projected
     /// onto the PSD cone when `project`).
-    fn assemble(&self, per: &[DMatrix<f64>], seg: &[DMatrix<f64>], project: bool) -> BlockTridiagonal {
+    /// Written into `out` (blocks of the right sizes, overwritten).
+    fn assemble_into(
+        &self,
+        per: &[DMatrix<f64>],
+        seg: &[DMatrix<f64>],
+        project: bool,
+        out: &mut BlockTridiagonal,
+    ) {
         let dof = self.dof;
         let ni = self.n_interior();
-        let eye = DMatrix::<f64>::identity(dof, dof);
-        let mut diag = vec![&eye * (4.0 * self.w_s); ni];
-        let mut off = vec![&eye * (-2.0 * self.w_s); ni.saturating_sub(1)];
-        let fix = |m: &DMatrix<f64>| if project { psd_part(m) } else { m.clone() };
+        let BlockTridiagonal { diag, off } = out;
+        // identity * s, as `&eye * s` computed it (signed zeros included).
+        for (blocks, s) in [(&mut *diag, 4.0 * self.w_s), (&mut *off, -2.0 * self.w_s)] {
+            for b in blocks.iter_mut() {
+                b.fill_with_identity();
+                b.scale_mut(s);
+            }
+        }
+        // Only the projection (rare: a non-convex model) allocates.
+        fn fix(m: &DMatrix<f64>, project: bool) -> Cow<'_, DMatrix<f64>> {
+            if project {
+                Cow::Owned(psd_part(m))
+            } else {
+                Cow::Borrowed(m)
+            }
+        }
         for (i, h) in per.iter().enumerate() {
-            diag[i] += fix(h);
+            diag[i] += &*fix(h, project);
         }
         for (t, h) in seg.iter().enumerate() {
-            let h = fix(h);
+            let h = fix(h, project);
             let a_inner = t >= 1;
             let b_inner = t < ni;
             match (a_inner, b_inner) {
@@ -588,20 +715,33 @@ impl<'a> Problem<'a> {
                     diag[t] += h.view((dof, dof), (dof, dof));
                     off[t - 1] += h.view((0, dof), (dof, dof));
                 }
-                (false, true) => diag[t] += &h,
-                (true, false) => diag[t - 1] += &h,
+                (false, true) => diag[t] += &*h,
+                (true, false) => diag[t - 1] += &*h,
                 (false, false) => {}
             }
         }
-        BlockTridiagonal { diag, off }
+        debug_assert_eq!((diag.len(), off.len()), (ni, ni.saturating_sub(1)));
     }
 
-    fn model(&mut self, p: &Point, curvature: bool) -> Model {
+    /// A model with its storage allocated, to be filled by `model_into`.
+    fn new_model(&self) -> Model {
+        let (dof, ni) = (self.dof, self.n_interior());
+        let block = || DMatrix::zeros(dof, dof);
+        Model {
+            grad: vec![0.0; ni * dof],
+            hess: BlockTridiagonal {
+                diag: (0..ni).map(|_| block()).collect(),
+                off: (0..ni.saturating_sub(1)).map(|_| block()).collect(),
+            },
+            dense_off: false,
+        }
+    }
+
+    /// The model around `p`, into `model` (from `new_model`).
+    fn model_into(&mut self, p: &Point, curvature: bool, model: &mut Model) {
         let dof = self.dof;
-        let n = self.n_interior() * dof;
         let x = p.xi.as_slice();
-        let mut grad = vec![0.0; n];
-        for (c, g) in grad.iter_mut().enumerate() {
+        for (c, g) in model.grad.iter_mut().enumerate() {
             let col = dof + c;
             let feat: f64 = (0..self.active.len())
                 .map(|k| self.theta[k] * p.jac[(k, col)])
@@ -609,50 +749,47 @@ impl<'a> Problem<'a> {
             let smooth = 2.0 * self.w_s * (2.0 * x[col] - x[col - dof] - x[col + dof]);
             *g = feat + smooth;
         }
-        let (per, seg) = if curvature {
-            self.feature_hessians(&p.xi)
+        if curvature {
+            self.feature_hessians(&p.xi);
+        }
+        let (per, seg): (&[DMatrix<f64>], &[DMatrix<f64>]) = if curvature {
+            (&self.per, &self.seg)
         } else {
-            (Vec::new(), Vec::new())
+            (&[], &[])
         };
-        let mut hess = self.assemble(&per, &seg, false);
-        if curvature && !hess.is_positive_definite() {
-            hess = self.assemble(&per, &seg, true);
+        self.assemble_into(per, seg, false, &mut model.hess);
+        if curvature && !model.hess.is_positive_definite(&mut self.pd) {
+            self.assemble_into(per, seg, true, &mut model.hess);
         }
-        Model {
-            grad,
-            hess,
-            dense_off: !seg.is_empty(),
-        }
+        model.dense_off = !seg.is_empty();
     }
 
     /// Bounds on the step d: joint limits of x + d intersected with |d| <= delta.
     /// Also says, per variable, whether its upper / lower bound is the trust region's.
-    fn step_bounds(&self, x: &[f64], delta: f64) -> (Vec<f64>, Vec<f64>, Vec<(bool, bool)>) {
+    fn step_bounds(&self, x: &[f64], delta: f64, b: &mut Bounds) {
         let dof = self.dof;
-        let n = x.len();
-        let (mut lo, mut hi, mut by_trust) = (vec![0.0; n], vec![0.0; n], vec![(false, false); n]);
-        for c in 0..n {
+        let Bounds { lo, hi, by_trust } = b;
+        for c in 0..x.len() {
             let (ql, qh) = self.limits[c % dof];
             let (room_lo, room_hi) = (ql - x[c], qh - x[c]);
             lo[c] = room_lo.max(-delta);
             hi[c] = room_hi.min(delta);
             by_trust[c] = (-delta > room_lo, delta < room_hi);
         }
-        (lo, hi, by_trust)
     }
 
     /// argmin g^T d + 1/2 d^T B d over lo <= d <= hi, by Clarabel.
-    fn solve_qp(&self, model: &Model, lo: &[f64], hi: &[f64]) -> Option<Vec<f64>> {
+    /// Clarabel copies its inputs, so `qp` (P, A and b) is rebuilt in place
+    /// each call and only A is left as it is: it depends on n alone.
+    fn solve_qp(&self, model: &Model, bounds: &Bounds, qp: &mut QpData) -> Option<Vec<f64>> {
         let n = model.grad.len();
-        let p = model.hess.upper_csc(model.dense_off);
-        // [I; -I] d + s = [hi; -lo], s >= 0.
-        let colptr: Vec<usize> = (0..=n).map(|c| 2 * c).collect();
-        let rowval: Vec<usize> = (0..n).flat_map(|c| [c, n + c]).collect();
-        let nzval: Vec<f64> = (0..n).flat_map(|_| [1.0, -1.0]).collect();
-        let a = CscMatrix::new(2 * n, n, colptr, rowval, nzval);
-        let b: Vec<f64> = hi.iter().copied().chain(lo.iter().map(|v| -v)).collect();
+        let (lo, hi) = (&bounds.lo[..], &bounds.hi[..]);
+        model.hess.upper_csc_into(model.dense_off, &mut qp.p);
+        qp.b.clear();
+        qp.b.extend(hi.iter().copied().chain(lo.iter().map(|v| -v)));
         let cones = [NonnegativeConeT(2 * n)];
-        let mut solver = DefaultSolver::new(&p, &model.grad, &a, &b, &cones, self.settings.clone()).ok()?;
+        let mut solver =
+            DefaultSolver::new(&qp.p, &model.grad, &qp.a, &qp.b, &cones, self.settings.clone()).ok()?;
         solver.solve();
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {
@@ -668,11 +805,10 @@ impl<'a> Problem<'a> {
     }
 
     /// -(g^T d + 1/2 d^T B d): the improvement the model promises.
-    fn predicted(model: &Model, d: &[f64]) -> f64 {
-        let mut bd = vec![0.0; d.len()];
-        model.hess.mul(d, &mut bd);
+    fn predicted(&mut self, model: &Model, d: &[f64]) -> f64 {
+        model.hess.mul(d, &mut self.bd, &mut self.block);
         let lin: f64 = model.grad.iter().zip(d).map(|(g, v)| g * v).sum();
-        let quad: f64 = bd.iter().zip(d).map(|(b, v)| b * v).sum();
+        let quad: f64 = self.bd.iter().zip(d).map(|(b, v)| b * v).sum();
         -(lin + 0.5 * quad)
     }
 
@@ -683,7 +819,14 @@ impl<'a> Problem<'a> {
         let mut cand = self.point(xi.clone());
         let mut cur = self.point(xi);
         self.evaluate(&mut cur)?;
-        let mut model = self.model(&cur, opts.feature_curvature);
+        let mut model = self.new_model();
+        self.model_into(&cur, opts.feature_curvature, &mut model);
+        let mut bounds = Bounds {
+            lo: vec![0.0; n],
+            hi: vec![0.0; n],
+            by_trust: vec![(false, false); n],
+        };
+        let mut qp = QpData::new(n);
         let mut delta = opts.trust_radius;
         let mut iterations = 0;
         let status = loop {
@@ -691,10 +834,11 @@ impl<'a> Problem<'a> {
                 break PlanStatus::MaxIterations;
             }
             let x = &cur.xi.as_slice()[interior.clone()];
-            let (lo, hi, by_trust) = self.step_bounds(x, delta);
-            let Some(mut d) = self.solve_qp(&model, &lo, &hi) else {
+            self.step_bounds(x, delta, &mut bounds);
+            let Some(mut d) = self.solve_qp(&model, &bounds, &mut qp) else {
                 break PlanStatus::Failed;
             };
+            let Bounds { lo, hi, by_trust } = &bounds;
             iterations += 1;
             // Put variables the QP left a hair inside a joint limit onto it.
             for c in 0..n {
@@ -705,10 +849,10 @@ impl<'a> Problem<'a> {
                     d[c] = ql - x[c];
                 }
             }
-            let limited = d.iter().zip(&by_trust).any(|(v, &(tl, th))| {
+            let limited = d.iter().zip(by_trust).any(|(v, &(tl, th))| {
                 (th && *v >= delta * (1.0 - 1e-5)) || (tl && *v <= -delta * (1.0 - 1e-5))
             });
-            let pred = Self::predicted(&model, &d);
+            let pred = self.predicted(&model, &d);
             let threshold = opts.tolerance * cur.cost().abs().max(1e-3);
             cand.xi.as_mut_slice().copy_from_slice(cur.xi.as_slice());
             for (c, (v, s)) in cand.xi.as_mut_slice()[interior.clone()]
@@ -734,7 +878,7 @@ impl<'a> Problem<'a> {
             };
             if ratio > 0.1 {
                 std::mem::swap(&mut cur, &mut cand);
-                model = self.model(&cur, opts.feature_curvature);
+                self.model_into(&cur, opts.feature_curvature, &mut model);
                 if ratio > 0.75 {
                     delta = (1.5 * delta).min(opts.trust_radius);
                 }
@@ -744,10 +888,10 @@ impl<'a> Problem<'a> {
                     // Is any progress possible at all? Minimise the model over
                     // the joint limits alone.
                     let x = &cur.xi.as_slice()[interior.clone()];
-                    let (lo, hi, _) = self.step_bounds(x, UNBOUNDED_RADIUS);
-                    break match self.solve_qp(&model, &lo, &hi) {
+                    self.step_bounds(x, UNBOUNDED_RADIUS, &mut bounds);
+                    break match self.solve_qp(&model, &bounds, &mut qp) {
                         None => PlanStatus::Failed,
-                        Some(d) if Self::predicted(&model, &d) <= threshold => PlanStatus::Converged,
+                        Some(d) if self.predicted(&model, &d) <= threshold => PlanStatus::Converged,
                         Some(_) => PlanStatus::Stalled,
                     };
                 }
