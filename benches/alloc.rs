@@ -56,18 +56,31 @@ const T: usize = 20;
 const Q_A: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8];
 const INDEX: usize = 6;
 
-/// (allocations, bytes) per call of `f`, after one untimed call.
-fn count<R>(mut f: impl FnMut() -> R) -> (f64, f64) {
+/// A path to count: `report` runs it, once untimed and then `CALLS` times.
+struct Counted<F>(F);
+
+fn count<R, F: FnMut() -> R>(f: F) -> Counted<F> {
+    Counted(f)
+}
+
+/// The first argument that is not a flag (`cargo bench` passes `--bench`):
+/// only paths whose name contains it run.
+fn filter() -> Option<String> {
+    std::env::args().skip(1).find(|a| !a.starts_with("--"))
+}
+
+/// Print allocations and bytes per call of `f`, unless filtered out.
+fn report<R, F: FnMut() -> R>(name: &str, Counted(mut f): Counted<F>) {
+    if filter().is_some_and(|w| !name.contains(w.as_str())) {
+        return;
+    }
     black_box(f());
     let (a0, b0) = (ALLOCS.load(Relaxed), BYTES.load(Relaxed));
     for _ in 0..CALLS {
         black_box(f());
     }
     let (a1, b1) = (ALLOCS.load(Relaxed), BYTES.load(Relaxed));
-    ((a1 - a0) as f64 / CALLS as f64, (b1 - b0) as f64 / CALLS as f64)
-}
-
-fn report(name: &str, (allocs, bytes): (f64, f64)) {
+    let (allocs, bytes) = ((a1 - a0) as f64 / CALLS as f64, (b1 - b0) as f64 / CALLS as f64);
     println!("| `{name}` | {allocs:.1} | {bytes:.0} |");
 }
 
@@ -109,11 +122,19 @@ fn scene(m: usize, learned: bool) -> FeatureSet {
         let r = 0.06 + 0.04 * ((k % 3) as f64 / 2.0);
         let offset = Vector3::new(r * angle.cos(), r * angle.sin(), -0.03 + 0.02 * (k % 4) as f64);
         let name = format!("object{k}");
-        features.push(Feature::proximity(&name, &name, 0.15 + 0.02 * (k % 3) as f64, false));
+        features.push(Feature::proximity(
+            &name,
+            &name,
+            0.15 + 0.02 * (k % 3) as f64,
+            false,
+        ));
         objects.push((name, (p + offset).into()));
     }
     if learned {
-        features.push(Feature::learned("learned", Mlp::random(&[raw_state_dim(m), 64, 64, 1], 1)));
+        features.push(Feature::learned(
+            "learned",
+            Mlp::random(&[raw_state_dim(m), 64, 64, 1], 1),
+        ));
     }
     FeatureSet::new(robot, features, objects).unwrap()
 }
@@ -127,7 +148,6 @@ fn push(robot: &Robot, xi: &Trajectory, index: usize) -> Vec<f64> {
 }
 
 fn main() {
-    // Criterion-style arguments (`--bench`, filters) are ignored.
     let fs = scene(2, false);
     let robot = fs.robot().clone();
     let xi = Trajectory::straight_line(&Q_A, &q_b(), T).unwrap();
@@ -151,14 +171,20 @@ fn main() {
         }),
     );
 
-    for (label, set) in [("T=20,M=2", scene(2, false)), ("T=20,M=2+learned", scene(2, true))] {
+    for (label, set) in [
+        ("T=20,M=2", scene(2, false)),
+        ("T=20,M=2+learned", scene(2, true)),
+    ] {
         let all: Vec<usize> = (0..set.len()).collect();
         let mut ws = set.new_workspace();
         let mut phi = vec![0.0; all.len()];
         let mut jac = DMatrix::zeros(all.len(), xi.as_slice().len());
         report(
             &format!("phi_jacobian/{label}"),
-            count(|| set.phi_subset_into(&xi, &all, &mut ws, &mut phi, Some(&mut jac)).unwrap()),
+            count(|| {
+                set.phi_subset_into(&xi, &all, &mut ws, &mut phi, Some(&mut jac))
+                    .unwrap()
+            }),
         );
     }
     report("FeatureSet::phi/T=20,M=2", count(|| fs.phi(&xi).unwrap()));
@@ -198,8 +224,14 @@ fn main() {
         count(|| diagnose(&fs, &xi, &u_h, &d, INDEX, &delta, &dopts).unwrap()),
     );
 
-    report("deformation_apply/windowed,T=20", count(|| d.apply(&xi, &u_h, INDEX).unwrap()));
-    report("deformation_apply/whole,T=20", count(|| whole.apply(&xi, &u_h, INDEX).unwrap()));
+    report(
+        "deformation_apply/windowed,T=20",
+        count(|| d.apply(&xi, &u_h, INDEX).unwrap()),
+    );
+    report(
+        "deformation_apply/whole,T=20",
+        count(|| whole.apply(&xi, &u_h, INDEX).unwrap()),
+    );
 
     let fs3 = scene(3, false);
     let popts = PlannerOptions::default();
