@@ -203,5 +203,33 @@ fn bench_diagnoses(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_u_star, bench_diagnoses);
+/// What one batch call costs besides its items: an empty batch, and a batch
+/// of one u* solve next to the same solve called directly. Times per CALL.
+fn bench_call_overhead(c: &mut Criterion) {
+    let (fs, xi) = scene();
+    let d = Deformation::windowed(T, MU, WINDOW).expect("valid deformation");
+    let subset = [0usize, 1];
+    let (u, index) = push(fs.robot(), &xi, 0);
+    let target = fs
+        .phi(&d.apply(&xi, &u, index).expect("valid push"))
+        .expect("valid");
+    let one = [(xi.clone(), target.clone(), index)];
+    let opts = CorrectionOptions::default();
+    let mut group = c.benchmark_group("batch_call");
+    group.bench_function("direct u*", |b| {
+        b.iter(|| black_box(optimal_correction(&fs, &xi, &target, &d, index, &subset, &opts)))
+    });
+    for threads in [Some(1), Some(2), None] {
+        let t = threads.map_or("None".to_string(), |n| n.to_string());
+        group.bench_function(format!("empty,threads={t}"), |b| {
+            b.iter(|| black_box(batch::optimal_corrections(&fs, &[], &d, &subset, &opts, threads)))
+        });
+        group.bench_function(format!("1 u*,threads={t}"), |b| {
+            b.iter(|| black_box(batch::optimal_corrections(&fs, &one, &d, &subset, &opts, threads)))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_call_overhead, bench_u_star, bench_diagnoses);
 criterion_main!(benches);
