@@ -6,7 +6,8 @@
 //! Run with `cargo bench --bench alloc`. Each path runs once untimed (so
 //! one-off lazy set-up is not counted), then `CALLS` times; the table gives
 //! allocations (alloc + realloc) and bytes requested per call, over every
-//! thread of the process (rayon workers included).
+//! thread of the process (rayon workers included). With `ALLOC_REPEAT=n`
+//! each selected path then runs n more times (for `perf stat`).
 
 use corrigible::batch;
 use corrigible::correction::{optimal_correction, CorrectionOptions, CorrectionProblem};
@@ -82,6 +83,15 @@ fn report<R, F: FnMut() -> R>(name: &str, Counted(mut f): Counted<F>) {
     let (a1, b1) = (ALLOCS.load(Relaxed), BYTES.load(Relaxed));
     let (allocs, bytes) = ((a1 - a0) as f64 / CALLS as f64, (b1 - b0) as f64 / CALLS as f64);
     println!("| `{name}` | {allocs:.1} | {bytes:.0} |");
+    // ALLOC_REPEAT=n calls it n more times, so that the difference of two
+    // `perf stat -e instructions` runs (n = 0 and n > 0) gives instructions per call.
+    let repeat = std::env::var("ALLOC_REPEAT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    for _ in 0..repeat {
+        black_box(f());
+    }
 }
 
 fn pybullet_data() -> PathBuf {
