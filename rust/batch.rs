@@ -50,7 +50,10 @@ const CACHED_POOLS: usize = 8;
 
 /// Pools already started, by thread count: starting one costs about 70 us
 /// and 24-40 allocations, which a batch of small solves should not pay.
-static POOLS: OnceLock<Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>>> = OnceLock::new();
+static POOLS: OnceLock<Mutex<Vec<CachedPool>>> = OnceLock::new();
+
+/// A pool and its number of threads.
+type CachedPool = (usize, Arc<rayon::ThreadPool>);
 
 fn build_pool(threads: usize) -> Result<rayon::ThreadPool> {
     rayon::ThreadPoolBuilder::new()

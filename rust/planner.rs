@@ -649,7 +649,7 @@ impl<'a> Problem<'a> {
                     .collect();
             }
             let (pair, g0, g1) = (&mut fd.q, &mut fd.g0, &mut fd.g1);
-            for t in 0..self.n_waypoints - 1 {
+            for (t, block) in seg.iter_mut().enumerate() {
                 pair[..dof].copy_from_slice(xi.waypoint(t));
                 pair[dof..].copy_from_slice(xi.waypoint(t + 1));
                 self.segment_gradient(&pair[..dof], &pair[dof..], g0);
@@ -663,7 +663,6 @@ impl<'a> Problem<'a> {
                     }
                 }
                 let (first, last) = range(t);
-                let block = &mut seg[t];
                 for j in first..last {
                     for i in first..last {
                         block[(i - first, j - first)] = (fd.raw[(i, j)] + fd.raw[(j, i)]) * 0.5;
