@@ -26,7 +26,7 @@ use crate::correction::{optimal_correction, Correction, CorrectionOptions, Statu
 use crate::deformation::Deformation;
 use crate::error::{check_finite, Error, Result};
 use crate::features::{Feature, FeatureSet};
-use crate::kinematics::{Frames, IkOptions, Robot};
+use crate::kinematics::{Frames, Goal, IkOptions, IkWorkspace, Robot};
 use crate::trajectory::Trajectory;
 use nalgebra::{Isometry3, Matrix6, Matrix6xX, Vector3, Vector6};
 
@@ -46,6 +46,8 @@ pub struct Shifted {
     /// Largest rotation angle, over all waypoints, between the end-effector
     /// orientation of the shifted waypoint and the original one, in radians.
     pub max_orientation_error: f64,
+    /// (position, orientation) error of each waypoint, as above.
+    errors: Vec<(f64, f64)>,
 }
 
 impl Shifted {
@@ -129,21 +131,19 @@ fn shift(
     opts: &IkOptions,
     reference: Option<(&Trajectory, &Shifted)>,
 ) -> Result<Shifted> {
+    crate::kinematics::validate_options(opts)?;
     let n = xi.n_waypoints();
     let dof = robot.dof();
     let mut out = xi.clone();
     let mut unreachable = Vec::new();
     let mut frames = robot.new_frames();
-    let mut targets: Vec<Isometry3<f64>> = Vec::with_capacity(n);
+    // One IK workspace for every waypoint: no allocation per solve.
+    let mut ws = IkWorkspace::new(robot);
     let mut predicted = vec![0.0; dof];
+    let mut errors = Vec::with_capacity(n);
 
     for t in 0..n {
         let q = xi.waypoint(t);
-        robot.forward(q, &mut frames);
-        let mut target = *frames.ee();
-        target.translation.vector += delta;
-        targets.push(target);
-
         // The continuation seed, if there is one.
         let have_prediction = match reference {
             Some((xr, sr)) => {
@@ -152,6 +152,9 @@ fn shift(
                     if sr.unreachable.contains(&t) {
                         unreachable.push(t);
                     }
+                    // The same shifted waypoint for the same target: the
+                    // reference measured its errors.
+                    errors.push(sr.errors[t]);
                     continue;
                 }
                 for (((p, s), a), b) in predicted
@@ -177,71 +180,70 @@ fn shift(
             }
             None => false,
         };
-        let mut seeds: Vec<&[f64]> = vec![q];
+        robot.forward(q, &mut frames);
+        let mut target = *frames.ee();
+        target.translation.vector += delta;
+        let goal = Goal::new(
+            target.translation.vector,
+            Some(target.rotation),
+            opts.orientation_weight,
+        );
+
+        // The waypoint itself is |Delta| from its target with the right
+        // orientation, so its cost needs no forward kinematics. The
+        // continuation seed's forward kinematics go into the IK workspace,
+        // where IK reuses them when it starts there.
+        let mut seeds: [Option<&[f64]>; 2] = [Some(q), None];
+        let mut first_forwarded = false;
         if have_prediction {
             robot.clamp_to_limits(&mut predicted);
-            let own = pose_cost(robot, q, &target, opts, &mut frames);
-            let cont = pose_cost(robot, &predicted, &target, opts, &mut frames);
+            let own = delta.norm_squared();
+            robot.forward(&predicted, &mut ws.frames);
+            let cont = pose_error(ws.frames.ee(), &target, opts.orientation_weight).1;
             if cont < own {
-                seeds.insert(0, &predicted);
+                seeds = [Some(&predicted), Some(q)];
+                first_forwarded = true;
             } else {
-                seeds.push(&predicted);
+                seeds[1] = Some(&predicted);
             }
         }
 
-        let rotation = target.rotation.to_rotation_matrix();
-        let mut solved = None;
-        for seed in &seeds {
-            match robot.ik(&target.translation.vector, Some(&rotation), seed, opts) {
-                Ok(sol) => {
-                    solved = Some(sol.q);
-                    break;
-                }
-                Err(Error::Unreachable(_)) => {}
-                Err(other) => return Err(other),
+        let mut solved = false;
+        for (k, seed) in seeds.iter().flatten().enumerate() {
+            let outcome = robot.ik_in(&goal, seed, opts, &mut ws, k == 0 && first_forwarded);
+            if outcome.converged {
+                solved = true;
+                break;
             }
         }
-        let q_new = match solved {
-            Some(q_new) => q_new,
-            None => {
-                unreachable.push(t);
-                best_effort(robot, &target, seeds[0], opts, &mut frames)
-            }
+        let ee = if solved {
+            out.waypoint_mut(t).copy_from_slice(&ws.q);
+            ws.frames.ee()
+        } else {
+            unreachable.push(t);
+            let q_new = best_effort(robot, &target, seeds[0].unwrap_or(q), opts, &mut frames);
+            out.waypoint_mut(t).copy_from_slice(&q_new);
+            robot.forward(&q_new, &mut frames);
+            frames.ee()
         };
-        out.waypoint_mut(t).copy_from_slice(&q_new);
+        // Errors of the returned waypoint, from its forward kinematics.
+        errors.push((
+            (ee.translation.vector - target.translation.vector).norm(),
+            ee.rotation.angle_to(&target.rotation),
+        ));
     }
 
-    // Errors measured independently, by forward kinematics of the result.
-    let (mut max_position_error, mut max_orientation_error) = (0.0_f64, 0.0_f64);
-    for (t, target) in targets.iter().enumerate() {
-        robot.forward(out.waypoint(t), &mut frames);
-        let ee = frames.ee();
-        max_position_error =
-            max_position_error.max((ee.translation.vector - target.translation.vector).norm());
-        max_orientation_error = max_orientation_error.max(ee.rotation.angle_to(&target.rotation));
-    }
     Ok(Shifted {
         xi: out,
         unreachable,
-        max_position_error,
-        max_orientation_error,
+        max_position_error: errors.iter().fold(0.0, |m, e| m.max(e.0)),
+        max_orientation_error: errors.iter().fold(0.0, |m, e| m.max(e.1)),
+        errors,
     })
 }
 
-/// `|p_target - p(q)|^2 + (w angle)^2`: the cost `Robot::ik` minimises.
-fn pose_cost(
-    robot: &Robot,
-    q: &[f64],
-    target: &Isometry3<f64>,
-    opts: &IkOptions,
-    frames: &mut Frames,
-) -> f64 {
-    robot.forward(q, frames);
-    pose_error(frames.ee(), target, opts.orientation_weight).1
-}
-
 /// The weighted task-space error (position; w * rotation vector) from `ee` to
-/// `target`, and its squared norm.
+/// `target`, and its squared norm, the cost `Robot::ik` minimises.
 fn pose_error(ee: &Isometry3<f64>, target: &Isometry3<f64>, w: f64) -> (Vector6<f64>, f64) {
     let p = target.translation.vector - ee.translation.vector;
     let r = (target.rotation * ee.rotation.inverse()).scaled_axis() * w;

@@ -416,52 +416,83 @@ impl Robot {
         }
         validate_options(opts)?;
 
-        let goal = Goal {
-            position: *target,
-            orientation: orientation.map(UnitQuaternion::from_rotation_matrix),
-            weight: opts.orientation_weight,
-        };
+        let goal = Goal::new(
+            *target,
+            orientation.map(UnitQuaternion::from_rotation_matrix),
+            opts.orientation_weight,
+        );
         let mut ws = IkWorkspace::new(self);
-        let mut clamped_seed = seed.to_vec();
-        self.clamp_to_limits(&mut clamped_seed);
-        let mut start = clamped_seed.clone();
-        let mut rng = SplitMix64(0x5eed_0f1c_2024);
-        let mut used = 0;
-        let mut best: Option<(f64, Vec<f64>, f64, f64)> = None;
-
-        for attempt in 0..=IK_RESTARTS {
-            if attempt > 0 {
-                if used >= opts.max_iterations {
-                    break;
-                }
-                self.restart_point(&clamped_seed, attempt, &mut rng, &mut start);
-            }
-            let budget = opts.max_iterations - used;
-            let out = self.dls(&goal, &start, budget, opts, &mut ws);
-            used += out.iterations;
-            if out.converged {
-                return Ok(IkSolution {
-                    q: ws.q.clone(),
-                    iterations: used,
-                    position_error: out.position_error,
-                    orientation_error: out.orientation_error,
-                });
-            }
-            if best.as_ref().is_none_or(|b| out.cost < b.0) {
-                best = Some((out.cost, ws.q.clone(), out.position_error, out.orientation_error));
-            }
+        let out = self.ik_in(&goal, seed, opts, &mut ws, false);
+        if out.converged {
+            return Ok(IkSolution {
+                q: ws.q.clone(),
+                iterations: out.iterations,
+                position_error: out.position_error,
+                orientation_error: out.orientation_error,
+            });
         }
-        let (_, _, pos_err, ori_err) = best.unwrap_or((f64::INFINITY, Vec::new(), f64::NAN, 0.0));
         let orientation_part = if goal.orientation.is_some() {
-            format!(", orientation error {ori_err:.3e} rad")
+            format!(", orientation error {:.3e} rad", out.orientation_error)
         } else {
             String::new()
         };
         Err(Error::Unreachable(format!(
-            "remaining position error {pos_err:.3e} m{orientation_part} after {used} iterations; \
+            "remaining position error {:.3e} m{orientation_part} after {} iterations; \
              target [{:.4}, {:.4}, {:.4}]",
-            target.x, target.y, target.z
+            out.position_error, out.iterations, target.x, target.y, target.z
         )))
+    }
+
+    /// The body of [`Robot::ik`] on validated inputs, in a reused workspace
+    /// (no heap allocation). On success `ws.q` holds the solution and
+    /// `ws.frames` its forward kinematics; on failure the outcome carries the
+    /// best attempt's errors. `seed_forwarded` says that `ws.frames` already
+    /// holds the forward kinematics of `seed`, which is then within the limits.
+    pub(crate) fn ik_in(
+        &self,
+        goal: &Goal,
+        seed: &[f64],
+        opts: &IkOptions,
+        ws: &mut IkWorkspace,
+        seed_forwarded: bool,
+    ) -> IkOutcome {
+        ws.seed.copy_from_slice(seed);
+        self.clamp_to_limits(&mut ws.seed);
+        debug_assert!(!seed_forwarded || ws.seed == seed);
+        let mut rng = SplitMix64(0x5eed_0f1c_2024);
+        let mut used = 0;
+        let mut best: Option<IkOutcome> = None;
+
+        for attempt in 0..=IK_RESTARTS {
+            let forwarded = attempt == 0 && seed_forwarded;
+            if attempt == 0 {
+                ws.start.copy_from_slice(&ws.seed);
+            } else {
+                if used >= opts.max_iterations {
+                    break;
+                }
+                self.restart_point(&ws.seed, attempt, &mut rng, &mut ws.start);
+            }
+            let budget = opts.max_iterations - used;
+            let mut out = self.dls(goal, budget, opts, ws, forwarded);
+            used += out.iterations;
+            out.iterations = used;
+            if out.converged {
+                return out;
+            }
+            if best.as_ref().is_none_or(|b| out.cost < b.cost) {
+                best = Some(out);
+            }
+        }
+        let mut out = best.unwrap_or(IkOutcome {
+            converged: false,
+            iterations: 0,
+            cost: f64::INFINITY,
+            position_error: f64::NAN,
+            orientation_error: 0.0,
+        });
+        out.iterations = used;
+        out
     }
 
     /// Start of restart `attempt` (1-based). The first `IK_NEAR_RESTARTS`
@@ -488,19 +519,22 @@ impl Robot {
         }
     }
 
-    /// One damped-least-squares attempt from `start`; leaves the final
-    /// iterate in `ws.q`.
+    /// One damped-least-squares attempt from `ws.start`; leaves the final
+    /// iterate in `ws.q` and its forward kinematics in `ws.frames` (which
+    /// already hold those of the start when `forwarded`).
     fn dls(
         &self,
         goal: &Goal,
-        start: &[f64],
         budget: usize,
         opts: &IkOptions,
         ws: &mut IkWorkspace,
-    ) -> AttemptResult {
+        forwarded: bool,
+    ) -> IkOutcome {
         let n = self.dof();
-        ws.q.copy_from_slice(start);
-        self.forward(&ws.q, &mut ws.frames);
+        ws.q.copy_from_slice(&ws.start);
+        if !forwarded {
+            self.forward(&ws.q, &mut ws.frames);
+        }
         let mut err = goal.error(ws.frames.ee());
         let mut lambda = opts.damping.max(LAMBDA_MIN);
         let mut slow_steps = 0;
@@ -580,7 +614,7 @@ impl Robot {
                 break;
             }
         }
-        AttemptResult {
+        IkOutcome {
             converged: err.converged(opts),
             iterations,
             cost: err.cost,
@@ -688,7 +722,7 @@ fn limits_of(joint: &urdf_rs::Joint) -> Result<(f64, f64)> {
     Ok((lo, hi))
 }
 
-fn validate_options(opts: &IkOptions) -> Result<()> {
+pub(crate) fn validate_options(opts: &IkOptions) -> Result<()> {
     check_positive("position_tolerance", opts.position_tolerance)?;
     check_positive("orientation_tolerance", opts.orientation_tolerance)?;
     check_positive("orientation_weight", opts.orientation_weight)?;
@@ -722,7 +756,8 @@ fn dls_step(jac: &Matrix6xX<f64>, e: &Vector6<f64>, lambda: f64, dq: &mut [f64])
     dq.iter().all(|d| d.is_finite())
 }
 
-struct Goal {
+/// What [`Robot::ik`] drives the end effector to.
+pub(crate) struct Goal {
     position: Vector3<f64>,
     orientation: Option<UnitQuaternion<f64>>,
     weight: f64,
@@ -738,6 +773,14 @@ struct TaskError {
 }
 
 impl Goal {
+    pub(crate) fn new(position: Vector3<f64>, orientation: Option<UnitQuaternion<f64>>, weight: f64) -> Self {
+        Goal {
+            position,
+            orientation,
+            weight,
+        }
+    }
+
     fn error(&self, ee: &Isometry3<f64>) -> TaskError {
         let position = self.position - ee.translation.vector;
         let (rotation, angle) = match &self.orientation {
@@ -782,25 +825,32 @@ impl TaskError {
     }
 }
 
-struct AttemptResult {
-    converged: bool,
-    iterations: usize,
+/// How an IK attempt (or a whole solve, over its attempts) ended.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct IkOutcome {
+    pub(crate) converged: bool,
+    pub(crate) iterations: usize,
     cost: f64,
-    position_error: f64,
-    orientation_error: f64,
+    pub(crate) position_error: f64,
+    pub(crate) orientation_error: f64,
 }
 
-struct IkWorkspace {
-    frames: Frames,
+/// Storage of [`Robot::ik_in`], allocated once and reused across solves.
+pub(crate) struct IkWorkspace {
+    /// Forward kinematics of `q`.
+    pub(crate) frames: Frames,
     frames_trial: Frames,
     jac: Matrix6xX<f64>,
-    q: Vec<f64>,
+    /// The current (after a solve, the final) iterate.
+    pub(crate) q: Vec<f64>,
     q_trial: Vec<f64>,
     dq: Vec<f64>,
+    seed: Vec<f64>,
+    start: Vec<f64>,
 }
 
 impl IkWorkspace {
-    fn new(robot: &Robot) -> Self {
+    pub(crate) fn new(robot: &Robot) -> Self {
         let n = robot.dof();
         IkWorkspace {
             frames: robot.new_frames(),
@@ -809,6 +859,8 @@ impl IkWorkspace {
             q: vec![0.0; n],
             q_trial: vec![0.0; n],
             dq: vec![0.0; n],
+            seed: vec![0.0; n],
+            start: vec![0.0; n],
         }
     }
 }
