@@ -444,10 +444,8 @@ pub fn diagnose(
     let shifted_r = shift(robot, xi_r, delta, &opts.ik, None)?;
     let shifted_h = shift(robot, &xi_h, delta, &opts.ik, Some((xi_r, &shifted_r)))?;
 
-    let phi_r = fs.phi(xi_r)?;
-    let phi_h = fs.phi(&xi_h)?;
-    let phi_rs = fs.phi(&shifted_r.xi)?;
-    let phi_hs = fs.phi(&shifted_h.xi)?;
+    let (phi_r, phi_h) = phi_pair(fs, xi_r, &xi_h)?;
+    let (phi_rs, phi_hs) = phi_pair(fs, &shifted_r.xi, &shifted_h.xi)?;
 
     let mut features = Vec::with_capacity(fs.len());
     for (i, f) in fs.features().iter().enumerate() {
@@ -496,6 +494,43 @@ pub fn diagnose(
         unreachable_r: shifted_r.unreachable,
         unreachable_h: shifted_h.unreachable,
     })
+}
+
+/// Phi of two trajectories of the same length that share most waypoints (a
+/// push moves only a window): the terms of the shared waypoints and segments
+/// are evaluated once. Equal to `(fs.phi(a), fs.phi(b))` up to the order of
+/// the sums.
+fn phi_pair(fs: &FeatureSet, a: &Trajectory, b: &Trajectory) -> Result<(Vec<f64>, Vec<f64>)> {
+    fs.check_trajectory(a)?;
+    fs.check_trajectory(b)?;
+    let all: Vec<usize> = (0..fs.len()).collect();
+    let mut ws = fs.new_workspace();
+    let (mut shared, mut pa, mut pb) = (vec![0.0; fs.len()], vec![0.0; fs.len()], vec![0.0; fs.len()]);
+    let same = |t: usize| a.waypoint(t) == b.waypoint(t);
+    for t in 0..a.n_waypoints() {
+        if same(t) {
+            fs.add_waypoint(a.waypoint(t), &all, &mut ws, &mut shared, None);
+        } else {
+            fs.add_waypoint(a.waypoint(t), &all, &mut ws, &mut pa, None);
+            fs.add_waypoint(b.waypoint(t), &all, &mut ws, &mut pb, None);
+        }
+    }
+    if fs.has_segment(&all) {
+        for t in 0..a.n_waypoints() - 1 {
+            let (qa, qa1, qb, qb1) = (a.waypoint(t), a.waypoint(t + 1), b.waypoint(t), b.waypoint(t + 1));
+            if same(t) && same(t + 1) {
+                fs.add_segment(qa, qa1, &all, &mut shared, None);
+            } else {
+                fs.add_segment(qa, qa1, &all, &mut pa, None);
+                fs.add_segment(qb, qb1, &all, &mut pb, None);
+            }
+        }
+    }
+    for ((s, x), y) in shared.iter().zip(&mut pa).zip(&mut pb) {
+        *x += s;
+        *y += s;
+    }
+    Ok((pa, pb))
 }
 
 /// Realignment (eq. 14), `phi~_i(R~, o~) = phi_i(R, o - Delta)`: a new
