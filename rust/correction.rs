@@ -4,12 +4,17 @@
 //!
 //! for any subset S of features, by sequential quadratic programming. Each
 //! step linearises Phi_S in u and models the Lagrangian's curvature (2I plus
-//! the constraints' curvature by differences of their Jacobian). With
-//! equalities only, the step has a closed form (a Schur-complement solve; the
-//! first one is the least-norm step J^T (J J^T)^-1 r); with a bound on ||u|| or
-//! the joint limits of the deformed trajectory, the step is a small QP solved
-//! by Clarabel. A backtracking line search on the l1 merit ||u||^2 + rho
-//! ||g||_1, with a second-order correction, globalises it.
+//! the constraints' curvature, analytic or by differences of their Jacobian).
+//! With equalities only, a trust region on the l2 merit ||u||^2 + rho ||g||
+//! globalises it: the step is the closed-form SQP step (a Schur-complement
+//! solve; the first one is the least-norm step J^T (J J^T)^-1 r) when it fits
+//! in the radius, else a composite step (Levenberg-Marquardt normal step plus
+//! a tangential step in the null space of J), so that nearly parallel feature
+//! gradients cannot send the iterates far away. With a bound on ||u|| or the
+//! joint limits of the deformed trajectory, the step is a small QP solved by
+//! Clarabel, globalised by a backtracking line search on the l1 merit
+//! ||u||^2 + rho ||g||_1. Only the equality-only path tries a second-order
+//! correction against the Maratos effect (it could leave the bounds).
 //!
 //! Only the waypoints the deformation moves change with u, so the features of
 //! every other waypoint are summed once, up front.
@@ -410,6 +415,9 @@ impl<'a> CorrectionProblem<'a> {
                 problem: "Phi_S or its gradient is not finite on xi_base".into(),
             });
         }
+        if !constrained {
+            return Ok(self.solve_equalities(target, opts, u, phi, jac));
+        }
         let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
         // Model of the Lagrangian's Hessian; 2I at the start makes the first
         // step the closed-form least-norm one.
@@ -440,9 +448,6 @@ impl<'a> CorrectionProblem<'a> {
             // Convergence is judged on the features u can move; flat unmet
             // ones make the answer `Degenerate`, not a reason to keep going.
             let res = ga.amax();
-            if res <= opts.tolerance && !constrained && in_row_space(&u, &ja) {
-                break met;
-            }
             // Features with kinks (a learned network's LeakyReLU units, its
             // [0, 1] clamp) have no smooth KKT point to find: there the test is
             // that the constraints stay met while ||u|| stops shrinking.
@@ -460,11 +465,9 @@ impl<'a> CorrectionProblem<'a> {
             } else {
                 stalled = 0;
             }
-            let Some((d, lambda, restoring)) = (if constrained {
+            let Some((d, lambda, restoring)) =
                 qp_step(&ja, &ga, &u, &hess, bounds.as_deref(), opts.u_norm_max)
-            } else {
-                newton_step(&ja, &ga, &u, &hess).map(|(d, l)| (d, l, false))
-            }) else {
+            else {
                 break Status::Infeasible;
             };
             if !d.iter().all(|v| v.is_finite()) {
@@ -479,9 +482,8 @@ impl<'a> CorrectionProblem<'a> {
             if d_norm > cap {
                 d *= cap / d_norm;
             }
-            // With bounds the step itself is the optimality measure; without,
-            // stationarity was tested exactly above.
-            if constrained && d_norm <= 1e-10 * (1.0 + u.norm()) {
+            // With bounds the step itself is the optimality measure.
+            if d_norm <= 1e-10 * (1.0 + u.norm()) {
                 if restoring {
                     break Status::Infeasible; // the best fit inside the bounds
                 }
@@ -514,19 +516,15 @@ impl<'a> CorrectionProblem<'a> {
             };
             let mut alpha = 1.0;
             let mut accepted = false;
-            let mut correction: Option<DVector<f64>> = None;
             // Multipliers per constraint (0 for flat ones): the Hessian of the
             // Lagrangian at the accepted point is built during its evaluation.
             let mut weights = vec![0.0; m];
             for (a, &k) in active.iter().enumerate() {
                 weights[k] = lambda[a];
             }
-            for attempt in 0..41 {
+            for _ in 0..41 {
                 try_u.copy_from(&u);
                 try_u.axpy(alpha, &d, 1.0);
-                if let Some(c) = correction.take() {
-                    try_u += c;
-                }
                 if exact {
                     self.evaluate_with(
                         try_u.as_slice(),
@@ -555,15 +553,6 @@ impl<'a> CorrectionProblem<'a> {
                 if feasible_and_shorter || try_merit <= merit + 1e-4 * alpha * slope.min(0.0) {
                     accepted = true;
                     break;
-                }
-                if attempt == 0 && !constrained {
-                    // Second-order correction against the Maratos effect: pull
-                    // the full step back onto the constraints, then retry it.
-                    // (Not with bounds: the correction could leave them.)
-                    correction = least_norm_correction(&ja, &try_ga);
-                    if correction.is_some() {
-                        continue;
-                    }
                 }
                 alpha *= 0.5;
             }
@@ -595,51 +584,419 @@ impl<'a> CorrectionProblem<'a> {
     }
 }
 
+impl CorrectionProblem<'_> {
+    /// The SQP for equality constraints alone, globalised by a trust region
+    /// on the l2 merit ||u||^2 + rho ||g|| (Byrd-Omojokun composite steps;
+    /// Nocedal & Wright, sec. 18.5). A trust region, rather than a line search
+    /// along the least-norm step, keeps the iterates where the linearisation
+    /// holds: with nearly parallel feature gradients that step can be a
+    /// hundred times longer than the answer.
+    fn solve_equalities(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        mut u: DVector<f64>,
+        mut phi: Vec<f64>,
+        mut jac: DMatrix<f64>,
+    ) -> Correction {
+        let m = self.n_constraints();
+        let n = self.dof();
+        let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
+        // Model of the Lagrangian's Hessian; 2I at the start makes the first
+        // step (inside the radius) the closed-form least-norm one.
+        let mut hess = DMatrix::identity(n, n).scale(2.0);
+        let exact = self.fs.has_hessian(&self.subset);
+        let mut try_u = DVector::zeros(n);
+        let mut try_jac = DMatrix::zeros(m, n);
+        let mut try_g = DVector::zeros(m);
+        let mut try_hess = DMatrix::zeros(n, n);
+        let mut radius = 1.0 + u.norm();
+        let mut iterations = 0;
+        let (mut stalled, mut feasible_norm2) = (0usize, f64::INFINITY);
+
+        let status = loop {
+            let active: Vec<usize> = (0..m)
+                .filter(|&k| jac.row(k).norm() > opts.gradient_tolerance)
+                .collect();
+            let flat_unmet = (0..m).any(|k| !active.contains(&k) && g[k].abs() > opts.tolerance);
+            let met = if flat_unmet {
+                Status::Degenerate
+            } else {
+                Status::Converged
+            };
+            if active.is_empty() {
+                break met;
+            }
+            let ja = jac.select_rows(&active);
+            let ga = g.select_rows(&active);
+            let res = ga.amax();
+            if res <= opts.tolerance && in_row_space(&u, &ja) {
+                break met;
+            }
+            // Kinked (learned) features: constraints met while ||u|| stops shrinking.
+            if res <= opts.tolerance {
+                let n2 = u.norm_squared();
+                stalled = if n2 >= feasible_norm2 * (1.0 - 1e-12) {
+                    stalled + 1
+                } else {
+                    0
+                };
+                feasible_norm2 = feasible_norm2.min(n2);
+                if stalled >= STALL_ITERATIONS {
+                    break met;
+                }
+            } else {
+                stalled = 0;
+            }
+            if iterations >= opts.max_iterations {
+                break Status::MaxIterations;
+            }
+            // The radius collapsed: no step of any length improves the merit.
+            if radius <= 1e-14 * (1.0 + u.norm()) {
+                break if res <= opts.tolerance {
+                    met
+                } else {
+                    Status::Infeasible
+                };
+            }
+            let Some(step) = composite_step(&ja, &ga, &u, &hess, radius) else {
+                break Status::Infeasible;
+            };
+            let d_norm = step.d.norm();
+            if !(d_norm.is_finite() && step.lambda.iter().all(|v| v.is_finite())) {
+                // Targets far outside any feature's range blow the step up.
+                break Status::Infeasible;
+            }
+            let g_norm = ga.norm();
+            // The linearised constraints cannot be moved any closer: a
+            // stationary point of the least-squares fit.
+            if res > opts.tolerance && !(step.vpred > 1e-14 * g_norm) {
+                break Status::Infeasible;
+            }
+            let d = &step.d;
+            let model_obj = 2.0 * u.dot(d) + 0.5 * d.dot(&(&hess * d));
+            // rho large enough that the model predicts a decrease of the merit
+            // of at least half rho times the infeasibility removed (N&W 18.36
+            // with sigma = 1/2: a margin that keeps the ratio test meaningful),
+            // and above the multipliers (the l2 merit is exact there). It is
+            // set afresh each iteration: one early overestimate (a nearly
+            // singular J gives huge multipliers) would otherwise make every
+            // later 1e-12 of constraint error outweigh all progress in ||u||.
+            let mut rho = 1.1 * step.lambda.norm() + 1e-8;
+            if step.vpred > 0.0 {
+                rho = rho.max(2.0 * model_obj / step.vpred);
+            }
+            let pred = -model_obj + rho * step.vpred;
+            if pred <= 0.0 {
+                // The model sees no decrease anywhere in the region.
+                break if res <= opts.tolerance {
+                    met
+                } else {
+                    Status::Infeasible
+                };
+            }
+            let mut weights = vec![0.0; m];
+            for (a, &k) in active.iter().enumerate() {
+                weights[k] = step.lambda[a];
+            }
+            let merit = u.norm_squared() + rho * g_norm;
+            // Trial u + d, then (if refused) u + d with a second-order
+            // correction back onto the constraints against the Maratos effect.
+            let mut accepted = None;
+            let mut shift = DVector::zeros(n);
+            for attempt in 0..2 {
+                try_u.copy_from(&u);
+                try_u += d;
+                try_u += &shift;
+                if exact {
+                    self.evaluate_with(
+                        try_u.as_slice(),
+                        &mut phi,
+                        &mut try_jac,
+                        Some((&weights, &mut try_hess)),
+                    );
+                } else {
+                    self.evaluate(try_u.as_slice(), &mut phi, &mut try_jac);
+                }
+                for k in 0..m {
+                    try_g[k] = phi[k] - target[k];
+                }
+                let try_ga = try_g.select_rows(&active);
+                let finite = try_g.iter().all(|v| v.is_finite()) && try_jac.iter().all(|v| v.is_finite());
+                if !finite {
+                    break;
+                }
+                let ratio = (merit - try_u.norm_squared() - rho * try_ga.norm()) / pred;
+                let feasible_and_shorter =
+                    try_ga.amax() <= opts.tolerance && try_u.norm_squared() <= u.norm_squared() + 1e-14;
+                if ratio >= 0.05 || feasible_and_shorter {
+                    accepted = Some(ratio);
+                    break;
+                }
+                if attempt == 0 {
+                    shift = -step.projector.least_norm(&ja, &try_ga);
+                }
+            }
+            iterations += 1;
+            let Some(ratio) = accepted else {
+                radius = 0.5 * d_norm.min(radius);
+                continue;
+            };
+            if ratio < 0.25 {
+                radius = 0.5 * d_norm;
+            } else if ratio > RADIUS_GROWTH_RATIO && d_norm >= 0.8 * radius {
+                radius *= 2.0;
+            }
+            std::mem::swap(&mut u, &mut try_u);
+            std::mem::swap(&mut g, &mut try_g);
+            std::mem::swap(&mut jac, &mut try_jac);
+            hess = if exact {
+                self.convexified(try_hess.clone(), &jac, &active)
+            } else {
+                self.lagrangian_hessian(&u, &jac, &active, &step.lambda)
+            };
+        };
+        Correction {
+            residual: g.amax(),
+            u: u.iter().copied().collect(),
+            status,
+            iterations,
+        }
+    }
+}
+
+/// A step that reached the trust-region boundary and got at least this share
+/// of its predicted merit decrease doubles the radius.
+const RADIUS_GROWTH_RATIO: f64 = 0.25;
+
 /// Feasible iterations without any decrease of ||u|| after which a point is
 /// accepted as the (nonsmooth) minimum.
 const STALL_ITERATIONS: usize = 5;
 
 /// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
 fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
-    let Some(chol) = (ja * ja.transpose()).cholesky() else {
-        return false;
+    let proj = match (ja * ja.transpose()).cholesky() {
+        Some(chol) => ja.transpose() * chol.solve(&(ja * u)),
+        // Dependent rows (more features than joints): project with the
+        // pseudo-inverse instead.
+        None => match Gram::new(ja) {
+            Some(gram) => gram.pinv_mul(&(ja.transpose() * (ja * u))),
+            None => return false,
+        },
     };
-    let proj = ja.transpose() * chol.solve(&(ja * u));
     (u - proj).norm() <= 1e-9 * (1.0 + u.norm())
 }
 
-/// -J^T (J J^T)^-1 g: the shortest move that cancels g to first order.
-fn least_norm_correction(ja: &DMatrix<f64>, ga: &DVector<f64>) -> Option<DVector<f64>> {
-    let chol = (ja * ja.transpose()).cholesky()?;
-    Some(-(ja.transpose() * chol.solve(ga)))
+/// J^T J by its eigenvectors, split into the row space of J and its null
+/// space: directions whose squared singular value is below 1e-14 of the
+/// largest count as null (numerically dependent rows: more features than
+/// joints, or nearly parallel gradients).
+struct Gram {
+    eig: nalgebra::SymmetricEigen<f64, nalgebra::Dyn>,
+    range: Vec<usize>,
+    null: Vec<usize>,
+}
+
+impl Gram {
+    fn new(ja: &DMatrix<f64>) -> Option<Self> {
+        let eig = (ja.transpose() * ja).symmetric_eigen();
+        let top = eig.eigenvalues.amax();
+        if !(top > 0.0 && top.is_finite()) {
+            return None;
+        }
+        let (range, null) = (0..ja.ncols()).partition(|&i| eig.eigenvalues[i] > 1e-14 * top);
+        Some(Self { eig, range, null })
+    }
+
+    /// (J^T J)^+ x.
+    fn pinv_mul(&self, x: &DVector<f64>) -> DVector<f64> {
+        let mut out = DVector::zeros(x.len());
+        for &i in &self.range {
+            let v = self.eig.eigenvectors.column(i);
+            out += v * (v.dot(x) / self.eig.eigenvalues[i]);
+        }
+        out
+    }
+}
+
+/// Least-norm solves with J: by a Cholesky factor of J J^T when its rows
+/// are independent (the common, cheap case), else by [`Gram`].
+enum Projector {
+    Rows(nalgebra::Cholesky<f64, nalgebra::Dyn>),
+    Gram(Gram),
+}
+
+impl Projector {
+    /// The least-norm x with J x = r (least squares when r is out of reach).
+    fn least_norm(&self, ja: &DMatrix<f64>, r: &DVector<f64>) -> DVector<f64> {
+        match self {
+            Projector::Rows(c) => ja.transpose() * c.solve(r),
+            Projector::Gram(g) => g.pinv_mul(&(ja.transpose() * r)),
+        }
+    }
+
+    /// The minimum-norm lambda with J^T lambda closest to y.
+    fn multipliers(&self, ja: &DMatrix<f64>, y: &DVector<f64>) -> DVector<f64> {
+        match self {
+            Projector::Rows(c) => c.solve(&(ja * y)),
+            Projector::Gram(g) => ja * g.pinv_mul(y),
+        }
+    }
+}
+
+/// x(nu) = -sum_i e_i a_i / (s_i + nu) over an orthonormal basis e_i with
+/// s_i > 0: the smallest nu >= 0 with ||x(nu)|| <= r, by Newton's method on
+/// 1/||x(nu)|| - 1/r (concave and increasing in nu, so the iterates rise
+/// monotonically to the root).
+fn secular_shift(a: &[f64], s: &[f64], r: f64) -> f64 {
+    // nu does not change when a and r are scaled together; scaling keeps
+    // the squares finite for absurd targets.
+    let scale = a.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return 0.0;
+    }
+    let a: Vec<f64> = a.iter().map(|v| v / scale).collect();
+    let r = r / scale;
+    let norm2 = |nu: f64| {
+        a.iter()
+            .zip(s)
+            .map(|(a, s)| a * a / ((s + nu) * (s + nu)))
+            .sum::<f64>()
+    };
+    if norm2(0.0) <= r * r {
+        return 0.0;
+    }
+    let mut nu = 0.0;
+    for _ in 0..60 {
+        let x2 = norm2(nu);
+        let x = x2.sqrt();
+        if (x - r).abs() <= 1e-10 * r {
+            break;
+        }
+        let d3: f64 = a.iter().zip(s).map(|(a, s)| a * a / (s + nu).powi(3)).sum();
+        // phi = 1/x - 1/r, phi' = d3 / x^3, Newton step -phi / phi'.
+        let step = (1.0 / r - 1.0 / x) * x2 * x / d3;
+        if !(step.is_finite() && step > 0.0) {
+            break;
+        }
+        nu += step;
+    }
+    nu
+}
+
+/// `min_x 1/2 x^T H x + c^T x  s.t. ||x|| <= r` for a positive definite H, by
+/// its eigenvectors and the secular equation above.
+fn trust_region_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64> {
+    let eig = h.clone().symmetric_eigen();
+    let a: Vec<f64> = (0..c.len()).map(|i| eig.eigenvectors.column(i).dot(c)).collect();
+    let s: Vec<f64> = eig.eigenvalues.iter().map(|v| v.max(1e-300)).collect();
+    let nu = secular_shift(&a, &s, r);
+    let mut x = DVector::zeros(c.len());
+    for i in 0..c.len() {
+        x -= eig.eigenvectors.column(i) * (a[i] / (s[i] + nu));
+    }
+    x
+}
+
+/// One composite (Byrd-Omojokun) trust-region step for
+/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g,  ||d|| <= radius.
+struct CompositeStep {
+    d: DVector<f64>,
+    /// Least-squares multipliers at u + d: J^T lambda ~ -2(u + d).
+    lambda: DVector<f64>,
+    /// ||g|| - ||g + J d||: the linearised infeasibility the step removes.
+    vpred: f64,
+    /// Least-norm solves with J, for the second-order correction.
+    projector: Projector,
+}
+
+/// The normal step is the Levenberg-Marquardt step on ||g + J v|| inside 0.8
+/// radius: along directions where J is weak it is damped instead of growing
+/// without bound, which a plain least-norm step does when features have
+/// nearly parallel gradients. The tangential step then minimises the model
+/// in the null space of J within what is left of the radius. When the
+/// radius is inactive this is exactly the SQP step.
+fn composite_step(
+    ja: &DMatrix<f64>,
+    ga: &DVector<f64>,
+    u: &DVector<f64>,
+    hess: &DMatrix<f64>,
+    radius: f64,
+) -> Option<CompositeStep> {
+    let n = u.len();
+    let finish = |d: DVector<f64>, projector: Projector| {
+        let vpred = ga.norm() - (ga + ja * &d).norm();
+        // Least-squares multipliers of the gradient 2(u + d) at the trial point,
+        // J^T lambda ~ -2(u + d) (minimum-norm when J has dependent rows). Not
+        // those of the model, -(2u + B d): B carries the previous multipliers,
+        // and on a nearly singular J that feedback makes them grow without bound.
+        let lambda = projector.multipliers(ja, &((u + &d) * -2.0));
+        CompositeStep {
+            d,
+            lambda,
+            vpred,
+            projector,
+        }
+    };
+    // Inside the radius the composite step is the plain SQP step: take the
+    // closed form when it is there.
+    if let Some(rows) = (ja * ja.transpose()).cholesky() {
+        if let Some(d) = newton_step(ja, ga, u, hess) {
+            if d.norm() <= radius {
+                return Some(finish(d, Projector::Rows(rows)));
+            }
+        }
+    }
+    let gram = Gram::new(ja)?;
+    let (eig, range) = (&gram.eig, &gram.range);
+    let jtg = ja.transpose() * ga;
+    let a: Vec<f64> = range
+        .iter()
+        .map(|&i| eig.eigenvectors.column(i).dot(&jtg))
+        .collect();
+    let s: Vec<f64> = range.iter().map(|&i| eig.eigenvalues[i]).collect();
+    let nu = secular_shift(&a, &s, 0.8 * radius);
+    let mut v = DVector::zeros(n);
+    for (k, &i) in range.iter().enumerate() {
+        v -= eig.eigenvectors.column(i) * (a[k] / (s[k] + nu));
+    }
+    let mut d = v.clone();
+    let left = (radius * radius - v.norm_squared()).max(0.0).sqrt();
+    if !gram.null.is_empty() && left > 0.0 {
+        let z = DMatrix::from_columns(
+            &gram
+                .null
+                .iter()
+                .map(|&i| eig.eigenvectors.column(i))
+                .collect::<Vec<_>>(),
+        );
+        let hz = z.transpose() * hess * &z;
+        let cz = z.transpose() * (u * 2.0 + hess * &v);
+        d += &z * trust_region_minimiser(&hz, &cz, left);
+    }
+    Some(finish(d, Projector::Gram(gram)))
 }
 
 /// The SQP step with equalities only, in closed form:
-/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g, returning (d, lambda).
+/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g (None if B or the Schur
+/// complement is not positive definite).
 fn newton_step(
     ja: &DMatrix<f64>,
     ga: &DVector<f64>,
     u: &DVector<f64>,
     hess: &DMatrix<f64>,
-) -> Option<(DVector<f64>, DVector<f64>)> {
+) -> Option<DVector<f64>> {
     let b = hess.clone().cholesky()?;
     let binv_u = b.solve(u);
+    if ja.nrows() == 0 {
+        return None;
+    }
+    // With B = 2I (the first step) this is the least-norm step.
     let binv_jt = b.solve(&ja.transpose());
     let schur = ja * &binv_jt;
-    let rhs = ga - ja * &binv_u * 2.0;
-    // Parallel gradients make the Schur complement singular: a whisper of
-    // damping then gives the least-squares compromise between constraints.
-    let lambda = match schur.clone().cholesky() {
-        Some(c) => c.solve(&rhs),
-        None => {
-            let damping = 1e-12 * schur.trace().abs().max(1e-300);
-            (schur + DMatrix::identity(ja.nrows(), ja.nrows()).scale(damping))
-                .cholesky()?
-                .solve(&rhs)
-        }
-    };
+    let lambda = schur.cholesky()?.solve(&(ga - ja * &binv_u * 2.0));
     let d = -(binv_u * 2.0) - binv_jt * &lambda;
-    Some((d, lambda))
+    Some(d)
 }
 
 /// The SQP step with bounds, by Clarabel, over x = u + d:
