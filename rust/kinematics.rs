@@ -537,7 +537,6 @@ impl Robot {
         }
         let mut err = goal.error(ws.frames.ee());
         let mut lambda = opts.damping.max(LAMBDA_MIN);
-        let mut rejected = false;
         let mut slow_steps = 0;
         let mut iterations = 0;
 
@@ -557,17 +556,8 @@ impl Robot {
                 }
             }
             let e = err.step_target(goal);
-            // Near the target the damping needs to be no larger than the
-            // error (Yamashita-Fukushima: lambda^2 ~ |e|^2 keeps Levenberg-
-            // Marquardt quadratically convergent); until a step has failed,
-            // the smaller of the two is used.
-            let lambda_step = if rejected {
-                lambda
-            } else {
-                lambda.min(e.norm()).max(LAMBDA_MIN)
-            };
 
-            let mut ok = dls_step(&ws.jac, &e, lambda_step, &mut ws.dq);
+            let mut ok = dls_step(&ws.jac, &e, lambda, &mut ws.dq);
             if ok {
                 // Joints sitting at a limit that the step pushes further out
                 // are frozen, and the step recomputed without them.
@@ -584,7 +574,7 @@ impl Robot {
                     if !blocked {
                         break;
                     }
-                    ok = dls_step(&ws.jac, &e, lambda_step, &mut ws.dq);
+                    ok = dls_step(&ws.jac, &e, lambda, &mut ws.dq);
                     if !ok {
                         break;
                     }
@@ -619,7 +609,6 @@ impl Robot {
                     continue;
                 }
             }
-            rejected = true;
             lambda *= 4.0;
             if lambda > LAMBDA_MAX {
                 break;
