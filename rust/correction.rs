@@ -610,7 +610,21 @@ impl CorrectionProblem<'_> {
         let mut try_jac = DMatrix::zeros(m, n);
         let mut try_g = DVector::zeros(m);
         let mut try_hess = DMatrix::zeros(n, n);
-        let mut radius = 1.0 + u.norm();
+        // The first radius: the length of the Cauchy step of the linearised
+        // infeasibility (the minimiser of ||g + J d|| along -J^T g). With one
+        // feature it is the least-norm step; with nearly parallel gradients
+        // it stays at the scale of the well-conditioned directions, where the
+        // least-norm step can be a hundred times too long.
+        let mut radius = {
+            let jtg = jac.transpose() * &g;
+            let jjtg = &jac * &jtg;
+            let cauchy = jtg.norm_squared() * jtg.norm() / jjtg.norm_squared();
+            if cauchy.is_finite() {
+                cauchy.max(1.0 + u.norm())
+            } else {
+                1.0 + u.norm()
+            }
+        };
         let mut iterations = 0;
         let (mut stalled, mut feasible_norm2) = (0usize, f64::INFINITY);
 
@@ -775,7 +789,12 @@ const STALL_ITERATIONS: usize = 5;
 
 /// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
 fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
-    let proj = match (ja * ja.transpose()).cholesky() {
+    let rows = if ja.nrows() <= ja.ncols() {
+        (ja * ja.transpose()).cholesky()
+    } else {
+        None
+    };
+    let proj = match rows {
         Some(chol) => ja.transpose() * chol.solve(&(ja * u)),
         // Dependent rows (more features than joints): project with the
         // pseudo-inverse instead.
