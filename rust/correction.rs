@@ -684,7 +684,8 @@ impl CorrectionProblem<'_> {
             let g_norm = ga.norm();
             // The linearised constraints cannot be moved any closer: a
             // stationary point of the least-squares fit.
-            if res > opts.tolerance && !(step.vpred > 1e-14 * g_norm) {
+            // (A NaN vpred, from an absurd target, counts as no progress.)
+            if res > opts.tolerance && (step.vpred.is_nan() || step.vpred <= 1e-14 * g_norm) {
                 break Status::Infeasible;
             }
             let d = &step.d;
