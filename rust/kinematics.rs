@@ -37,7 +37,24 @@ pub enum JointKind {
 enum Motion {
     Fixed,
     Revolute(Unit<Vector3<f64>>),
+    /// Revolute about the joint frame's z axis (`sign` 1) or its negative
+    /// (`sign` -1), as every Panda and iiwa joint is: the same rotation as
+    /// `Revolute(sign * z)`, applied with the zero terms of the products left out.
+    RevoluteZ {
+        sign: f64,
+    },
     Prismatic(Unit<Vector3<f64>>),
+}
+
+impl Motion {
+    /// `RevoluteZ` for an axis that is exactly +z or -z, else `Revolute`.
+    fn revolute(axis: Unit<Vector3<f64>>) -> Motion {
+        if axis.x == 0.0 && axis.y == 0.0 && axis.z.abs() == 1.0 {
+            Motion::RevoluteZ { sign: axis.z }
+        } else {
+            Motion::Revolute(axis)
+        }
+    }
 }
 
 /// One URDF joint on the path from the root link to the end-effector link.
@@ -235,12 +252,12 @@ impl Robot {
                 urdf_rs::JointType::Fixed => Motion::Fixed,
                 urdf_rs::JointType::Revolute => {
                     robot.push_movable(joint, JointKind::Revolute, limits_of(joint)?);
-                    Motion::Revolute(axis_of(joint)?)
+                    Motion::revolute(axis_of(joint)?)
                 }
                 urdf_rs::JointType::Continuous => {
                     let unlimited = (f64::NEG_INFINITY, f64::INFINITY);
                     robot.push_movable(joint, JointKind::Revolute, unlimited);
-                    Motion::Revolute(axis_of(joint)?)
+                    Motion::revolute(axis_of(joint)?)
                 }
                 urdf_rs::JointType::Prismatic => {
                     robot.push_movable(joint, JointKind::Prismatic, limits_of(joint)?);
@@ -342,6 +359,13 @@ impl Robot {
                     frames.joint_frames[k] = t;
                     frames.joint_axes[k] = t.rotation * axis.into_inner();
                     t.rotation *= UnitQuaternion::from_axis_angle(&axis, q[k]);
+                    k += 1;
+                }
+                Motion::RevoluteZ { sign } => {
+                    frames.joint_frames[k] = t;
+                    frames.joint_axes[k] = z_axis_of(&t.rotation, sign);
+                    let (s, c) = (q[k] / 2.0).sin_cos();
+                    t.rotation = times_z_rotation(&t.rotation, sign * s, c);
                     k += 1;
                 }
                 Motion::Prismatic(axis) => {
@@ -670,6 +694,32 @@ impl Frames {
     }
 }
 
+/// `r * (sign * z)`: the same operations, in the same order, as nalgebra's
+/// `UnitQuaternion * Vector3` with the terms that multiply a zero left out,
+/// so the result is the same to the last bit (up to the sign of a zero).
+#[inline]
+fn z_axis_of(r: &UnitQuaternion<f64>, sign: f64) -> Vector3<f64> {
+    let [x, y, z, w] = [r.i, r.j, r.k, r.w];
+    // t = 2 (u x v) with v = (0, 0, sign), then u x t, then t w + (u x t) + v.
+    let (t0, t1) = ((y * sign) * 2.0, -(x * sign) * 2.0);
+    Vector3::new(t0 * w - z * t1, t1 * w + z * t0, (x * t1 - y * t0) + sign)
+}
+
+/// `r * (cos(a/2) + sin(a/2) k)` given `s` = sin(a/2) (times the axis sign)
+/// and `c` = cos(a/2): nalgebra's quaternion product with the zero terms of
+/// the right factor left out, in the same order, so the same to the last bit
+/// (up to the sign of a zero).
+#[inline]
+fn times_z_rotation(r: &UnitQuaternion<f64>, s: f64, c: f64) -> UnitQuaternion<f64> {
+    let [x, y, z, w] = [r.i, r.j, r.k, r.w];
+    UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+        w * c - z * s,
+        x * c + y * s,
+        y * c - x * s,
+        w * s + z * c,
+    ))
+}
+
 fn link_hint(model: &urdf_rs::Robot) -> String {
     const SHOWN: usize = 8;
     let names: Vec<&str> = model.links.iter().take(SHOWN).map(|l| l.name.as_str()).collect();
@@ -955,6 +1005,37 @@ mod tests {
     fn rot_z(a: f64) -> nalgebra::Matrix3<f64> {
         let (s, c) = a.sin_cos();
         nalgebra::Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+    }
+
+    /// The z-axis joints through the specialised products give the same
+    /// frames, to the last bit, as through nalgebra's general ones.
+    #[test]
+    fn z_axis_joints_match_the_general_products_exactly() {
+        for (robot, seed) in [(panda(), 21), (kuka(), 22)] {
+            let mut general = robot.clone();
+            let mut specialised = 0;
+            for step in &mut general.steps {
+                if let Motion::RevoluteZ { sign } = step.motion {
+                    step.motion = Motion::Revolute(Unit::new_unchecked(Vector3::z() * sign));
+                    specialised += 1;
+                }
+            }
+            assert_eq!(
+                specialised,
+                robot.dof(),
+                "every joint of these arms turns about z"
+            );
+            let (mut fa, mut fb) = (robot.new_frames(), general.new_frames());
+            let mut rng = StdRng::seed_from_u64(seed);
+            for _ in 0..200 {
+                let q: Vec<f64> = random_q(&robot, &mut rng).iter().map(|v| v * 1.7).collect();
+                robot.forward(&q, &mut fa);
+                general.forward(&q, &mut fb);
+                assert_eq!(fa.link_poses, fb.link_poses);
+                assert_eq!(fa.joint_frames, fb.joint_frames);
+                assert_eq!(fa.joint_axes, fb.joint_axes);
+            }
+        }
     }
 
     fn check_jacobian_fd(robot: &Robot, configs: usize, seed: u64) {
