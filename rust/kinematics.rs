@@ -62,7 +62,63 @@ impl Motion {
 struct Step {
     /// `Trans(xyz) * R(rpy)` of the joint's `<origin>`.
     origin: Isometry3<f64>,
+    /// Which components of `origin` are exactly zero, so that composing
+    /// with it can leave their terms out.
+    sparsity: Sparsity,
     motion: Motion,
+}
+
+/// The exact zeros of a step's origin: its translation is zero or along z
+/// only, its rotation is the identity or about x or z only. Composing with a
+/// sparse origin leaves out the products with those zeros, in the order of
+/// nalgebra's general products, so the result is the same to the last bit
+/// (up to the sign of a zero).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Sparsity {
+    translation: TranslationKind,
+    rotation: RotationKind,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TranslationKind {
+    Zero,
+    AlongZ,
+    General,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RotationKind {
+    Identity,
+    AboutX,
+    AboutZ,
+    General,
+}
+
+impl Sparsity {
+    const GENERAL: Sparsity = Sparsity {
+        translation: TranslationKind::General,
+        rotation: RotationKind::General,
+    };
+
+    fn of(origin: &Isometry3<f64>) -> Sparsity {
+        let v = origin.translation.vector;
+        let r = origin.rotation;
+        let translation = match (v.x == 0.0, v.y == 0.0, v.z == 0.0) {
+            (true, true, true) => TranslationKind::Zero,
+            (true, true, false) => TranslationKind::AlongZ,
+            _ => TranslationKind::General,
+        };
+        let rotation = match (r.i == 0.0, r.j == 0.0, r.k == 0.0) {
+            (true, true, true) if r.w == 1.0 => RotationKind::Identity,
+            (false, true, true) => RotationKind::AboutX,
+            (true, true, false) => RotationKind::AboutZ,
+            _ => RotationKind::General,
+        };
+        Sparsity {
+            translation,
+            rotation,
+        }
+    }
 }
 
 /// A serial kinematic chain from the root link of a URDF to a chosen
@@ -271,7 +327,11 @@ impl Robot {
                     )));
                 }
             };
-            robot.steps.push(Step { origin, motion });
+            robot.steps.push(Step {
+                origin,
+                sparsity: Sparsity::of(&origin),
+                motion,
+            });
             robot.link_names.push(joint.child.link.clone());
         }
         Ok(robot)
@@ -352,7 +412,7 @@ impl Robot {
         frames.link_poses[0] = t;
         let mut k = 0;
         for (s, step) in self.steps.iter().enumerate() {
-            t *= step.origin;
+            compose_origin(&mut t, step);
             match step.motion {
                 Motion::Fixed => {}
                 Motion::Revolute(axis) => {
@@ -363,7 +423,7 @@ impl Robot {
                 }
                 Motion::RevoluteZ { sign } => {
                     frames.joint_frames[k] = t;
-                    frames.joint_axes[k] = z_axis_of(&t.rotation, sign);
+                    frames.joint_axes[k] = rotate_z(&t.rotation, sign);
                     let (s, c) = (q[k] / 2.0).sin_cos();
                     t.rotation = times_z_rotation(&t.rotation, sign * s, c);
                     k += 1;
@@ -694,15 +754,45 @@ impl Frames {
     }
 }
 
-/// `r * (sign * z)`: the same operations, in the same order, as nalgebra's
+/// `t *= step.origin`, leaving out the terms that multiply the origin's
+/// exact zeros (see [`Sparsity`]).
+#[inline]
+fn compose_origin(t: &mut Isometry3<f64>, step: &Step) {
+    let o = &step.origin;
+    match step.sparsity.translation {
+        TranslationKind::Zero => {}
+        TranslationKind::AlongZ => t.translation.vector += rotate_z(&t.rotation, o.translation.vector.z),
+        TranslationKind::General => t.translation.vector += t.rotation * o.translation.vector,
+    }
+    t.rotation = match step.sparsity.rotation {
+        RotationKind::Identity => t.rotation,
+        RotationKind::AboutX => times_x_rotation(&t.rotation, o.rotation.i, o.rotation.w),
+        RotationKind::AboutZ => times_z_rotation(&t.rotation, o.rotation.k, o.rotation.w),
+        RotationKind::General => t.rotation * o.rotation,
+    };
+}
+
+/// `r * (0, 0, d)`: the same operations, in the same order, as nalgebra's
 /// `UnitQuaternion * Vector3` with the terms that multiply a zero left out,
 /// so the result is the same to the last bit (up to the sign of a zero).
 #[inline]
-fn z_axis_of(r: &UnitQuaternion<f64>, sign: f64) -> Vector3<f64> {
+fn rotate_z(r: &UnitQuaternion<f64>, d: f64) -> Vector3<f64> {
     let [x, y, z, w] = [r.i, r.j, r.k, r.w];
-    // t = 2 (u x v) with v = (0, 0, sign), then u x t, then t w + (u x t) + v.
-    let (t0, t1) = ((y * sign) * 2.0, -(x * sign) * 2.0);
-    Vector3::new(t0 * w - z * t1, t1 * w + z * t0, (x * t1 - y * t0) + sign)
+    // t = 2 (u x v) with v = (0, 0, d), then u x t, then t w + (u x t) + v.
+    let (t0, t1) = ((y * d) * 2.0, -(x * d) * 2.0);
+    Vector3::new(t0 * w - z * t1, t1 * w + z * t0, (x * t1 - y * t0) + d)
+}
+
+/// `r * (c + s i)`, like [`times_z_rotation`] for a rotation about x.
+#[inline]
+fn times_x_rotation(r: &UnitQuaternion<f64>, s: f64, c: f64) -> UnitQuaternion<f64> {
+    let [x, y, z, w] = [r.i, r.j, r.k, r.w];
+    UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+        w * c - x * s,
+        w * s + x * c,
+        y * c + z * s,
+        z * c - y * s,
+    ))
 }
 
 /// `r * (cos(a/2) + sin(a/2) k)` given `s` = sin(a/2) (times the axis sign)
@@ -1007,14 +1097,34 @@ mod tests {
         nalgebra::Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
     }
 
-    /// The z-axis joints through the specialised products give the same
-    /// frames, to the last bit, as through nalgebra's general ones.
+    /// The z-axis joints and sparse origins through the specialised products
+    /// give the same frames, to the last bit, as through nalgebra's general ones.
     #[test]
     fn z_axis_joints_match_the_general_products_exactly() {
         for (robot, seed) in [(panda(), 21), (kuka(), 22)] {
+            if seed == 21 {
+                let kinds: Vec<Sparsity> = robot.steps.iter().map(|s| s.sparsity).collect();
+                for t in [
+                    TranslationKind::Zero,
+                    TranslationKind::AlongZ,
+                    TranslationKind::General,
+                ] {
+                    assert!(
+                        kinds.iter().any(|k| k.translation == t),
+                        "no {t:?} origin on the Panda"
+                    );
+                }
+                for r in [RotationKind::Identity, RotationKind::AboutX, RotationKind::AboutZ] {
+                    assert!(
+                        kinds.iter().any(|k| k.rotation == r),
+                        "no {r:?} origin on the Panda"
+                    );
+                }
+            }
             let mut general = robot.clone();
             let mut specialised = 0;
             for step in &mut general.steps {
+                step.sparsity = Sparsity::GENERAL;
                 if let Motion::RevoluteZ { sign } = step.motion {
                     step.motion = Motion::Revolute(Unit::new_unchecked(Vector3::z() * sign));
                     specialised += 1;
