@@ -116,7 +116,7 @@ pub fn shift_trajectory(
 ) -> Result<Shifted> {
     check_dof(robot, xi, "xi")?;
     check_delta(delta)?;
-    shift(robot, xi, delta, opts, None)
+    shift(robot, xi, delta, opts, None, None)
 }
 
 /// The shift of `xi`, optionally relative to an already shifted reference
@@ -124,12 +124,16 @@ pub fn shift_trajectory(
 /// waypoints equal to the reference's are copied from its shift (so they map
 /// to exactly the same shifted waypoint, and inherit its reachability), and
 /// the others' continuation seed is `shifted_ref_t + (q_t - xi_ref_t)`.
+/// `ee`, if given, holds the end-effector pose of each waypoint of `xi`
+/// (from `Robot::forward`), which then need not be computed again for the
+/// targets; entries of waypoints copied from the reference are not read.
 fn shift(
     robot: &Robot,
     xi: &Trajectory,
     delta: &Vector3<f64>,
     opts: &IkOptions,
     reference: Option<(&Trajectory, &Shifted)>,
+    ee: Option<&[Isometry3<f64>]>,
 ) -> Result<Shifted> {
     crate::kinematics::validate_options(opts)?;
     let n = xi.n_waypoints();
@@ -180,8 +184,13 @@ fn shift(
             }
             None => false,
         };
-        robot.forward(q, &mut frames);
-        let mut target = *frames.ee();
+        let mut target = match ee {
+            Some(poses) => poses[t],
+            None => {
+                robot.forward(q, &mut frames);
+                *frames.ee()
+            }
+        };
         target.translation.vector += delta;
         let goal = Goal::new(
             target.translation.vector,
@@ -441,11 +450,21 @@ pub fn diagnose(
         });
     }
     let robot = fs.robot();
-    let shifted_r = shift(robot, xi_r, delta, &opts.ik, None)?;
-    let shifted_h = shift(robot, &xi_h, delta, &opts.ik, Some((xi_r, &shifted_r)))?;
-
-    let (phi_r, phi_h) = phi_pair(fs, xi_r, &xi_h)?;
-    let (phi_rs, phi_hs) = phi_pair(fs, &shifted_r.xi, &shifted_h.xi)?;
+    // Phi of xi_R and xi_H first: its forward kinematics give the shifts'
+    // targets.
+    let mut ee_r = vec![Isometry3::identity(); xi_r.n_waypoints()];
+    let mut ee_h = ee_r.clone();
+    let (phi_r, phi_h) = phi_pair(fs, xi_r, &xi_h, Some((&mut ee_r, &mut ee_h)))?;
+    let shifted_r = shift(robot, xi_r, delta, &opts.ik, None, Some(&ee_r))?;
+    let shifted_h = shift(
+        robot,
+        &xi_h,
+        delta,
+        &opts.ik,
+        Some((xi_r, &shifted_r)),
+        Some(&ee_h),
+    )?;
+    let (phi_rs, phi_hs) = phi_pair(fs, &shifted_r.xi, &shifted_h.xi, None)?;
 
     let mut features = Vec::with_capacity(fs.len());
     for (i, f) in fs.features().iter().enumerate() {
@@ -499,20 +518,44 @@ pub fn diagnose(
 /// Phi of two trajectories of the same length that share most waypoints (a
 /// push moves only a window): the terms of the shared waypoints and segments
 /// are evaluated once. Equal to `(fs.phi(a), fs.phi(b))` up to the order of
-/// the sums.
-fn phi_pair(fs: &FeatureSet, a: &Trajectory, b: &Trajectory) -> Result<(Vec<f64>, Vec<f64>)> {
+/// the sums. With `ee`, also writes the end-effector pose of every waypoint
+/// of `a` and of `b` into it (from the same forward kinematics).
+fn phi_pair(
+    fs: &FeatureSet,
+    a: &Trajectory,
+    b: &Trajectory,
+    mut ee: Option<(&mut [Isometry3<f64>], &mut [Isometry3<f64>])>,
+) -> Result<(Vec<f64>, Vec<f64>)> {
     fs.check_trajectory(a)?;
     fs.check_trajectory(b)?;
     let all: Vec<usize> = (0..fs.len()).collect();
     let mut ws = fs.new_workspace();
+    // add_waypoint runs no forward kinematics when every feature is a segment one.
+    let point_features = fs.features().iter().any(|f| !f.is_segment());
+    let pose_of = |q: &[f64], ws: &mut crate::features::Workspace| -> Isometry3<f64> {
+        if !point_features {
+            fs.robot().forward(q, ws.frames_mut());
+        }
+        *ws.frames_mut().ee()
+    };
     let (mut shared, mut pa, mut pb) = (vec![0.0; fs.len()], vec![0.0; fs.len()], vec![0.0; fs.len()]);
     let same = |t: usize| a.waypoint(t) == b.waypoint(t);
     for t in 0..a.n_waypoints() {
         if same(t) {
             fs.add_waypoint(a.waypoint(t), &all, &mut ws, &mut shared, None);
+            if let Some((ea, eb)) = ee.as_mut() {
+                ea[t] = pose_of(a.waypoint(t), &mut ws);
+                eb[t] = ea[t];
+            }
         } else {
             fs.add_waypoint(a.waypoint(t), &all, &mut ws, &mut pa, None);
+            if let Some((ea, _)) = ee.as_mut() {
+                ea[t] = pose_of(a.waypoint(t), &mut ws);
+            }
             fs.add_waypoint(b.waypoint(t), &all, &mut ws, &mut pb, None);
+            if let Some((_, eb)) = ee.as_mut() {
+                eb[t] = pose_of(b.waypoint(t), &mut ws);
+            }
         }
     }
     if fs.has_segment(&all) {
@@ -870,6 +913,10 @@ mod tests {
             diag.unreachable_h
         );
         assert!(diag.max_position_error < 1e-5);
+        // The targets taken from Phi's forward kinematics are the ones
+        // shift_trajectory computes itself: the same shift, to the last bit.
+        let alone = shift_trajectory(robot, &xi, &delta(), &DiagnosisOptions::default().ik).unwrap();
+        assert_eq!(alone.xi, diag.xi_r_shifted);
         let laptop = diag.feature("laptop").unwrap();
         let vase = diag.feature("vase").unwrap();
         eprintln!(

@@ -242,6 +242,14 @@ pub struct Workspace {
     grad_b: Vec<f64>,
 }
 
+impl Workspace {
+    /// The forward kinematics of the last waypoint `FeatureSet::add_waypoint`
+    /// evaluated (it evaluates none when every feature is a segment one).
+    pub(crate) fn frames_mut(&mut self) -> &mut Frames {
+        &mut self.frames
+    }
+}
+
 impl FeatureSet {
     pub fn new(robot: Robot, features: Vec<Feature>, objects: Vec<(String, [f64; 3])>) -> Result<Self> {
         let mut object_names = Vec::with_capacity(objects.len());

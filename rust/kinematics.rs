@@ -95,6 +95,7 @@ enum RotationKind {
 }
 
 impl Sparsity {
+    #[cfg(test)]
     const GENERAL: Sparsity = Sparsity {
         translation: TranslationKind::General,
         rotation: RotationKind::General,
