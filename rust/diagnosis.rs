@@ -515,6 +515,9 @@ pub fn diagnose(
     })
 }
 
+/// Where [`phi_pair`] writes the end-effector poses of its two trajectories.
+type PosesOut<'a> = (&'a mut [Isometry3<f64>], &'a mut [Isometry3<f64>]);
+
 /// Phi of two trajectories of the same length that share most waypoints (a
 /// push moves only a window): the terms of the shared waypoints and segments
 /// are evaluated once. Equal to `(fs.phi(a), fs.phi(b))` up to the order of
@@ -524,7 +527,7 @@ fn phi_pair(
     fs: &FeatureSet,
     a: &Trajectory,
     b: &Trajectory,
-    mut ee: Option<(&mut [Isometry3<f64>], &mut [Isometry3<f64>])>,
+    mut ee: Option<PosesOut>,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
     fs.check_trajectory(a)?;
     fs.check_trajectory(b)?;
