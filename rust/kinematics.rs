@@ -68,8 +68,8 @@ struct Step {
     motion: Motion,
 }
 
-/// The exact zeros of a step's origin: its translation is zero or along z
-/// only, its rotation is the identity or about x or z only. Composing with a
+/// The exact zeros of a step's origin: its translation is zero or along x,
+/// y or z only, its rotation is the identity or about x or z only. Composing with a
 /// sparse origin leaves out the products with those zeros, in the order of
 /// nalgebra's general products, so the result is the same to the last bit
 /// (up to the sign of a zero).
@@ -82,6 +82,8 @@ struct Sparsity {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum TranslationKind {
     Zero,
+    AlongX,
+    AlongY,
     AlongZ,
     General,
 }
@@ -106,6 +108,8 @@ impl Sparsity {
         let r = origin.rotation;
         let translation = match (v.x == 0.0, v.y == 0.0, v.z == 0.0) {
             (true, true, true) => TranslationKind::Zero,
+            (false, true, true) => TranslationKind::AlongX,
+            (true, false, true) => TranslationKind::AlongY,
             (true, true, false) => TranslationKind::AlongZ,
             _ => TranslationKind::General,
         };
@@ -762,6 +766,8 @@ fn compose_origin(t: &mut Isometry3<f64>, step: &Step) {
     let o = &step.origin;
     match step.sparsity.translation {
         TranslationKind::Zero => {}
+        TranslationKind::AlongX => t.translation.vector += rotate_x(&t.rotation, o.translation.vector.x),
+        TranslationKind::AlongY => t.translation.vector += rotate_y(&t.rotation, o.translation.vector.y),
         TranslationKind::AlongZ => t.translation.vector += rotate_z(&t.rotation, o.translation.vector.z),
         TranslationKind::General => t.translation.vector += t.rotation * o.translation.vector,
     }
@@ -782,6 +788,22 @@ fn rotate_z(r: &UnitQuaternion<f64>, d: f64) -> Vector3<f64> {
     // t = 2 (u x v) with v = (0, 0, d), then u x t, then t w + (u x t) + v.
     let (t0, t1) = ((y * d) * 2.0, -(x * d) * 2.0);
     Vector3::new(t0 * w - z * t1, t1 * w + z * t0, (x * t1 - y * t0) + d)
+}
+
+/// `r * (d, 0, 0)`, like [`rotate_z`].
+#[inline]
+fn rotate_x(r: &UnitQuaternion<f64>, d: f64) -> Vector3<f64> {
+    let [x, y, z, w] = [r.i, r.j, r.k, r.w];
+    let (t1, t2) = ((z * d) * 2.0, -(y * d) * 2.0);
+    Vector3::new((y * t2 - z * t1) + d, t1 * w - x * t2, t2 * w + x * t1)
+}
+
+/// `r * (0, d, 0)`, like [`rotate_z`].
+#[inline]
+fn rotate_y(r: &UnitQuaternion<f64>, d: f64) -> Vector3<f64> {
+    let [x, y, z, w] = [r.i, r.j, r.k, r.w];
+    let (t0, t2) = (-(z * d) * 2.0, (x * d) * 2.0);
+    Vector3::new(t0 * w + y * t2, (z * t0 - x * t2) + d, t2 * w - y * t0)
 }
 
 /// `r * (c + s i)`, like [`times_z_rotation`] for a rotation about x.
@@ -1107,6 +1129,8 @@ mod tests {
                 let kinds: Vec<Sparsity> = robot.steps.iter().map(|s| s.sparsity).collect();
                 for t in [
                     TranslationKind::Zero,
+                    TranslationKind::AlongX,
+                    TranslationKind::AlongY,
                     TranslationKind::AlongZ,
                     TranslationKind::General,
                 ] {
