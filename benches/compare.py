@@ -43,11 +43,30 @@ from corrigible.scenario import endpoints, load
 from scipy.optimize import minimize
 
 SCENARIO = "laptop_moved"
-#: Criterion medians from benches/README.md (## Results), in seconds.
-RUST = {
+#: Criterion medians from benches/README.md (## Results), in seconds: used only when
+#: `cargo bench --bench core` has not left its own estimates (see rust_median).
+RUST_README = {
     "deformation_apply/windowed,T=20": 89.8e-9,
-    "fk_jacobian": 216.5e-9,
+    "fk_jacobian": 127.8e-9,
 }
+
+
+def rust_median(key: str) -> tuple[float, str]:
+    """The Rust-only time of `key`: criterion's last median on this machine if
+    `cargo bench --bench core` has run (target/criterion/<key>/new/estimates.json,
+    or under $CARGO_TARGET_DIR), else the figure in benches/README.md."""
+    import json
+    from pathlib import Path
+
+    root = Path(os.environ.get("CARGO_TARGET_DIR", Path(__file__).resolve().parents[1] / "target"))
+    est = root / "criterion" / Path(*key.split("/")) / "new" / "estimates.json"
+    try:
+        return json.loads(est.read_text())["median"]["point_estimate"] * 1e-9, "criterion"
+    except (OSError, ValueError, KeyError):
+        return RUST_README[key], "README"
+
+
+RUST = {k: rust_median(k) for k in RUST_README}
 #: The Algorithm 2 rule both sides follow: a feature whose shifted value changed
 #: by at most this much needs no correction (corrigible's default).
 FEATURE_TOLERANCE = 1e-3
@@ -562,8 +581,8 @@ def main() -> None:
     )
     for name, t, key in overhead:
         print(
-            f"5 {name:<36} | {fmt(t):>10} | Rust {fmt(RUST[key]):>6} ({key}) | "
-            f"overhead {fmt(t - RUST[key])}"
+            f"5 {name:<36} | {fmt(t):>10} | Rust {fmt(RUST[key][0]):>6} ({key}, "
+            f"{RUST[key][1]}) | overhead {fmt(t - RUST[key][0])}"
         )
 
     # ---- growth of corrigible in T and M
@@ -574,7 +593,7 @@ def main() -> None:
     # ---- the targets
     print()
     diag_ratio = rows[3][2] / rows[3][1]
-    worst_overhead = max(t - RUST[k] for _, t, k in overhead)
+    worst_overhead = max(t - RUST[k][0] for _, t, k in overhead)
     print("targets:")
     print(
         f"  diagnosis >= 1000x faster than the reference with every answer agreeing: "
