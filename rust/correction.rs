@@ -423,7 +423,7 @@ impl<'a> CorrectionProblem<'a> {
         // step the closed-form least-norm one.
         let mut hess = DMatrix::identity(n, n).scale(2.0);
         let mut iterations = 0;
-        let (mut stalled, mut feasible_norm2) = (0usize, f64::INFINITY);
+        let mut stall = StallWatch::default();
         let mut try_u = DVector::zeros(n);
         let mut try_jac = DMatrix::zeros(m, n);
         let mut try_g = DVector::zeros(m);
@@ -431,15 +431,7 @@ impl<'a> CorrectionProblem<'a> {
         let mut try_hess = DMatrix::zeros(n, n);
 
         let status = loop {
-            let active: Vec<usize> = (0..m)
-                .filter(|&k| jac.row(k).norm() > opts.gradient_tolerance)
-                .collect();
-            let flat_unmet = (0..m).any(|k| !active.contains(&k) && g[k].abs() > opts.tolerance);
-            let met = if flat_unmet {
-                Status::Degenerate
-            } else {
-                Status::Converged
-            };
+            let (active, met) = active_rows(&jac, &g, opts);
             if active.is_empty() {
                 break met;
             }
@@ -448,22 +440,9 @@ impl<'a> CorrectionProblem<'a> {
             // Convergence is judged on the features u can move; flat unmet
             // ones make the answer `Degenerate`, not a reason to keep going.
             let res = ga.amax();
-            // Features with kinks (a learned network's LeakyReLU units, its
-            // [0, 1] clamp) have no smooth KKT point to find: there the test is
-            // that the constraints stay met while ||u|| stops shrinking.
-            if res <= opts.tolerance {
-                let n2 = u.norm_squared();
-                stalled = if n2 >= feasible_norm2 * (1.0 - 1e-12) {
-                    stalled + 1
-                } else {
-                    0
-                };
-                feasible_norm2 = feasible_norm2.min(n2);
-                if stalled >= STALL_ITERATIONS {
-                    break met;
-                }
-            } else {
-                stalled = 0;
+            // Kinked (learned) features: constraints met while ||u|| stops shrinking.
+            if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
+                break met;
             }
             let Some((d, lambda, restoring)) =
                 qp_step(&ja, &ga, &u, &hess, bounds.as_deref(), opts.u_norm_max)
@@ -626,18 +605,10 @@ impl CorrectionProblem<'_> {
             }
         };
         let mut iterations = 0;
-        let (mut stalled, mut feasible_norm2) = (0usize, f64::INFINITY);
+        let mut stall = StallWatch::default();
 
         let status = loop {
-            let active: Vec<usize> = (0..m)
-                .filter(|&k| jac.row(k).norm() > opts.gradient_tolerance)
-                .collect();
-            let flat_unmet = (0..m).any(|k| !active.contains(&k) && g[k].abs() > opts.tolerance);
-            let met = if flat_unmet {
-                Status::Degenerate
-            } else {
-                Status::Converged
-            };
+            let (active, met) = active_rows(&jac, &g, opts);
             if active.is_empty() {
                 break met;
             }
@@ -648,19 +619,8 @@ impl CorrectionProblem<'_> {
                 break met;
             }
             // Kinked (learned) features: constraints met while ||u|| stops shrinking.
-            if res <= opts.tolerance {
-                let n2 = u.norm_squared();
-                stalled = if n2 >= feasible_norm2 * (1.0 - 1e-12) {
-                    stalled + 1
-                } else {
-                    0
-                };
-                feasible_norm2 = feasible_norm2.min(n2);
-                if stalled >= STALL_ITERATIONS {
-                    break met;
-                }
-            } else {
-                stalled = 0;
+            if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
+                break met;
             }
             if iterations >= opts.max_iterations {
                 break Status::MaxIterations;
@@ -787,6 +747,56 @@ const RADIUS_GROWTH_RATIO: f64 = 0.25;
 /// Feasible iterations without any decrease of ||u|| after which a point is
 /// accepted as the (nonsmooth) minimum.
 const STALL_ITERATIONS: usize = 5;
+
+/// Features with kinks (a learned network's LeakyReLU units, its [0, 1]
+/// clamp) have no smooth KKT point: a feasible iterate whose ||u|| has not
+/// shrunk for [`STALL_ITERATIONS`] feasible iterations is the answer.
+#[derive(Debug)]
+struct StallWatch {
+    count: usize,
+    best_norm2: f64,
+}
+
+impl Default for StallWatch {
+    fn default() -> Self {
+        Self {
+            count: 0,
+            best_norm2: f64::INFINITY,
+        }
+    }
+}
+
+impl StallWatch {
+    /// Record an iterate (`feasible`, `norm2` = ||u||^2); true once it has stalled.
+    fn stalled(&mut self, feasible: bool, norm2: f64) -> bool {
+        if !feasible {
+            self.count = 0;
+            return false;
+        }
+        self.count = if norm2 >= self.best_norm2 * (1.0 - 1e-12) {
+            self.count + 1
+        } else {
+            0
+        };
+        self.best_norm2 = self.best_norm2.min(norm2);
+        self.count >= STALL_ITERATIONS
+    }
+}
+
+/// The constraint rows u can move (gradient norm above the tolerance), and
+/// the status of stopping now: `Degenerate` when a flat row's target is unmet.
+fn active_rows(jac: &DMatrix<f64>, g: &DVector<f64>, opts: &CorrectionOptions) -> (Vec<usize>, Status) {
+    let active: Vec<usize> = (0..g.len())
+        .filter(|&k| jac.row(k).norm() > opts.gradient_tolerance)
+        .collect();
+    let flat_unmet = (0..g.len()).any(|k| !active.contains(&k) && g[k].abs() > opts.tolerance);
+    let met = if flat_unmet {
+        Status::Degenerate
+    } else {
+        Status::Converged
+    };
+    (active, met)
+}
 
 /// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
 fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
