@@ -159,6 +159,8 @@ def run_scenario(
     rng = np.random.default_rng(scenario.seed)
     robot = Robot.from_urdf(scenario.urdf, scenario.ee_link)
     start, goal = endpoints(scenario, robot)
+    if scenario.learner_model == "learned":
+        say(f"learning the robot's features in the training layout: {scenario.learner_features}")
     learner = make_learner(scenario, robot)
     if relevance is not None:  # a calibrated P(beta | E) (corrigible.calibrate)
         learner.relevance = relevance
