@@ -18,7 +18,7 @@
 //! [`CorrectionProblem`]: crate::correction::CorrectionProblem
 
 use crate::confidence::{confidence, Confidence, ConfidenceOptions};
-use crate::correction::{optimal_correction, Correction, CorrectionOptions};
+use crate::correction::{explain_push, optimal_correction, Correction, CorrectionOptions};
 use crate::deformation::Deformation;
 use crate::diagnosis::{diagnose, Diagnosis, DiagnosisOptions};
 use crate::error::{Error, Result};
@@ -128,19 +128,17 @@ pub fn optimal_corrections(
     })
 }
 
-/// One detection: xi_H = deform(xi_R, u_H, index), u* over all features with
-/// target Phi(xi_H), and beta-hat from u_H and u* when u* converged.
+/// One detection: u* by [`explain_push`] and beta-hat from u_H and u* when u*
+/// converged.
 fn detection(
     fs: &FeatureSet,
     (xi_r, u_h, index): &DetectionItem,
     deformation: &Deformation,
     conf: &ConfidenceOptions,
     corr: &CorrectionOptions,
+    feature_tolerance: f64,
 ) -> Result<Detection> {
-    let xi_h = deformation.apply(xi_r, u_h, *index)?;
-    let target = fs.phi(&xi_h)?;
-    let all: Vec<usize> = (0..fs.len()).collect();
-    let u_star = optimal_correction(fs, xi_r, &target, deformation, *index, &all, corr)?;
+    let (u_star, _) = explain_push(fs, xi_r, u_h, deformation, *index, feature_tolerance, corr)?;
     let beta = if u_star.converged() {
         Some(confidence(u_h, &u_star.u, conf)?)
     } else {
@@ -149,36 +147,29 @@ fn detection(
     Ok((u_star, beta))
 }
 
-/// The detection step of Algorithm 1 for every push: xi_H = deform(xi_R,
-/// u_H, index), u* over ALL features with target Phi(xi_H), and beta-hat
-/// (eq. 12) when u* converged, on `threads` workers (`None`: all cores).
-///
-/// This is `corrigible.loop.Learner.detect` without its `feature_tolerance`
-/// filter: the Learner leaves out of u* every feature the push changed by at
-/// most that tolerance, while here every feature is a constraint. The two
-/// agree whenever every feature changed by more than the tolerance (or the
-/// unchanged ones are met at u* anyway); a far-away feature whose value
-/// wobbles by 1e-12 is chased along its vanishing gradient here, and may end
-/// the solve as `Degenerate`.
+/// The detection step of Algorithm 1 for every push, exactly as
+/// `corrigible.loop.Learner.detect` does it ([`explain_push`] with
+/// `feature_tolerance`, then beta-hat, eq. 12, when u* converged), on
+/// `threads` workers (`None`: all cores).
 ///
 /// # Errors
 /// The outer error for `threads == Some(0)`, invalid confidence options or a
 /// pool that cannot start; each item's own error is that of
-/// [`Deformation::apply`], [`optimal_correction`] or [`confidence`] (a zero
-/// push, for one).
+/// [`explain_push`] or [`confidence`] (a zero push, for one).
 pub fn detections(
     fs: &FeatureSet,
     items: &[DetectionItem],
     deformation: &Deformation,
     conf: &ConfidenceOptions,
     corr: &CorrectionOptions,
+    feature_tolerance: f64,
     threads: Option<usize>,
 ) -> Result<Vec<Result<Detection>>> {
     // The options are the batch's: check them once (with a valid pair of
     // vectors) rather than only in items whose u* happened to converge.
     confidence(&[1.0], &[0.0], conf)?;
     run(items, threads, |item| {
-        detection(fs, item, deformation, conf, corr)
+        detection(fs, item, deformation, conf, corr, feature_tolerance)
     })
 }
 
@@ -299,7 +290,7 @@ mod tests {
             ..Default::default()
         };
         assert!(matches!(
-            detections(&fs, &pushes(&xi, 2), &d, &bad, &o, None),
+            detections(&fs, &pushes(&xi, 2), &d, &bad, &o, 1e-3, None),
             Err(Error::Value { arg: "lambda", .. })
         ));
         assert!(optimal_corrections(&fs, &[], &d, &[0], &o, Some(1))
@@ -316,9 +307,9 @@ mod tests {
         let conf = ConfidenceOptions::default();
         let corr = CorrectionOptions::default();
         for threads in [Some(1), Some(2)] {
-            let got = detections(&fs, &items, &d, &conf, &corr, threads).unwrap();
+            let got = detections(&fs, &items, &d, &conf, &corr, 1e-3, threads).unwrap();
             for (item, r) in items.iter().zip(&got) {
-                match (detection(&fs, item, &d, &conf, &corr), r) {
+                match (detection(&fs, item, &d, &conf, &corr, 1e-3), r) {
                     (Ok((c, b)), Ok((cb, bb))) => {
                         same(cb, &c);
                         assert_eq!(b, *bb);

@@ -1207,6 +1207,58 @@ pub fn optimal_correction(
     CorrectionProblem::new(fs, xi_base, deformation, index, subset)?.solve(target, opts)
 }
 
+/// u_H* for a push: Algorithm 1's detection step, as the learner and the
+/// batches do it. xi_H = deform(xi_R, u_H, index); the features the push
+/// changed by more than `feature_tolerance` are the constraints (a feature it
+/// left unchanged needs no correction: chasing a 1e-9 wobble of a far-away
+/// feature along its vanishing gradient could take an absurd u). When the
+/// solve from 0 fails or ends longer than ||u_H||, it is repeated from u_H,
+/// which meets these targets: from there the SQP stays near ||u_H|| instead of
+/// wandering to a far solution; the better converged answer is kept. With no
+/// feature changed, u* = 0 over all features. Returns u* and the subset used.
+///
+/// # Errors
+/// As [`Deformation::apply`], [`FeatureSet::phi`] and [`optimal_correction`];
+/// [`Error::Value`] (arg `feature_tolerance`) for a negative or NaN tolerance.
+#[allow(clippy::too_many_arguments)]
+pub fn explain_push(
+    fs: &FeatureSet,
+    xi_r: &Trajectory,
+    u_h: &[f64],
+    deformation: &Deformation,
+    index: usize,
+    feature_tolerance: f64,
+    opts: &CorrectionOptions,
+) -> Result<(Correction, Vec<usize>)> {
+    if !feature_tolerance.is_finite() || feature_tolerance < 0.0 {
+        return Err(Error::Value {
+            arg: "feature_tolerance",
+            problem: format!("must be finite and >= 0, got {feature_tolerance}"),
+        });
+    }
+    let xi_h = deformation.apply(xi_r, u_h, index)?;
+    let (phi_r, phi_h) = (fs.phi(xi_r)?, fs.phi(&xi_h)?);
+    let changed: Vec<usize> = (0..fs.len())
+        .filter(|&k| (phi_h[k] - phi_r[k]).abs() > feature_tolerance)
+        .collect();
+    if changed.is_empty() {
+        let all: Vec<usize> = (0..fs.len()).collect();
+        let c = optimal_correction(fs, xi_r, &phi_r, deformation, index, &all, opts)?;
+        return Ok((c, all));
+    }
+    let target: Vec<f64> = changed.iter().map(|&k| phi_h[k]).collect();
+    let mut problem = CorrectionProblem::new(fs, xi_r, deformation, index, &changed)?;
+    let mut c = problem.solve_from(&target, opts, None)?;
+    let u_h_norm = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !c.converged() || c.norm() > u_h_norm {
+        let again = problem.solve_from(&target, opts, Some(u_h))?;
+        if again.converged() && (!c.converged() || again.norm() < c.norm()) {
+            c = again;
+        }
+    }
+    Ok((c, changed))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1266,6 +1318,38 @@ mod tests {
         assert_eq!(c.status, Status::Converged);
         assert_eq!(c.u, vec![0.0; 7]);
         assert_eq!(c.iterations, 0);
+    }
+
+    #[test]
+    fn explain_push_leaves_out_the_features_the_push_did_not_change() {
+        // The crossing scene plus a far-away feature (no efficiency, whose
+        // isotropic constraint may end `max_iterations` honestly).
+        let (fs, xi) = crossing_scene(
+            vec![Feature::proximity("far", "far", 0.1, false)],
+            vec![("far".into(), [5.0, 5.0, 5.0])],
+        );
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let u_h = [1.0, -0.5, 0.3, 0.8, 0.0, 0.4, -0.2];
+        let (c, subset) = explain_push(&fs, &xi, &u_h, &d, 6, 1e-3, &CorrectionOptions::default()).unwrap();
+        // The far-away feature (index 2) is flat along the path: never a constraint.
+        assert!(!subset.contains(&2), "{subset:?}");
+        assert!(c.converged(), "{c:?}");
+        let norm_h = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(c.norm() <= norm_h + 1e-9);
+        // A zero push changes nothing: u* = 0 over every feature.
+        let (zero, all) =
+            explain_push(&fs, &xi, &[0.0; 7], &d, 6, 1e-3, &CorrectionOptions::default()).unwrap();
+        assert_eq!(all, (0..fs.len()).collect::<Vec<_>>());
+        assert_eq!(zero.u, vec![0.0; 7]);
+        for bad in [-1.0, f64::NAN] {
+            assert!(matches!(
+                explain_push(&fs, &xi, &u_h, &d, 6, bad, &CorrectionOptions::default()),
+                Err(Error::Value {
+                    arg: "feature_tolerance",
+                    ..
+                })
+            ));
+        }
     }
 
     #[test]

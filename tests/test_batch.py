@@ -11,6 +11,7 @@ import corrigible
 import numpy as np
 import pytest
 from corrigible.errors import ParameterError, ShapeError
+from corrigible.loop import Learner
 
 N = 20
 DOF = 7
@@ -69,6 +70,20 @@ def test_batch_optimal_correction_equals_one_by_one(
     assert sum(c.converged for c in got) >= N // 2
 
 
+def test_batch_detect_is_what_the_learner_detects(feature_set, deformation, batch):
+    # One detection rule (corrigible.explain_push) for Learner.detect and batch_detect.
+    xis, u_h, indices, _ = batch
+    learner = Learner(feature_set, np.ones(len(feature_set)), deformation, effort=0.5, k=3.0)
+    betas, norms, statuses = corrigible.batch_detect(
+        feature_set, xis, u_h, indices, deformation, lam=0.5, k=3.0
+    )
+    for n in range(N):
+        d = learner.detect(xis[n], u_h[n], int(indices[n]))
+        assert statuses[n] == d.u_star.status
+        assert norms[n] == d.u_star.norm
+        assert betas[n] == (d.beta if d.u_star.converged else 0.0)
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_batch_detect_equals_one_by_one(feature_set, deformation, batch, threads):
     xis, u_h, indices, _ = batch
@@ -78,10 +93,14 @@ def test_batch_detect_equals_one_by_one(feature_set, deformation, batch, threads
     assert betas.shape == norms.shape == (N,)
     assert len(statuses) == N
     targets = targets_of(feature_set, deformation, xis, u_h, indices)
+    plain = 0
     for n in range(N):
-        one = corrigible.optimal_correction(
+        one, _ = corrigible.explain_push(feature_set, xis[n], u_h[n], deformation, int(indices[n]))
+        # Without explain_push's feature filter and retry from u_H, as before.
+        raw = corrigible.optimal_correction(
             feature_set, xis[n], targets[n], deformation, int(indices[n])
         )
+        plain += raw.converged
         assert statuses[n] == one.status
         assert norms[n] == pytest.approx(one.norm, rel=1e-12, abs=1e-12)
         if one.converged:
@@ -89,7 +108,7 @@ def test_batch_detect_equals_one_by_one(feature_set, deformation, batch, threads
             assert betas[n] == pytest.approx(beta, rel=1e-12)
         else:
             assert betas[n] == 0.0
-    assert statuses.count("converged") >= N // 2
+    assert statuses.count("converged") >= max(plain, N // 2)
 
 
 @pytest.mark.parametrize("threads", [1, 2])

@@ -189,6 +189,19 @@ def optimal_correction(
     joint_limits: bool = False,
     initial: ArrayLike | None = None,
 ) -> Correction: ...
+def explain_push(
+    feature_set: FeatureSet,
+    xi_r: ArrayLike,
+    u_h: ArrayLike,
+    deformation: Deformation,
+    index: int,
+    *,
+    feature_tolerance: float = 1e-3,
+) -> tuple[Correction, list[str]]:
+    """u_H* as Algorithm 1 detects it: the features the push changed by more than
+    feature_tolerance are the constraints; a solve from 0 that fails or ends longer than
+    ||u_h|| is repeated from u_h. Returns (Correction, names of the features solved for;
+    all of them, with u* = 0, when the push changed none)."""
 def human_correction(
     feature_set: FeatureSet,
     theta: ArrayLike,
@@ -399,12 +412,12 @@ def batch_detect(
     *,
     lam: float = 1.0,
     k: float | None = None,
+    feature_tolerance: float = 1e-3,
     threads: int | None = None,
 ) -> tuple[F64, F64, list[str]]:
-    """Per push (xi_r (N, T, dof), u_h (N, dof), indices (N,)): u* over ALL features with
-    target Phi(deform(xi_r, u_h)) and beta-hat. Unlike Learner.detect, no feature is left out
-    for changing by at most feature_tolerance. Returns (betas (N,), u_star_norms (N,),
-    u* statuses); beta is 0.0 where u* did not converge."""
+    """Per push (xi_r (N, T, dof), u_h (N, dof), indices (N,)): u* by explain_push and
+    beta-hat, as Learner.detect does it. Returns (betas (N,), u_star_norms (N,), u*
+    statuses); beta is 0.0 where u* did not converge."""
 def batch_diagnose(
     feature_set: FeatureSet,
     xi_r: ArrayLike,

@@ -22,7 +22,7 @@ from ._core import (
     FeatureSet,
     RelevanceModel,
     confidence_detail,
-    optimal_correction,
+    explain_push,
     update_weights,
 )
 from .errors import ConvergenceError, NonFiniteError, ParameterError, ShapeError
@@ -153,26 +153,12 @@ class Learner:
         fs = feature_set or self.feature_set
         xi_h = self.deformation.apply(xi_r, u_h, index)
         phi_r, phi_h = fs.phi(xi_r), fs.phi(xi_h)
-        # A feature the push left unchanged (to `feature_tolerance`) needs no
-        # correction: u* need not reproduce a 1e-9 wobble of a far-away feature
-        # (which could take an absurd u along its vanishing gradient).
-        changed = [
-            n for n, a, b in zip(fs.names, phi_r, phi_h) if abs(b - a) > self.feature_tolerance
-        ]
-        if changed:
-            target = [b for n, b in zip(fs.names, phi_h) if n in changed]
-            c = optimal_correction(fs, xi_r, target, self.deformation, index, changed)
-            if not c.converged or c.norm > np.linalg.norm(u_h):
-                # u_H itself meets these targets: started there, the SQP stays
-                # within ||u|| <= ||u_H|| instead of wandering to a far-off
-                # solution of a periodic, nearly flat constraint.
-                c2 = optimal_correction(
-                    fs, xi_r, target, self.deformation, index, changed, initial=u_h
-                )
-                if c2.converged and (not c.converged or c2.norm < c.norm):
-                    c = c2
-        else:
-            c = optimal_correction(fs, xi_r, phi_r, self.deformation, index)  # u* = 0
+        # The features the push changed, and u* for them (retried from u_H when
+        # the solve from 0 fails or ends longer): corrigible.explain_push, which
+        # batch_detect runs too.
+        c, _ = explain_push(
+            fs, xi_r, u_h, self.deformation, index, feature_tolerance=self.feature_tolerance
+        )
         if c.converged:
             beta, kind = confidence_detail(u_h, c.u, self.effort, self.k)
             p = self.relevance.p_relevant(beta)

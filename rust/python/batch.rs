@@ -152,14 +152,14 @@ type Detections<'py> = (
     Vec<&'static str>,
 );
 
-/// Algorithm 1's detection of every push u_h[i] at indices[i] of xi_r[i]: u*
-/// over ALL features with target Phi(deform(xi_r[i], u_h[i])), and beta-hat
-/// (effort weight `lam`, numerator `k`, default dof). Unlike
-/// `Learner.detect`, no feature is left out for changing by less than a
-/// tolerance. Returns (betas (N,), u_star_norms (N,), statuses): beta is 0.0
-/// for an item whose u* did not converge (its status says why).
+/// Algorithm 1's detection of every push u_h[i] at indices[i] of xi_r[i], as
+/// `Learner.detect` does it: u* by `explain_push` (features changed by more
+/// than `feature_tolerance`), and beta-hat (effort weight `lam`, numerator
+/// `k`, default dof). Returns (betas (N,), u_star_norms (N,), statuses): beta
+/// is 0.0 for an item whose u* did not converge (its status says why).
 #[pyfunction]
-#[pyo3(signature = (feature_set, xi_r, u_h, indices, deformation, *, lam=1.0, k=None, threads=None))]
+#[pyo3(signature = (feature_set, xi_r, u_h, indices, deformation, *, lam=1.0, k=None,
+                    feature_tolerance=1e-3, threads=None))]
 #[allow(clippy::too_many_arguments)]
 fn batch_detect<'py>(
     py: Python<'py>,
@@ -170,6 +170,7 @@ fn batch_detect<'py>(
     deformation: &PyDeformation,
     lam: f64,
     k: Option<f64>,
+    feature_tolerance: f64,
     threads: Option<usize>,
 ) -> PyResult<Detections<'py>> {
     let fs = &feature_set.inner;
@@ -191,7 +192,17 @@ fn batch_detect<'py>(
     };
     let corr = CorrectionOptions::default();
     let results = py
-        .detach(|| batch::detections(fs, &items, &deformation.inner, &conf, &corr, threads))
+        .detach(|| {
+            batch::detections(
+                fs,
+                &items,
+                &deformation.inner,
+                &conf,
+                &corr,
+                feature_tolerance,
+                threads,
+            )
+        })
         .or_raise(py)?;
     let detections = all_or_first_error(py, results)?;
     let betas = detections

@@ -695,6 +695,38 @@ fn optimal_correction(
     Ok(PyCorrection { inner })
 }
 
+/// u_H* for the push `u_h` at waypoint `index` of `xi_r`, as Algorithm 1
+/// detects it: the features the push changed by more than
+/// `feature_tolerance` are the constraints, and a solve from 0 that fails or
+/// ends longer than ||u_h|| is repeated from u_h. Returns (the Correction, the
+/// names of the features it was solved for; all of them, with u* = 0, when
+/// the push changed none).
+#[pyfunction]
+#[pyo3(signature = (feature_set, xi_r, u_h, deformation, index, *, feature_tolerance=1e-3))]
+fn explain_push(
+    py: Python<'_>,
+    feature_set: &PyFeatureSet,
+    xi_r: &Bound<'_, PyAny>,
+    u_h: &Bound<'_, PyAny>,
+    deformation: &PyDeformation,
+    index: usize,
+    feature_tolerance: f64,
+) -> PyResult<(PyCorrection, Vec<String>)> {
+    let fs = &feature_set.inner;
+    let dof = fs.robot().dof();
+    let xi = trajectory(xi_r, "xi_r", dof)?;
+    let u = vector(u_h, "u_h", Some(dof))?;
+    let opts = CorrectionOptions::default();
+    let (inner, subset) = py
+        .detach(|| correction::explain_push(fs, &xi, &u, &deformation.inner, index, feature_tolerance, &opts))
+        .or_raise(py)?;
+    let names = fs.names();
+    Ok((
+        PyCorrection { inner },
+        subset.into_iter().map(|k| names[k].clone()).collect(),
+    ))
+}
+
 // ---------------------------------------------------------------- beta and theta
 
 /// beta-hat = k / (2 lam (||u_h||^2 - ||u_star||^2)); k defaults to len(u_h).
@@ -880,6 +912,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyCorrection>()?;
     m.add_class::<PyRelevanceModel>()?;
     m.add_function(wrap_pyfunction!(optimal_correction, m)?)?;
+    m.add_function(wrap_pyfunction!(explain_push, m)?)?;
     m.add_function(wrap_pyfunction!(confidence_detail, m)?)?;
     m.add_function(wrap_pyfunction!(update_weights, m)?)?;
     m.add_function(wrap_pyfunction!(chi2_pdf, m)?)?;
