@@ -280,6 +280,26 @@ impl<'a> CorrectionProblem<'a> {
     /// analytic Hessian (learned ones; the others get theirs in `evaluate_with`) (n cheap evaluations:
     /// only the moved waypoints are recomputed), then shifted until positive
     /// definite so that every SQP step is a descent direction.
+    /// Evaluate a trial point in one forward-kinematics pass: Phi, the
+    /// Jacobian, g = Phi - target and, with `hessian` = (weights, out), the
+    /// Lagrangian Hessian for those multipliers. Returns whether g and the
+    /// Jacobian are finite.
+    fn evaluate_trial(
+        &mut self,
+        u: &DVector<f64>,
+        target: &[f64],
+        hessian: Option<(&[f64], &mut DMatrix<f64>)>,
+        phi: &mut [f64],
+        jac: &mut DMatrix<f64>,
+        g: &mut DVector<f64>,
+    ) -> bool {
+        self.evaluate_with(u.as_slice(), phi, jac, hessian);
+        for (gk, (p, t)) in g.iter_mut().zip(phi.iter().zip(target)) {
+            *gk = p - t;
+        }
+        g.iter().all(|v| v.is_finite()) && jac.iter().all(|v| v.is_finite())
+    }
+
     fn lagrangian_hessian(
         &mut self,
         u: &DVector<f64>,
@@ -504,22 +524,16 @@ impl<'a> CorrectionProblem<'a> {
             for _ in 0..41 {
                 try_u.copy_from(&u);
                 try_u.axpy(alpha, &d, 1.0);
-                if exact {
-                    self.evaluate_with(
-                        try_u.as_slice(),
-                        &mut phi,
-                        &mut try_jac,
-                        Some((&weights, &mut try_hess)),
-                    );
-                } else {
-                    self.evaluate(try_u.as_slice(), &mut phi, &mut try_jac);
-                }
-                for k in 0..m {
-                    try_g[k] = phi[k] - target[k];
-                }
+                let finite = self.evaluate_trial(
+                    &try_u,
+                    target,
+                    exact.then_some((&weights[..], &mut try_hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
                 let try_ga = try_g.select_rows(&active);
                 // A step into NaN territory is just a bad step: shorten it.
-                let finite = try_g.iter().all(|v| v.is_finite()) && try_jac.iter().all(|v| v.is_finite());
                 let try_merit = if finite {
                     merit_of(&try_u, &try_ga)
                 } else {
@@ -683,21 +697,15 @@ impl CorrectionProblem<'_> {
                 try_u.copy_from(&u);
                 try_u += d;
                 try_u += &shift;
-                if exact {
-                    self.evaluate_with(
-                        try_u.as_slice(),
-                        &mut phi,
-                        &mut try_jac,
-                        Some((&weights, &mut try_hess)),
-                    );
-                } else {
-                    self.evaluate(try_u.as_slice(), &mut phi, &mut try_jac);
-                }
-                for k in 0..m {
-                    try_g[k] = phi[k] - target[k];
-                }
+                let finite = self.evaluate_trial(
+                    &try_u,
+                    target,
+                    exact.then_some((&weights[..], &mut try_hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
                 let try_ga = try_g.select_rows(&active);
-                let finite = try_g.iter().all(|v| v.is_finite()) && try_jac.iter().all(|v| v.is_finite());
                 if !finite {
                     break;
                 }
