@@ -138,7 +138,7 @@ fn detection(
     corr: &CorrectionOptions,
     feature_tolerance: f64,
 ) -> Result<Detection> {
-    let (u_star, _) = explain_push(fs, xi_r, u_h, deformation, *index, feature_tolerance, corr)?;
+    let u_star = explain_push(fs, xi_r, u_h, deformation, *index, feature_tolerance, corr)?.u_star;
     let beta = if u_star.converged() {
         Some(confidence(u_h, &u_star.u, conf)?)
     } else {

@@ -1215,6 +1215,16 @@ pub fn optimal_correction(
     CorrectionProblem::new(fs, xi_base, deformation, index, subset)?.solve(target, opts)
 }
 
+/// What [`explain_push`] found: u*, the features it was solved for, and
+/// Phi(xi_R), Phi(xi_H) over all features (the learner records them).
+#[derive(Debug, Clone)]
+pub struct PushExplanation {
+    pub u_star: Correction,
+    pub subset: Vec<usize>,
+    pub phi_r: Vec<f64>,
+    pub phi_h: Vec<f64>,
+}
+
 /// u_H* for a push: Algorithm 1's detection step, as the learner and the
 /// batches do it. xi_H = deform(xi_R, u_H, index); the features the push
 /// changed by more than `feature_tolerance` are the constraints (a feature it
@@ -1223,7 +1233,7 @@ pub fn optimal_correction(
 /// solve from 0 fails or ends longer than ||u_H||, it is repeated from u_H,
 /// which meets these targets: from there the SQP stays near ||u_H|| instead of
 /// wandering to a far solution; the better converged answer is kept. With no
-/// feature changed, u* = 0 over all features. Returns u* and the subset used.
+/// feature changed, u* = 0 over all features.
 ///
 /// # Errors
 /// As [`Deformation::apply`], [`FeatureSet::phi`] and [`optimal_correction`];
@@ -1237,7 +1247,7 @@ pub fn explain_push(
     index: usize,
     feature_tolerance: f64,
     opts: &CorrectionOptions,
-) -> Result<(Correction, Vec<usize>)> {
+) -> Result<PushExplanation> {
     if !feature_tolerance.is_finite() || feature_tolerance < 0.0 {
         return Err(Error::Value {
             arg: "feature_tolerance",
@@ -1251,8 +1261,13 @@ pub fn explain_push(
         .collect();
     if changed.is_empty() {
         let all: Vec<usize> = (0..fs.len()).collect();
-        let c = optimal_correction(fs, xi_r, &phi_r, deformation, index, &all, opts)?;
-        return Ok((c, all));
+        let u_star = optimal_correction(fs, xi_r, &phi_r, deformation, index, &all, opts)?;
+        return Ok(PushExplanation {
+            u_star,
+            subset: all,
+            phi_r,
+            phi_h,
+        });
     }
     let target: Vec<f64> = changed.iter().map(|&k| phi_h[k]).collect();
     let mut problem = CorrectionProblem::new(fs, xi_r, deformation, index, &changed)?;
@@ -1264,7 +1279,12 @@ pub fn explain_push(
             c = again;
         }
     }
-    Ok((c, changed))
+    Ok(PushExplanation {
+        u_star: c,
+        subset: changed,
+        phi_r,
+        phi_h,
+    })
 }
 
 #[cfg(test)]
@@ -1338,17 +1358,19 @@ mod tests {
         );
         let d = Deformation::windowed(20, 0.05, 5).unwrap();
         let u_h = [1.0, -0.5, 0.3, 0.8, 0.0, 0.4, -0.2];
-        let (c, subset) = explain_push(&fs, &xi, &u_h, &d, 6, 1e-3, &CorrectionOptions::default()).unwrap();
+        let e = explain_push(&fs, &xi, &u_h, &d, 6, 1e-3, &CorrectionOptions::default()).unwrap();
+        let (c, subset) = (e.u_star, e.subset);
+        assert_eq!(e.phi_r, fs.phi(&xi).unwrap());
+        assert_eq!(e.phi_h, fs.phi(&d.apply(&xi, &u_h, 6).unwrap()).unwrap());
         // The far-away feature (index 2) is flat along the path: never a constraint.
         assert!(!subset.contains(&2), "{subset:?}");
         assert!(c.converged(), "{c:?}");
         let norm_h = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(c.norm() <= norm_h + 1e-9);
         // A zero push changes nothing: u* = 0 over every feature.
-        let (zero, all) =
-            explain_push(&fs, &xi, &[0.0; 7], &d, 6, 1e-3, &CorrectionOptions::default()).unwrap();
-        assert_eq!(all, (0..fs.len()).collect::<Vec<_>>());
-        assert_eq!(zero.u, vec![0.0; 7]);
+        let zero = explain_push(&fs, &xi, &[0.0; 7], &d, 6, 1e-3, &CorrectionOptions::default()).unwrap();
+        assert_eq!(zero.subset, (0..fs.len()).collect::<Vec<_>>());
+        assert_eq!(zero.u_star.u, vec![0.0; 7]);
         for bad in [-1.0, f64::NAN] {
             assert!(matches!(
                 explain_push(&fs, &xi, &u_h, &d, 6, bad, &CorrectionOptions::default()),

@@ -95,7 +95,12 @@ def test_batch_detect_equals_one_by_one(feature_set, deformation, batch, threads
     targets = targets_of(feature_set, deformation, xis, u_h, indices)
     plain = 0
     for n in range(N):
-        one, _ = corrigible.explain_push(feature_set, xis[n], u_h[n], deformation, int(indices[n]))
+        one, _, phi_r, phi_h = corrigible.explain_push(
+            feature_set, xis[n], u_h[n], deformation, int(indices[n])
+        )
+        assert np.array_equal(phi_r, feature_set.phi(xis[n]))
+        xi_h = deformation.apply(xis[n], u_h[n], int(indices[n]))
+        assert np.array_equal(phi_h, feature_set.phi(xi_h))
         # Without explain_push's feature filter and retry from u_H, as before.
         raw = corrigible.optimal_correction(
             feature_set, xis[n], targets[n], deformation, int(indices[n])

@@ -197,11 +197,11 @@ def explain_push(
     index: int,
     *,
     feature_tolerance: float = 1e-3,
-) -> tuple[Correction, list[str]]:
+) -> tuple[Correction, list[str], F64, F64]:
     """u_H* as Algorithm 1 detects it: the features the push changed by more than
     feature_tolerance are the constraints; a solve from 0 that fails or ends longer than
-    ||u_h|| is repeated from u_h. Returns (Correction, names of the features solved for;
-    all of them, with u* = 0, when the push changed none)."""
+    ||u_h|| is repeated from u_h. Returns (Correction, names of the features solved for --
+    all of them, with u* = 0, when the push changed none -- Phi(xi_r) (M,), Phi(xi_h) (M,))."""
 def human_correction(
     feature_set: FeatureSet,
     theta: ArrayLike,

@@ -151,12 +151,10 @@ class Learner:
     ) -> Detection:
         """u_H* over all features, beta-hat and P(E = 1 | beta-hat) for one push."""
         fs = feature_set or self.feature_set
-        xi_h = self.deformation.apply(xi_r, u_h, index)
-        phi_r, phi_h = fs.phi(xi_r), fs.phi(xi_h)
         # The features the push changed, and u* for them (retried from u_H when
         # the solve from 0 fails or ends longer): corrigible.explain_push, which
         # batch_detect runs too.
-        c, _ = explain_push(
+        c, _, phi_r, phi_h = explain_push(
             fs, xi_r, u_h, self.deformation, index, feature_tolerance=self.feature_tolerance
         )
         if c.converged:

@@ -34,6 +34,11 @@ ORIENTATIONS = {
 }
 
 
+#: The parts of the task state a learned feature can read (`[learner] inputs`,
+#: corrigible.train_feature(inputs=...)).
+STATE_PARTS = ("position", "rotation", "objects")
+
+
 @dataclass
 class ObjectSpec:
     name: str
@@ -93,7 +98,7 @@ class Scenario:
     learner_initial: str = "given"  # "irl": theta from offline IRL on demonstrations
     learner_demonstrations: int = 5
     #: The parts of the task state learned features read (training and repair).
-    learner_inputs: list = field(default_factory=lambda: ["position", "rotation", "objects"])
+    learner_inputs: list = field(default_factory=lambda: list(STATE_PARTS))
     policy: dict = field(default_factory=dict)
     source: str = "<string>"
     raw: dict = field(default_factory=dict, repr=False)
@@ -400,15 +405,12 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     demonstrations = learner.get(
         "demonstrations", int, 5, check=lambda v: None if v >= 1 else "must be >= 1"
     )
-    parts = ("position", "rotation", "objects")
-
     def known_parts(v):
-        bad = [x for x in v if x not in parts]
-        if bad or not v:
-            return f"must name one or more of {', '.join(parts)} (got {v!r})"
+        if not v or any(x not in STATE_PARTS for x in v):
+            return f"must name one or more of {', '.join(STATE_PARTS)} (got {v!r})"
         return None
 
-    inputs = learner.get("inputs", list, list(parts), check=known_parts)
+    inputs = learner.get("inputs", list, list(STATE_PARTS), check=known_parts)
     ltheta = learner.weights("theta")
     names_known("learner.theta", list(ltheta), learner_features, "learner.features")
     learner_theta = {n: float(ltheta.get(n, 1.0)) for n in learner_features}

@@ -695,35 +695,45 @@ fn optimal_correction(
     Ok(PyCorrection { inner })
 }
 
+/// (u*, the features it was solved for, Phi(xi_r), Phi(xi_h)).
+type Explanation<'py> = (
+    PyCorrection,
+    Vec<String>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+);
+
 /// u_H* for the push `u_h` at waypoint `index` of `xi_r`, as Algorithm 1
 /// detects it: the features the push changed by more than
 /// `feature_tolerance` are the constraints, and a solve from 0 that fails or
 /// ends longer than ||u_h|| is repeated from u_h. Returns (the Correction, the
-/// names of the features it was solved for; all of them, with u* = 0, when
-/// the push changed none).
+/// names of the features it was solved for, all of them with u* = 0 when the
+/// push changed none; Phi(xi_r) and Phi(xi_h) over all features).
 #[pyfunction]
 #[pyo3(signature = (feature_set, xi_r, u_h, deformation, index, *, feature_tolerance=1e-3))]
-fn explain_push(
-    py: Python<'_>,
+fn explain_push<'py>(
+    py: Python<'py>,
     feature_set: &PyFeatureSet,
     xi_r: &Bound<'_, PyAny>,
     u_h: &Bound<'_, PyAny>,
     deformation: &PyDeformation,
     index: usize,
     feature_tolerance: f64,
-) -> PyResult<(PyCorrection, Vec<String>)> {
+) -> PyResult<Explanation<'py>> {
     let fs = &feature_set.inner;
     let dof = fs.robot().dof();
     let xi = trajectory(xi_r, "xi_r", dof)?;
     let u = vector(u_h, "u_h", Some(dof))?;
     let opts = CorrectionOptions::default();
-    let (inner, subset) = py
+    let e = py
         .detach(|| correction::explain_push(fs, &xi, &u, &deformation.inner, index, feature_tolerance, &opts))
         .or_raise(py)?;
     let names = fs.names();
     Ok((
-        PyCorrection { inner },
-        subset.into_iter().map(|k| names[k].clone()).collect(),
+        PyCorrection { inner: e.u_star },
+        e.subset.into_iter().map(|k| names[k].clone()).collect(),
+        PyArray1::from_vec(py, e.phi_r),
+        PyArray1::from_vec(py, e.phi_h),
     ))
 }
 
