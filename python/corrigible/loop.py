@@ -12,7 +12,7 @@ that is where Algorithm 2 (diagnose and repair) plugs in.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from ._core import (
     update_weights,
 )
 from .errors import ConvergenceError, NonFiniteError, ParameterError, ShapeError
+
+if TYPE_CHECKING:
+    from .repair import Diagnoser
 
 
 @dataclass
@@ -184,6 +187,19 @@ class Learner:
 LowConfidenceHook = Callable[[Learner, Detection, dict], Optional[Detection]]
 
 
+def _update_with(learner: Learner, d: Detection, gamma: float) -> tuple[np.ndarray, float]:
+    """theta <- theta - alpha Gamma (Phi(xi_H) - Phi(xi_R)) with a given Gamma
+    (the diagnosis' confidence), clipped to [0, theta_max]."""
+    theta, _ = update_weights(
+        learner.theta,
+        d.phi_h,
+        d.phi_r,
+        alpha=np.asarray(learner.alpha, float) * gamma,
+        theta_max=learner.theta_max,
+    )
+    return theta, float(gamma)
+
+
 @dataclass
 class RunResult:
     corrections: list[CorrectionRecord]
@@ -218,6 +234,7 @@ def algorithm1(
     *,
     execute: Callable[[np.ndarray, Any], np.ndarray] | None = None,
     on_low_confidence: LowConfidenceHook | None = None,
+    diagnoser: Diagnoser | None = None,
     progress: Callable[[str], None] | None = None,
     min_push: float = 1e-3,
 ) -> RunResult:
@@ -226,7 +243,15 @@ def algorithm1(
     `human` is a SimulatedHuman (or anything with `choose_index`, `correct` and
     `true_cost`). `execute(xi, push)` runs the plan with the push in a simulator and
     returns the u_H the robot measured; without it, u_H is the human's exact push.
+
+    With `diagnoser` (corrigible.repair.Diagnoser: Algorithm 2 decided by the
+    explained share) every push is judged by it; the loop applies the outcome
+    it returns (the repaired features and weights) and updates the weights with
+    its Gamma. `on_low_confidence` is the older hook, run only when beta-hat is
+    low (the paper's trigger); give one or the other.
     """
+    if diagnoser is not None and on_low_confidence is not None:
+        raise ParameterError("give diagnoser or on_low_confidence, not both")
     say = progress or (lambda s: None)
     say("planning xi_R ...")
     plan = learner.plan(start, goal, n_waypoints)
@@ -248,25 +273,40 @@ def algorithm1(
             f"beta-hat = {d.beta:.4g}"
         )
         extra: dict = {}
-        if on_low_confidence is not None:
-            extra["beta_detected"] = d.beta
-            if d.explained:
-                extra["decision"] = "aligned"
-            else:
-                context = {
-                    "xi_r": xi,
-                    "start": start,
-                    "goal": goal,
-                    "extra": extra,
-                    "history": list(history),
-                }
-                repaired = on_low_confidence(learner, d, context)
-                if repaired is not None:
-                    d = repaired
-                    say(f"  repaired ({extra.get('decision')}): beta-hat now {d.beta:.4g}")
-        history.append((xi, u_h, index))
         before = learner.theta.copy()
-        learner.theta, gamma = learner.update(d)
+        names_before = learner.names
+        if diagnoser is not None:
+            outcome = diagnoser(learner, xi, u_h, index, list(history))
+            extra["beta_detected"] = d.beta
+            extra.update(outcome.to_json())
+            learner.feature_set, learner.theta = outcome.feature_set, outcome.theta
+            if outcome.decision in ("misaligned", "learned"):
+                # Learner.detect itself: the paper's u* and beta-hat with the
+                # repaired features, for the record (not a second push).
+                d = Learner.detect(learner, xi, u_h, index)
+                say(f"  {outcome.decision}: beta-hat now {d.beta:.4g}")
+            extra["beta_repaired"] = d.beta
+            history.append((xi, u_h, index))
+            learner.theta, gamma = _update_with(learner, d, outcome.gamma)
+        else:
+            if on_low_confidence is not None:
+                extra["beta_detected"] = d.beta
+                if d.explained:
+                    extra["decision"] = "aligned"
+                else:
+                    context = {
+                        "xi_r": xi,
+                        "start": start,
+                        "goal": goal,
+                        "extra": extra,
+                        "history": list(history),
+                    }
+                    repaired = on_low_confidence(learner, d, context)
+                    if repaired is not None:
+                        d = repaired
+                        say(f"  repaired ({extra.get('decision')}): beta-hat now {d.beta:.4g}")
+            history.append((xi, u_h, index))
+            learner.theta, gamma = learner.update(d)
         cost_before = float(human.true_cost(xi))
         say("replanning ...")
         plan = learner.plan(start, goal, n_waypoints, seed=xi)
@@ -283,7 +323,7 @@ def algorithm1(
                 gamma=float(gamma),
                 phi_r=dict(zip(learner.names, map(float, d.phi_r))),
                 phi_h=dict(zip(learner.names, map(float, d.phi_h))),
-                theta_before=learner.theta_dict(before),
+                theta_before=dict(zip(names_before, map(float, before))),
                 theta_after=learner.theta_dict(),
                 true_cost_before=cost_before,
                 true_cost_after=float(human.true_cost(xi)),

@@ -141,6 +141,63 @@ class Teacher:
         change = np.abs(self.human.theta * (fs.phi(xi_h) - fs.phi(xi_r)))
         return fs.names[int(np.argmax(change))]
 
+    def teach(self, learner, xi_r, xi_h, index: int, name: str):
+        """Traces of the feature the push was about, near the push, and a
+        network trained on them (FERL). Returns (Feature, info for the record)."""
+        from ._core import raw_states, train_feature
+
+        taught = self.feature_to_teach(xi_r, xi_h)
+        traces = self.human.feature_traces(taught, self.n_traces, self.n_steps, self.robot, xi_r[index])
+        objects = learner.feature_set.objects
+        states = [raw_states(self.robot, tr, objects) for tr in traces]
+        feature, report = train_feature(
+            name,
+            states,
+            hidden=self.hidden,
+            epochs=self.epochs,
+            seed=self.seed,
+            equal_ends=self.equal_ends,
+            inputs=None if self.inputs is None else list(self.inputs),
+            progress=self.progress,
+        )
+        return feature, {
+            "taught_feature": taught,
+            "training_loss": float(report["losses"][-1]),
+            "traces": self.n_traces,
+        }
+
+
+@dataclass
+class ExactTeacher:
+    """A teacher whose "learned" feature is the human's true one, exactly: for
+    measuring the diagnosis apart from how well FERL learns (the evaluation's
+    default; say so wherever its numbers are reported). Counts as one query."""
+
+    human: object  # a SimulatedHuman
+    n_traces: int = 0
+
+    feature_to_teach = Teacher.feature_to_teach
+
+    def teach(self, learner, xi_r, xi_h, index: int, name: str):
+        from ._core import Feature
+
+        taught = self.feature_to_teach(xi_r, xi_h)
+        hfs = self.human.feature_set
+        inner = hfs.features[hfs.names.index(taught)]
+        # The human's feature reads the objects where they are now; the robot's
+        # feature set keeps training positions, so shift by their difference
+        # for the objects the feature reads (none for height or upright).
+        delta, extra = np.zeros(3), {}
+        for obj in inner.objects:
+            now = np.asarray(hfs.objects[obj], float)
+            if obj in learner.feature_set.objects:
+                delta = np.asarray(learner.feature_set.objects[obj], float) - now
+            else:
+                extra[obj] = now  # an object the robot had no feature for
+        feature = Feature.shifted(name, inner, delta) if np.any(delta) else _renamed(inner, name)
+        info = {"taught_feature": taught, "training_loss": 0.0, "traces": 0}
+        return feature, {**info, "objects": extra} if extra else info
+
 
 class Repairer:
     """Algorithm 2 as the `on_low_confidence` hook of :func:`corrigible.loop.algorithm1`.
@@ -312,38 +369,37 @@ class Repairer:
         return best, pairings
 
     def _learn(self, learner, detection, context, result: Repair) -> None:
-        from ._core import raw_states, train_feature
-
-        t = self.teacher
         xi_r = context["xi_r"]
         xi_h = learner.deformation.apply(xi_r, detection.u_h, detection.index)
-        taught = t.feature_to_teach(xi_r, xi_h)
-        traces = t.human.feature_traces(
-            taught, t.n_traces, t.n_steps, t.robot, xi_r[detection.index]
-        )
-        objects = learner.feature_set.objects
-        states = [raw_states(t.robot, tr, objects) for tr in traces]
         self.learned_count += 1
-        name = f"learned_{self.learned_count}"
-        feature, report = train_feature(
-            name,
-            states,
-            hidden=t.hidden,
-            epochs=t.epochs,
-            seed=t.seed,
-            equal_ends=t.equal_ends,
-            inputs=None if t.inputs is None else list(t.inputs),
-            progress=t.progress,
+        feature, info = self.teacher.teach(
+            learner, xi_r, xi_h, detection.index, f"learned_{self.learned_count}"
         )
-        learner.feature_set = learner.feature_set.with_feature(feature)
+        learner.feature_set = with_feature(learner.feature_set, feature, info.pop("objects", {}))
         # The new weight starts at 0; the stored corrections are replayed.
         learner.theta = np.append(learner.theta, 0.0)
         for past_xi, past_u, past_index in context.get("history", []):
             d = learner.detect(past_xi, past_u, past_index)
             learner.theta, _ = learner.update(d)
-        result.learned.append(name)
-        context["extra"]["taught_feature"] = taught
-        context["extra"]["training_loss"] = float(report["losses"][-1])
+        result.learned.append(feature.name)
+        context["extra"].update(info)
+
+
+def with_feature(fs, feature, objects: dict | None = None):
+    """`fs` with `feature` appended and, if given, objects it did not have."""
+    if not objects:
+        return fs.with_feature(feature)
+    from ._core import FeatureSet
+
+    all_objects = {**fs.objects, **{k: np.asarray(v, float) for k, v in objects.items()}}
+    return FeatureSet(fs.robot, [*fs.features, feature], all_objects)
+
+
+def _renamed(feature, name: str):
+    """`feature` under another name (a zero shift changes nothing else)."""
+    from ._core import Feature
+
+    return Feature.shifted(name, feature, np.zeros(3))
 
 
 def _shifted_copy(fs, name: str, copy: str, delta):
@@ -354,3 +410,201 @@ def _shifted_copy(fs, name: str, copy: str, delta):
         if f.name == name:
             return Feature.shifted(copy, f, np.asarray(delta, float))
     raise KeyError(name)
+
+
+# ---------------------------------------------------------------- the scale-free diagnosis
+
+
+@dataclass
+class Outcome:
+    """What the diagnosis made of one push, for the loop to apply and record.
+
+    decision: "aligned", "misaligned", "missing" (no feature explains the push,
+    nothing learned), "learned" (a missing feature was learned and now explains
+    it) or "repair_failed" (a repair was tried and does not explain the push;
+    the representation is left as it was, `reason` says why).
+    gamma: the confidence the weight update uses (P(E = 1 | share) of the
+    explanation after the repair; 0 when nothing explains the push).
+    """
+
+    decision: str
+    verdict: object  # corrigible.diagnosis.Verdict, before any repair
+    feature_set: object
+    theta: np.ndarray
+    gamma: float
+    share_repaired: float | None = None
+    realigned: list[str] = field(default_factory=list)
+    added: list[str] = field(default_factory=list)
+    learned: list[str] = field(default_factory=list)
+    reason: str | None = None
+    info: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "decision": self.decision,
+            "ambiguous": self.verdict.ambiguous,
+            "share_detected": self.verdict.share,
+            "share_repaired": self.share_repaired,
+            "gamma": self.gamma,
+            "realigned": self.realigned,
+            "added": self.added,
+            "learned": self.learned,
+            "reason": self.reason,
+            "verdict": self.verdict.to_json(),
+            **self.info,
+        }
+
+
+class Diagnoser:
+    """Algorithm 2 decided by the explained share (corrigible.diagnosis), run
+    on every push: while an object is elsewhere than in training, or a new one
+    is present, and its features are not yet realigned, every hypothesis is
+    scored, not only after a low-confidence push.
+
+    objects_now: where the robot sees each object now; names it never saw in
+        training are new inference objects.
+    model: the ShareModel (threshold, activity floor, ambiguity ratio).
+    push: "force" (the human pushes the end effector: explanations are sought
+        in the span of J_v^T) or "torque" (any joint torque).
+    teacher: asked for a feature when none explains the push (Teacher: FERL
+        from traces; ExactTeacher: the true feature); None leaves it missing.
+    identities_known: False when the robot sees positions but not which object
+        is which (the paper's object-uncertainty remark): every unexplained
+        position is paired with every training object.
+    """
+
+    def __init__(
+        self,
+        objects_now: dict,
+        model=None,
+        push: str = "force",
+        teacher=None,
+        identities_known: bool = True,
+    ):
+        from .diagnosis import ShareModel
+        from .explain import PUSH_KINDS
+
+        if push not in PUSH_KINDS:
+            from .errors import ParameterError
+
+            raise ParameterError(f"push: must be one of {PUSH_KINDS}, got {push!r}")
+        self.objects_now = {k: np.asarray(v, float) for k, v in objects_now.items()}
+        self.model = model or ShareModel()
+        self.push = push
+        self.teacher = teacher
+        self.identities_known = identities_known
+        self.learned_count = 0
+        # Objects whose features are already realigned (or copied), by position.
+        self.done: dict[str, np.ndarray] = {}
+
+    def candidates(self, feature_set) -> list:
+        """The objects the robot's features might follow now (diagnosis.Candidate)."""
+        from .diagnosis import Candidate
+
+        trained = {n: np.asarray(p, float) for n, p in feature_set.objects.items()}
+
+        def done(obj, pos):
+            return obj in self.done and np.allclose(self.done[obj], pos)
+
+        out = []
+        if self.identities_known:
+            for name, (o_train, o_now) in moved_objects(feature_set, self.objects_now).items():
+                if not done(name, o_now):
+                    out.append(Candidate(name, "moved", name, o_train - o_now, o_now))
+            for name, pos in self.objects_now.items():
+                if name in trained or done(name, pos):
+                    continue
+                for src, o_train in trained.items():
+                    out.append(Candidate(name, "new", src, o_train - pos, pos))
+            return out
+        for pos in self.objects_now.values():
+            if any(np.allclose(pos, t, atol=1e-6) for t in trained.values()):
+                continue
+            key = f"unnamed@{np.round(pos, 3).tolist()}"
+            if done(key, pos):
+                continue
+            for src, o_train in trained.items():
+                still_there = any(
+                    np.allclose(o_train, p, atol=1e-6) for p in self.objects_now.values()
+                )
+                kind = "new" if still_there else "moved"
+                out.append(Candidate(key, kind, src, o_train - pos, pos))
+        return out
+
+    def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
+        from ._core import Feature, realign
+        from .diagnosis import judge
+        from .explain import explained_shares, push_basis
+
+        fs0, theta0 = learner.feature_set, np.asarray(learner.theta, float).copy()
+        basis = push_basis(fs0.robot, xi_r[index], self.push)
+        cands = self.candidates(fs0)
+        v = judge(fs0, xi_r, u_h, learner.deformation, index, cands, self.model, basis)
+        out = Outcome(v.decision, v, fs0, theta0, 0.0)
+        best = v.best
+        if v.decision == "aligned":
+            out.gamma = self.model.gamma(best.score)
+            return out
+        fs, theta = fs0, theta0.copy()
+        if v.decision == "misaligned":
+            cand = next(c for c in cands if c.object == best.object and c.source == best.source)
+            if best.kind == "moved":
+                fs = realign(fs, [best.feature], cand.source, list(cand.position))
+                out.realigned.append(best.feature)
+                name = best.feature
+            else:
+                # A behaviour-invariant copy for the new object (phi_{M+1}), or
+                # a moved object whose identity the robot could not see.
+                inner = fs.features[fs.names.index(best.feature)]
+                name = f"{best.feature}@{best.object}"
+                fs = fs.with_feature(Feature.shifted(name, inner, cand.delta))
+                theta = np.append(theta, theta[fs0.names.index(best.feature)])
+                out.added.append(name)
+            mark = (best.object, cand.position)
+        elif self.teacher is not None:
+            xi_h = learner.deformation.apply(xi_r, u_h, index)
+            name = f"learned_{self.learned_count + 1}"
+            feature, info = self.teacher.teach(learner, xi_r, xi_h, index, name)
+            fs = with_feature(fs, feature, info.pop("objects", {}))
+            theta = np.append(theta, 0.0)
+            out.learned.append(name)
+            out.info.update(info)
+            mark = None
+        else:
+            return out  # missing, and nobody to ask: nothing is learned
+        # Check the repair: the repaired feature must explain this very push.
+        shares = explained_shares(fs, xi_r, u_h, learner.deformation, index, basis).by_name()
+        after = shares[name]
+        out.share_repaired = after.share
+        if not self.model.explains(after):
+            out.decision = "repair_failed"
+            out.reason = (
+                f"after the repair, '{name}' explains a share {after.share:.3f} of the push "
+                f"(activity {after.activity:.3g}); the threshold is {self.model.threshold}"
+            )
+            out.realigned, out.added, out.learned = [], [], []
+            return out
+        if out.learned:
+            self.learned_count += 1
+            out.decision = "learned"
+            theta[-1] = self._replay(learner, fs, theta[-1], history)
+        elif mark is not None:
+            self.done[mark[0]] = mark[1]
+        out.feature_set, out.theta = fs, theta
+        out.gamma = self.model.gamma(after)
+        return out
+
+    def _replay(self, learner, fs, weight: float, history) -> float:
+        """The new feature's weight after the stored pushes, each counted once
+        and for the new feature alone (the other weights already saw them)."""
+        from .explain import explained_shares, push_basis
+
+        i = len(fs) - 1
+        for xi, u, index in history:
+            xi_h = learner.deformation.apply(xi, u, index)
+            basis = push_basis(fs.robot, xi[index], self.push)
+            s = explained_shares(fs, xi, u, learner.deformation, index, basis).features[i]
+            change = float(fs.phi(xi_h)[i] - fs.phi(xi)[i])
+            weight = min(max(weight - learner.alpha * self.model.gamma(s) * change, 0.0),
+                         learner.theta_max)
+        return weight

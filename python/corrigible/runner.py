@@ -151,10 +151,24 @@ def run_scenario(
     policy=None,
     progress: Callable[[str], None] | None = None,
     relevance=None,
+    diagnosis: str = "share",
+    model=None,
+    teacher=None,
 ) -> RunResult:
     """Algorithm 1 on a scenario. With `simulate`, each plan is executed in
     PyBullet and u_H is what the arm's torque sensing measured during the push;
-    otherwise u_H is the simulated human's exact push."""
+    otherwise u_H is the simulated human's exact push.
+
+    With `repair`, Algorithm 2 runs: by default (`diagnosis="share"`) on every
+    push, deciding by the explained share (corrigible.diagnosis, `model` a
+    ShareModel); `diagnosis="beta"` is the paper's rule (beta-hat and
+    beta_Delta against the relevance densities, run only after a low-confidence
+    push), with `policy`. `teacher` answers requests for a missing feature
+    (default: FERL from the simulated human's traces)."""
+    if diagnosis not in ("share", "beta"):
+        from .errors import ParameterError
+
+        raise ParameterError(f"diagnosis: must be 'share' or 'beta', got {diagnosis!r}")
     say = progress or (lambda s: None)
     rng = np.random.default_rng(scenario.seed)
     robot = Robot.from_urdf(scenario.urdf, scenario.ee_link)
@@ -166,8 +180,9 @@ def run_scenario(
         learner.relevance = relevance
     human = make_human(scenario, robot, rng)
     scene = make_scene(scenario, gui=gui) if simulate else None
+    diagnoser = None
     if repair and on_low_confidence is None:
-        from .repair import Repairer, Teacher
+        from .repair import Diagnoser, Repairer, Teacher
 
         # Algorithm 2: the robot sees where the objects are now; the simulated
         # human teaches a missing feature when asked.
@@ -175,16 +190,27 @@ def run_scenario(
             if epoch % 20 == 0:
                 say(f"  training the new feature: epoch {epoch}, loss {loss:.4f}")
 
-        if policy is None:
+        if teacher is None:
+            teacher = Teacher(human, robot, progress=trained, inputs=tuple(scenario.learner_inputs))
+        if diagnosis == "share":
+            diagnoser = Diagnoser(
+                scenario.positions("test"),
+                model=model,
+                push=scenario.human_push,
+                teacher=teacher,
+                identities_known=scenario.learner_identities == "known",
+            )
+        elif policy is None:
             from .repair import AlignmentPolicy
 
             policy = AlignmentPolicy(**scenario.policy)
-        on_low_confidence = Repairer(
-            scenario.positions("test"),
-            policy=policy,
-            teacher=Teacher(human, robot, progress=trained, inputs=tuple(scenario.learner_inputs)),
-            identities_known=scenario.learner_identities == "known",
-        )
+        if diagnosis == "beta":
+            on_low_confidence = Repairer(
+                scenario.positions("test"),
+                policy=policy,
+                teacher=teacher,
+                identities_known=scenario.learner_identities == "known",
+            )
     # What the figures need (corrigible.figures); kept off the JSON.
     recorder = _Recorder(learner)
     on_low_confidence = recorder.wrap(on_low_confidence)
@@ -209,6 +235,7 @@ def run_scenario(
             scenario.corrections,
             execute=execute,
             on_low_confidence=on_low_confidence,
+            diagnoser=recorder.wrap_diagnoser(diagnoser),
             progress=say,
         )
     finally:
@@ -263,6 +290,19 @@ class _Recorder:
             self._in_hook = True
             try:
                 return hook(learner, detection, context)
+            finally:
+                self._in_hook = False
+
+        return wrapped
+
+    def wrap_diagnoser(self, diagnoser):
+        if diagnoser is None:
+            return None
+
+        def wrapped(*args, **kw):
+            self._in_hook = True
+            try:
+                return diagnoser(*args, **kw)
             finally:
                 self._in_hook = False
 

@@ -1,0 +1,145 @@
+"""How much of a push a feature explains, whatever the push's size.
+
+The paper's confidence, beta-hat = k / (2 lambda (||u_H||^2 - ||u*||^2)), is
+``k / (2 lambda ||u_H||^2) * 1 / (1 - rho)`` with ``rho = ||u*||^2 / ||u_H||^2``:
+the first factor is the push's size alone, so a gentle human is "understood"
+and a forceful one is not, whatever the features say. The decision here reads
+only the second part, the explained share, measured at first order:
+
+    share_i = cos^2(y_H, g_i),   g_i = B^T d Phi_i(xi_R + deform(B y)) / d y  at y = y_H,
+
+with B an orthonormal basis of the pushes the human can make (the span of
+J_v(q)^T for forces at the end effector, the joint space for torques) and y_H
+the push in that basis. Why this is the right test: a human who corrects for
+feature i alone (the paper's Assumption 1) picks u_H minimising
+theta_i Phi_i + lambda ||u||^2, whose stationarity condition is exactly
+``theta_i g_i + 2 lambda y_H = 0``: the push lies along the feature's gradient
+at the point it reached, so share_i = 1 for any theta_i, lambda and push size.
+It is also the paper's u* test to first order (rho = share when Phi_i is
+linear in u), without a solve that can fail to converge.
+
+Two more numbers per feature keep the share honest:
+
+* ``activity``: the feature's largest value (features are in [0, 1]) over the
+  waypoints the push moved. A push that moves a feature only in its far tail
+  points along the tail's gradient by accident; "untouched" features cannot
+  explain a push however well they are aligned with it.
+* ``sensitivity`` ||g_i||: how much the feature changes per unit of push. Two
+  hypotheses about the same feature (as it is, or moved with an object) that
+  both point the right way are told apart by it: the human's weight is the
+  same in both, and the one where the feature is steeper needs the smaller
+  weight to produce this push (see :mod:`corrigible.diagnosis`).
+
+Both are independent of the push's size to first order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._core import Deformation, FeatureSet, Robot
+from .errors import ParameterError, ShapeError
+
+PUSH_KINDS = ("force", "torque")
+
+
+def push_basis(robot: Robot, q, push: str = "force") -> np.ndarray:
+    """(dof, k) orthonormal basis of the joint torques a human can apply at
+    configuration q: the span of J_v(q)^T (k = its rank, 3 away from
+    singularities) for forces at the end effector, the identity for torques."""
+    if push not in PUSH_KINDS:
+        raise ParameterError(f"push: must be one of {PUSH_KINDS}, got {push!r}")
+    if push == "torque":
+        return np.eye(robot.dof)
+    jv = np.asarray(robot.jacobian(q))[:3].T  # (dof, 3)
+    u, s, _ = np.linalg.svd(jv, full_matrices=False)
+    rank = int(np.sum(s > 1e-9 * max(s.max(), 1e-300)))
+    return u[:, :rank]
+
+
+@dataclass
+class FeatureShare:
+    """One feature's account of one push (module doc)."""
+
+    name: str
+    share: float  # cos^2 between the push and the feature's gradient, in [0, 1]
+    sensitivity: float  # ||g||: change of Phi per unit of push (Nm)
+    activity: float  # the feature's largest value on the moved waypoints, in [0, 1]
+    change: float  # Phi(xi_H) - Phi(xi_R)
+
+    def to_json(self) -> dict:
+        return {k: float(v) if k != "name" else v for k, v in self.__dict__.items()}
+
+
+@dataclass
+class PushShares:
+    """Every feature's account of one push, with what the push was in the basis."""
+
+    features: list[FeatureShare]
+    push_norm: float  # ||u_H||
+    in_span: float  # share of ||u_H||^2 inside the basis (1 for exact human pushes)
+    k: int  # the basis' rank: the dimension of what the human can push
+
+    def by_name(self) -> dict[str, FeatureShare]:
+        return {f.name: f for f in self.features}
+
+
+def explained_shares(
+    feature_set: FeatureSet,
+    xi_r,
+    u_h,
+    deformation: Deformation,
+    index: int,
+    basis: np.ndarray | None = None,
+) -> PushShares:
+    """Every feature's share, sensitivity and activity for the push u_h at
+    waypoint `index` of xi_r (module doc). `basis` (dof, k) with orthonormal
+    columns; None is the joint space."""
+    xi_r = np.asarray(xi_r, dtype=float)
+    u_h = np.asarray(u_h, dtype=float)
+    dof = feature_set.robot.dof
+    if u_h.shape != (dof,):
+        raise ShapeError(f"u_h: expected shape ({dof},), got {u_h.shape}")
+    if not np.all(np.isfinite(u_h)):
+        from .errors import NonFiniteError
+
+        raise NonFiniteError("u_h: contains a non-finite value (NaN or infinity)")
+    b = np.eye(dof) if basis is None else np.asarray(basis, dtype=float)
+    if b.ndim != 2 or b.shape[0] != dof or b.shape[1] < 1:
+        raise ShapeError(f"basis: expected shape ({dof}, k), got {b.shape}")
+    xi_h = deformation.apply(xi_r, u_h, index)
+    w = np.asarray(deformation.shape(index))
+    moved = w != 0.0
+    jac = np.asarray(feature_set.jacobian(xi_h)).reshape(len(feature_set), len(w), dof)
+    g = np.einsum("mtd,t->md", jac, w) @ b  # (M, k): d Phi / d y at y_H
+    y = b.T @ u_h
+    u2 = float(u_h @ u_h)
+    y2 = float(y @ y)
+    phi_r = np.asarray(feature_set.phi(xi_r))
+    phi_h = np.asarray(feature_set.phi(xi_h))
+    vals = np.maximum(
+        np.asarray(feature_set.waypoint_values(xi_r))[moved],
+        np.asarray(feature_set.waypoint_values(xi_h))[moved],
+    )
+    activity = vals.max(axis=0) if vals.size else np.zeros(len(feature_set))
+    out = []
+    for i, name in enumerate(feature_set.names):
+        gn2 = float(g[i] @ g[i])
+        share = float((g[i] @ y) ** 2 / (gn2 * y2)) if gn2 > 0.0 and y2 > 0.0 else 0.0
+        out.append(
+            FeatureShare(
+                name=name,
+                share=min(max(share, 0.0), 1.0),
+                sensitivity=float(np.sqrt(gn2)),
+                activity=float(activity[i]),
+                change=float(phi_h[i] - phi_r[i]),
+            )
+        )
+    return PushShares(
+        features=out,
+        push_norm=float(np.sqrt(u2)),
+        in_span=y2 / u2 if u2 > 0.0 else 0.0,
+        k=int(b.shape[1]),
+    )
