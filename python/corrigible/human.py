@@ -116,6 +116,7 @@ class SimulatedHuman:
         rationality: Optional[float] = None,
         push: str = "force",
         rng: Optional[np.random.Generator] = None,
+        one_feature_at_a_time: bool = False,
     ) -> None:
         if not isinstance(feature_set, FeatureSet):
             raise TypeError(f"feature_set: expected a FeatureSet, got {type(feature_set).__name__}")
@@ -127,6 +128,7 @@ class SimulatedHuman:
         if push not in ("force", "torque"):
             raise ParameterError(f"push: must be 'force' or 'torque', got {push!r}")
         self.push = push
+        self.one_feature_at_a_time = bool(one_feature_at_a_time)
         if rng is not None and not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
         self.rng = np.random.default_rng(0) if rng is None else rng
@@ -193,6 +195,14 @@ class SimulatedHuman:
                 best, best_gap = i, gap
         return best
 
+    def feature_at(self, xi, deformation: Deformation, index: int) -> str:
+        """The feature a one-feature-at-a-time human corrects for at `index`
+        (the paper's Assumption 1): the one with the largest weighted cost on
+        the waypoints the push moves."""
+        w = np.abs(np.asarray(deformation.shape(index)))
+        cost = w @ self.feature_set.waypoint_values(_trajectory(xi, self.dof)) * self.theta
+        return self.names[int(np.argmax(cost))]
+
     def _basis(self, q: np.ndarray) -> Optional[np.ndarray]:
         if self.push == "torque":
             return None
@@ -223,7 +233,9 @@ class SimulatedHuman:
 
         ``index`` defaults to :meth:`choose_index`. ``features`` restricts the
         correction to those features (one feature at a time, Assumption 1 of
-        the paper): only their weights count in the objective. With
+        the paper): only their weights count in the objective. A human made
+        with ``one_feature_at_a_time`` picks :meth:`feature_at` when
+        ``features`` is None. With
         ``rationality`` set, the push is a Laplace-approximation sample around
         the optimum (module doc). Raises ConvergenceError when the solve does
         not converge, unless ``check=False`` (then the push is the solver's
@@ -237,6 +249,8 @@ class SimulatedHuman:
             raise ParameterError(
                 f"index: {index} is beyond the deformation's last index {deformation.last_index}"
             )
+        if features is None and self.one_feature_at_a_time:
+            features = [self.feature_at(xi, deformation, index)]
         theta = self._theta_for(features)
         basis = self._basis(xi[index])
         c = human_correction(

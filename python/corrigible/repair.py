@@ -440,6 +440,8 @@ class Outcome:
     info: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
+        if self.verdict is None:  # a hook that does not diagnose (the plain update)
+            return {"decision": self.decision, "gamma": self.gamma}
         return {
             "decision": self.decision,
             "ambiguous": self.verdict.ambiguous,

@@ -127,6 +127,7 @@ def make_human(scenario: Scenario, robot: Robot, rng: np.random.Generator):
         rationality=scenario.human_rationality,
         push=scenario.human_push,
         rng=rng,
+        one_feature_at_a_time=scenario.one_feature_at_a_time,
     )
 
 

@@ -1,0 +1,206 @@
+"""The methods compared on every scene, run on the same scene with the same
+human (the same random stream, so the first push is the same push).
+
+* ``plain``: the update of eq. 5 for every push (Gamma = 1), no diagnosis.
+* ``beta_adaptive``: Algorithm 1 alone: Gamma = P(E = 1 | beta-hat) from the
+  prior-art relevance densities, no repair.
+* ``always_learn``: FERL's answer to every unexplained push: learn a new
+  feature (unexplained by the explained share, so the trigger is as good as
+  the repair's; it never considers that an object moved).
+* ``paper_beta``: Algorithm 2 as the paper states it: after a low beta-hat,
+  beta_Delta per feature on IK-shifted trajectories, against the relevance
+  densities (corrigible.repair.Repairer).
+* ``repair``: this project's diagnosis: every hypothesis scored by the
+  explained share on every push (corrigible.repair.Diagnoser).
+* ``oracle``: a robot with the human's true features at the true positions,
+  learning the weights with the plain update; regret is measured against it.
+
+Missing features are taught by :class:`corrigible.repair.ExactTeacher` (the
+human's own feature) unless ``teacher="ferl"``: the evaluation measures the
+diagnosis, not how well 20 traces teach a network.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+METHODS = ("plain", "beta_adaptive", "always_learn", "paper_beta", "repair", "oracle")
+#: Methods whose verdicts are scored.
+DIAGNOSING = ("always_learn", "paper_beta", "repair")
+
+
+class _Plain:
+    """Diagnoser-shaped hook for the plain update: every push fully trusted."""
+
+    def __call__(self, learner, xi_r, u_h, index, history=()):
+        from ..repair import Outcome
+
+        return Outcome("n/a", None, learner.feature_set, learner.theta.copy(), 1.0)
+
+
+def _teacher(kind: str, human, robot, scenario):
+    from ..repair import ExactTeacher, Teacher
+
+    if kind == "exact":
+        return ExactTeacher(human)
+    if kind == "ferl":
+        return Teacher(human, robot, inputs=tuple(scenario.learner_inputs))
+    raise ValueError(f"teacher: must be 'exact' or 'ferl', got {kind!r}")
+
+
+def _oracle_learner(scenario, robot, learner):
+    """The human's features at the true positions, the robot's weights where it
+    has the feature (a copy gets its original's), 0 for the others."""
+    from ..loop import Learner
+    from ..scenario import build_features
+
+    names = [f.name for f in scenario.features]
+    fs = build_features(scenario, names, "test", robot)
+    theta = []
+    for n in names:
+        base = n[: -len("_copy")] if n.endswith("_copy") else n
+        theta.append(float(scenario.learner_theta.get(base, 0.0)))
+    return Learner(
+        fs,
+        theta,
+        learner.deformation,
+        alpha=learner.alpha,
+        effort=learner.effort,
+        smoothness=learner.smoothness,
+    )
+
+
+def verdict_of(method: str, record) -> dict | None:
+    """The first push' verdict as {decision, object, feature}, or None."""
+    e = record.extra
+    if method in ("repair", "always_learn"):
+        v = e.get("verdict")
+        if v is None:
+            return None
+        best = v.get("best") or {}
+        obj = best.get("object")
+        if obj is not None and obj.startswith("unnamed@"):
+            obj = best.get("source")
+        return {
+            "decision": v["decision"],
+            "object": obj,
+            "feature": best.get("feature"),
+            "ambiguous": bool(v.get("ambiguous")),
+            "outcome": e.get("decision"),
+        }
+    if method == "paper_beta":
+        d = e.get("decision")
+        if d is None:
+            return None
+        diag = e.get("diagnosis") or {}
+        tied = (e.get("realigned") or []) + [a.split("@")[0] for a in e.get("added") or []]
+        kind = diag.get("kind") or ""
+        obj = kind.split(":", 1)[1] if kind.startswith("new:") else diag.get("moved_object")
+        return {
+            "decision": d,
+            "object": obj if d == "misaligned" else None,
+            "feature": tied[0] if (d == "misaligned" and tied) else None,
+            "ambiguous": False,
+            "outcome": d,
+        }
+    return None
+
+
+def is_right(verdict: dict | None, label: dict) -> bool | None:
+    """Right decision; for misaligned also the right object and feature; for
+    aligned the right feature when the method names one."""
+    if verdict is None:
+        return None
+    if verdict["decision"] != label["decision"]:
+        return False
+    if label["decision"] == "misaligned":
+        return verdict["object"] == label["object"] and verdict["feature"] == label["feature"]
+    if label["decision"] == "aligned" and verdict.get("feature") is not None:
+        return verdict["feature"] == label["feature"]
+    return True
+
+
+def run_method(method: str, spec, *, teacher: str = "exact", model=None) -> dict:
+    """One method on one generated scene (a SceneSpec): its verdict on the
+    first push, the final plan's true cost, growth and time."""
+    from .. import runner
+    from .._core import Robot
+    from ..loop import algorithm1
+    from ..repair import Diagnoser, Repairer
+    from ..scenario import endpoints
+
+    sc = spec.scenario()
+    robot = Robot.from_urdf(sc.urdf, sc.ee_link)
+    start, goal = endpoints(sc, robot)
+    learner = runner.make_learner(sc, robot)
+    human = runner.make_human(sc, robot, np.random.default_rng(sc.seed))
+    kw: dict = {}
+    if method == "plain":
+        kw["diagnoser"] = _Plain()
+    elif method == "oracle":
+        learner = _oracle_learner(sc, robot, learner)
+        kw["diagnoser"] = _Plain()
+    elif method == "repair":
+        kw["diagnoser"] = Diagnoser(
+            sc.positions("test"),
+            model=model,
+            push=sc.human_push,
+            teacher=_teacher(teacher, human, robot, sc),
+        )
+    elif method == "always_learn":
+        # Sees no objects elsewhere: its only answers are "aligned" and "learn".
+        d = Diagnoser({}, model=model, push=sc.human_push)
+        d.teacher = _teacher(teacher, human, robot, sc)
+        kw["diagnoser"] = d
+    elif method == "paper_beta":
+        from ..repair import AlignmentPolicy
+
+        kw["on_low_confidence"] = Repairer(
+            sc.positions("test"),
+            policy=AlignmentPolicy(**sc.policy),
+            teacher=_teacher(teacher, human, robot, sc),
+        )
+    elif method != "beta_adaptive":
+        raise ValueError(f"method: unknown '{method}' (known: {', '.join(METHODS)})")
+    n0 = len(learner.feature_set)
+    t0 = time.perf_counter()
+    result = algorithm1(learner, human, start, goal, sc.waypoints, sc.corrections, **kw)
+    seconds = time.perf_counter() - t0
+    recs = result.corrections
+    verdict = verdict_of(method, recs[0]) if recs else None
+    sizes = [len(r.theta_after) for r in recs]
+    queries = sum(1 for r in recs if r.extra.get("learned"))
+    return {
+        "verdict": verdict,
+        "right": is_right(verdict, spec.label),
+        "true_cost_initial": float(result.true_cost_before),
+        "true_cost_final": float(result.true_cost_after),
+        "features_added": len(learner.feature_set) - n0,
+        "queries": queries,
+        "features_per_correction": sizes,
+        "n_corrections": len(recs),
+        "first_push_norm": float(recs[0].u_h_norm) if recs else None,
+        "later_decisions": [r.extra.get("decision") for r in recs[1:]],
+        "seconds_per_correction": seconds / max(len(recs), 1),
+        "error": None,
+    }
+
+
+def run_scene(spec, methods=METHODS, *, teacher: str = "exact", model=None) -> dict:
+    """Every method on one scene, with regret against the oracle."""
+    from ..errors import Error
+
+    out = {}
+    for m in methods:
+        try:
+            out[m] = run_method(m, spec, teacher=teacher, model=model)
+        except (Error, ValueError, RuntimeError) as e:  # a failure is a result, not a crash
+            out[m] = {"error": f"{type(e).__name__}: {e}", "verdict": None, "right": None}
+    oracle = out.get("oracle", {}).get("true_cost_final")
+    for r in out.values():
+        c = r.get("true_cost_final")
+        r["regret"] = None if (oracle is None or c is None) else (c - oracle) / max(oracle, 1e-9)
+    first = next((r["first_push_norm"] for r in out.values() if r.get("first_push_norm")), None)
+    return {"scene": {**spec.meta(), "push_norm": first}, "methods": out}
