@@ -29,7 +29,9 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(scope="module")
 def runs():
-    return {n: run_scenario(load(n), simulate=False, repair=True) for n in SCENARIOS}
+    return {
+        n: run_scenario(load(n), simulate=False, repair=True, diagnosis="beta") for n in SCENARIOS
+    }
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ def runs():
     out = {}
     for name in CASES:
         scenario = dataclasses.replace(load(name), learner_model="learned")
-        out[name] = run_scenario(scenario, simulate=False, repair=True)
+        out[name] = run_scenario(scenario, simulate=False, repair=True, diagnosis="beta")
     return out
 
 

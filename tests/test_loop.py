@@ -89,7 +89,10 @@ def test_vase_is_explained_the_weight_rises_and_the_true_cost_drops(runs, simula
     assert c.true_cost_after == pytest.approx(r.true_cost_after)
     assert c.plan_status == "converged"
     assert r.extra["scenario"] == {
-        "name": s.name, "source": s.source, "simulated": simulate, "moved": []
+        "name": s.name,
+        "source": s.source,
+        "simulated": simulate,
+        "moved": [],
     }
     assert not np.array_equal(r.xi_after, r.xi_before)
 
@@ -195,14 +198,12 @@ def test_detect_a_push_the_features_explain_exactly(vase_world, index, seed):
 @pytest.mark.parametrize("effort, k", [(None, None), (0.3, 3.0)])
 def test_detect_a_push_orthogonal_to_every_feature_gradient(vase_world, size, effort, k):
     base, xi = vase_world
-    learner = Learner(
-        base.feature_set, base.theta, base.deformation, effort=effort or 1.0, k=k
-    )
+    learner = Learner(base.feature_set, base.theta, base.deformation, effort=effort or 1.0, k=k)
     fs, deform, index = learner.feature_set, learner.deformation, 8
     # d Phi / d u at this index: sum_t shape_t * d Phi / d q_t, (M, dof).
     jac = fs.jacobian(xi).reshape(len(fs), xi.shape[0], xi.shape[1])
     grad = np.einsum("t,mtj->mj", deform.shape(index), jac)
-    null = np.linalg.svd(grad)[2][len(fs):]  # rows orthogonal to every gradient
+    null = np.linalg.svd(grad)[2][len(fs) :]  # rows orthogonal to every gradient
     u_h = null.T @ np.random.default_rng(3).normal(size=null.shape[0])
     u_h *= size / np.linalg.norm(u_h)
     assert np.abs(grad @ u_h).max() < 1e-12
@@ -387,7 +388,7 @@ def test_cli_run_without_simulation_matches_the_library(runs):
     p = corrigible_cli("run", "vase", "--json", "--no-sim")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    _, r = runs("vase", False)
+    r = run_scenario(load("vase"), simulate=False, repair=True)  # what `run` does by default
     assert out["final"]["true_cost_after"] == pytest.approx(r.true_cost_after)
     assert out["corrections"][0]["beta"] == pytest.approx(r.corrections[0].beta)
 
@@ -397,7 +398,12 @@ def test_cli_lists_the_bundled_scenarios():
     assert p.returncode == 0, p.stderr
     names = [line.split()[0] for line in p.stdout.splitlines() if line.strip()]
     assert names == [
-        "between", "laptop_moved", "missing_feature", "new_object", "unknown_identity", "vase"
+        "between",
+        "laptop_moved",
+        "missing_feature",
+        "new_object",
+        "unknown_identity",
+        "vase",
     ]
 
 

@@ -13,7 +13,7 @@ def first(result):
 
 
 def test_a_moved_object_realigns_the_laptop_feature_only():
-    r = run_scenario(load("laptop_moved"), simulate=False, repair=True)
+    r = run_scenario(load("laptop_moved"), simulate=False, repair=True, diagnosis="beta")
     c = first(r)
     x = c.extra
     assert x["decision"] == "misaligned"
@@ -26,13 +26,13 @@ def test_a_moved_object_realigns_the_laptop_feature_only():
 
 
 def test_a_correction_near_an_object_that_did_not_move_is_aligned():
-    c = first(run_scenario(load("vase"), simulate=False, repair=True))
+    c = first(run_scenario(load("vase"), simulate=False, repair=True, diagnosis="beta"))
     assert c.extra["decision"] == "aligned"
     assert "diagnosis" not in c.extra
 
 
 def test_a_new_object_gets_a_shifted_copy_of_the_feature_it_behaves_like():
-    r = run_scenario(load("new_object"), simulate=False, repair=True)
+    r = run_scenario(load("new_object"), simulate=False, repair=True, diagnosis="beta")
     x = first(r).extra
     assert x["decision"] == "misaligned"
     assert x["added"] == ["laptop@phone"]
@@ -44,7 +44,9 @@ def test_a_new_object_gets_a_shifted_copy_of_the_feature_it_behaves_like():
 
 
 def test_object_uncertainty_infers_which_object_moved():
-    x = first(run_scenario(load("unknown_identity"), simulate=False, repair=True)).extra
+    x = first(
+        run_scenario(load("unknown_identity"), simulate=False, repair=True, diagnosis="beta")
+    ).extra
     pairings = {p["object"]: p["p"] for p in x["diagnosis"]["pairings"]}
     assert set(pairings) == {"laptop", "vase"}
     assert pytest.approx(sum(pairings.values())) == 1.0
@@ -54,7 +56,7 @@ def test_object_uncertainty_infers_which_object_moved():
 
 
 def test_a_multi_object_feature_loses_weight_when_its_relation_is_gone():
-    r = run_scenario(load("between"), simulate=False, repair=True)
+    r = run_scenario(load("between"), simulate=False, repair=True, diagnosis="beta")
     c = first(r)
     assert c.extra["decision"] == "aligned"
     assert c.theta_after["gap"] < c.theta_before["gap"]
@@ -63,8 +65,11 @@ def test_a_multi_object_feature_loses_weight_when_its_relation_is_gone():
 def test_a_strict_policy_refuses_to_tie_features_it_is_less_sure_of():
     # The same diagnosis, judged at P(E=1 | beta) >= 0.999999: nothing is tied.
     strict = AlignmentPolicy(risk="strict", strict_threshold=0.999999)
-    x = first(run_scenario(load("laptop_moved"), simulate=False, repair=True,
-                           policy=strict)).extra
+    x = first(
+        run_scenario(
+            load("laptop_moved"), simulate=False, repair=True, diagnosis="beta", policy=strict
+        )
+    ).extra
     assert x["realigned"] == []
     assert all(not f["explains"] for f in x["diagnosis"]["features"])
 
@@ -73,8 +78,11 @@ def test_max_tied_caps_how_many_features_move_with_an_object():
     text = load("laptop_moved").raw
     assert text  # parsed scenario keeps its TOML data
     policy = AlignmentPolicy(max_tied=1, threshold=1e-9)  # every feature "explains"
-    x = first(run_scenario(load("laptop_moved"), simulate=False, repair=True,
-                           policy=policy)).extra
+    x = first(
+        run_scenario(
+            load("laptop_moved"), simulate=False, repair=True, diagnosis="beta", policy=policy
+        )
+    ).extra
     assert len(x["realigned"]) == 1
 
 

@@ -41,6 +41,8 @@ def _run(args: argparse.Namespace) -> int:
     from .scenario import load
 
     scenario = load(args.scenario)
+    if args.model is not None:
+        scenario = dataclasses.replace(scenario, learner_model=args.model)
     say = _progress(args.json)
     if say:
         say(
@@ -54,6 +56,7 @@ def _run(args: argparse.Namespace) -> int:
         repair=not args.no_repair,
         progress=say,
         relevance=_relevance(args),
+        diagnosis=args.diagnosis,
     )
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
@@ -87,6 +90,9 @@ def _demo(args: argparse.Namespace) -> int:
                 repair=True,
                 progress=say,
                 relevance=_relevance(args),
+                # The paper's procedure and its table (beta_Delta per feature);
+                # `corrigible run` decides by the explained share instead.
+                diagnosis="beta",
             ),
         )
     figures = _demo_figures(results, args.out, say)
@@ -173,6 +179,47 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import run_sweep
+
+    model = None
+    if args.threshold is not None or args.min_activity is not None:
+        from .diagnosis import ShareModel
+
+        base = ShareModel()
+        model = {
+            **base.to_json(),
+            **({"threshold": args.threshold} if args.threshold is not None else {}),
+            **({"min_activity": args.min_activity} if args.min_activity is not None else {}),
+        }
+    try:
+        summary = run_sweep(
+            args.out,
+            families=args.families.split(",") if args.families else None,
+            n=args.n,
+            methods=args.methods.split(",") if args.methods else None,
+            split=args.split,
+            preset=args.preset,
+            workers=args.workers,
+            ray=args.ray,
+            teacher=args.teacher,
+            model=model,
+            quiet=args.quiet,
+            command="corrigible " + " ".join(sys.argv[1:]),
+        )
+    except ValueError as e:
+        print(f"corrigible: error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary, indent=1, sort_keys=True))
+    else:
+        overall = summary.get("overall", {})
+        for m, cell in sorted(overall.items()):
+            if cell and cell.get("right_share") is not None:
+                print(f"{m:<14} right verdicts {cell['right_share']:.1%} of {cell['verdicts']}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="corrigible",
@@ -201,6 +248,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     run.add_argument(
         "--calibration", metavar="FILE", help="use the P(beta | E) fitted by `corrigible calibrate`"
+    )
+    run.add_argument(
+        "--diagnosis",
+        choices=("share", "beta"),
+        default="share",
+        help="Algorithm 2's decision: the explained share, on every push (default; does not "
+        "depend on the push' size) or the paper's beta-hat / beta_Delta after a low beta-hat",
+    )
+    run.add_argument(
+        "--model",
+        choices=("learned", "frozen"),
+        default=None,
+        help="the robot's features: learned from traces in training or frozen analytic "
+        "copies (default: the scenario's)",
     )
     run.set_defaults(func=_run)
     demo = sub.add_parser("demo", help="the paper's experiment on the bundled scenarios (headless)")
@@ -243,6 +304,43 @@ def main(argv: list[str] | None = None) -> int:
         help="source of irrelevant corrections (see corrigible.calibrate)",
     )
     cal.set_defaults(func=_calibrate)
+    ev = sub.add_parser(
+        "evaluate",
+        help="the methods measured over generated scenes (report, plots, JSON in --out)",
+    )
+    ev.add_argument("--out", required=True, metavar="DIR", help="output folder (resumable)")
+    ev.add_argument(
+        "--preset",
+        choices=("tiny", "small", "full"),
+        default="small",
+        help="tiny: 2 scenes per family, 3 methods (CI); small: 25 per family (a few minutes); "
+        "full: 250 per family (the benchmark)",
+    )
+    ev.add_argument("--families", help="comma-separated (default: all: aligned,moved,...)")
+    ev.add_argument("--n", type=int, help="scenes per family (default: the preset's)")
+    ev.add_argument("--methods", help="comma-separated (default: the preset's; oracle always)")
+    ev.add_argument(
+        "--split",
+        choices=("dev", "test"),
+        default="dev",
+        help="dev seeds (constants may be chosen on them) or the disjoint test seeds",
+    )
+    ev.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    ev.add_argument(
+        "--ray", metavar="ADDR", help="run on a Ray cluster: 'auto', an address, or 'local'"
+    )
+    ev.add_argument(
+        "--teacher",
+        choices=("exact", "ferl"),
+        default="exact",
+        help="who teaches a missing feature: the human's exact feature (default, measures "
+        "the diagnosis) or FERL from traces (slow)",
+    )
+    ev.add_argument("--threshold", type=float, help="the ShareModel threshold (default 0.8)")
+    ev.add_argument("--min-activity", type=float, help="the ShareModel activity floor")
+    ev.add_argument("--json", action="store_true", help="print the summary as JSON")
+    ev.add_argument("--quiet", action="store_true", help="no progress output")
+    ev.set_defaults(func=_evaluate)
     args = parser.parse_args(argv)
     from .errors import Error
 

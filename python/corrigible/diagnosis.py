@@ -14,15 +14,17 @@ Hypotheses, scored with the same measure (:mod:`corrigible.explain`):
 * ``missing``: none of them does.
 
 A hypothesis *explains* the push when its feature is touched by the push
-(activity >= ``min_activity``) and the push lies along its gradient (share >=
-the :class:`ShareModel` threshold). Among explaining hypotheses the one with the
-largest sensitivity wins: every hypothesis about feature i carries the human's
-one weight theta_i, and a rational push has size theta_i * sensitivity /
-(2 lambda), so the steepest explanation needs the least weight; a stale feature
-whose far tail happens to point the push's way loses to its realigned copy.
-When the runner-up is within ``ambiguity_ratio`` of the winner (and is a
-different hypothesis) the verdict says ``ambiguous``: the robot acts on the
-winner but reports that it could be asked.
+(activity >= ``min_activity``) and the push lies along its descent direction
+(share >= the :class:`ShareModel` threshold). The explaining hypothesis with
+the largest share wins (a rational push about the feature has share 1). Shares
+within ``tie`` of each other are told apart by sensitivity: every hypothesis
+about feature i carries the human's one weight theta_i, and a rational push has
+size theta_i * sensitivity / (2 lambda), so the steepest explanation needs the
+least weight. A feature that explains the push both as it is and following an
+object the robot sees elsewhere is taken to follow the object: a stale feature
+must not gain weight from a push its realigned copy explains. When another
+hypothesis is within the tie, the verdict says ``ambiguous``: the robot acts on
+the winner and reports that it could ask.
 
 Nothing here depends on the push's size, on the human's effort lambda or on the
 units of u: shares are cosines, activities are feature values in [0, 1], and
@@ -51,16 +53,20 @@ class ShareModel:
     ``corrigible calibrate`` fits both from labelled simulated pushes.
     """
 
-    threshold: float = 0.8
-    width: float = 0.05
+    #: Chosen on the dev seeds of `corrigible evaluate` (0.8-0.95 tried; see the
+    #: README's known limits): a lower one lets other features' gradients
+    #: explain pushes by chance, a higher one rejects noisy humans' pushes.
+    threshold: float = 0.9
+    width: float = 0.02
     #: A feature whose largest value on the moved waypoints is below this is
-    #: untouched by the push (features are in [0, 1]).
-    min_activity: float = 0.01
-    #: Runner-up within this factor of the winner's sensitivity: ambiguous.
-    ambiguity_ratio: float = 1.5
+    #: untouched by the push (features are in [0, 1]); dev: 0, 1e-3, 3e-3, 1e-2 tried.
+    min_activity: float = 1e-3
+    #: Explanations whose shares are within `tie` of the best are told apart by
+    #: sensitivity, and the verdict is ambiguous when they are different hypotheses.
+    tie: float = 0.01
 
     def __post_init__(self):
-        for name in ("threshold", "width", "min_activity", "ambiguity_ratio"):
+        for name in ("threshold", "width", "min_activity", "tie"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ParameterError(f"{name}: must be a finite number, got {v!r}")
@@ -70,8 +76,8 @@ class ShareModel:
             raise ParameterError(f"width: must be > 0, got {self.width}")
         if not 0.0 <= self.min_activity < 1.0:
             raise ParameterError(f"min_activity: must be in [0, 1), got {self.min_activity}")
-        if self.ambiguity_ratio < 1.0:
-            raise ParameterError(f"ambiguity_ratio: must be >= 1, got {self.ambiguity_ratio}")
+        if not 0.0 <= self.tie < 1.0:
+            raise ParameterError(f"tie: must be in [0, 1), got {self.tie}")
 
     def p_explained(self, share: float) -> float:
         z = (share - self.threshold) / self.width
@@ -164,6 +170,42 @@ class Verdict:
         }
 
 
+def _pick(explaining: list[Hypothesis], tie: float):
+    """(winner, runner-up, ambiguous) among the explaining hypotheses (module doc)."""
+    if not explaining:
+        return None, None, False
+    top = max(h.score.share for h in explaining)
+    near = [h for h in explaining if h.score.share >= top - tie]
+    # Within the tie, the steepest (the least weight needed); as-is first on exact ties.
+    near.sort(key=lambda h: (-h.score.sensitivity, h.kind != "as-is"))
+    best = near[0]
+    if best.kind == "as-is":
+        # The robot sees its objects move: a feature that explains the push as it
+        # is and as following a moved object is taken to follow the object.
+        moved = [h for h in explaining if h.feature == best.feature and h.kind != "as-is"]
+        if moved:
+            best = max(moved, key=lambda h: h.score.share)
+    others = [
+        h for h in near if (h.kind, h.object, h.feature) != (best.kind, best.object, best.feature)
+    ]
+    others = [h for h in others if not (h.feature == best.feature and h.kind == "as-is")]
+    runner = others[0] if others else None
+    return best, runner, runner is not None
+
+
+def hypothesis_set(feature_set: FeatureSet, candidates: list[Candidate]):
+    """One FeatureSet holding every hypothesis' feature: the robot's features as
+    they are, then each feature shifted for each candidate; and, per feature,
+    (robot feature name, kind, Candidate or None)."""
+    features = list(feature_set.features)
+    meta: list[tuple[str, str, Candidate | None]] = [(f.name, "as-is", None) for f in features]
+    for c in candidates:
+        for f in feature_set.features:
+            features.append(Feature.shifted(f"{f.name}@{c.object}/{c.source}", f, c.delta))
+            meta.append((f.name, c.kind, c))
+    return FeatureSet(feature_set.robot, features, feature_set.objects), meta
+
+
 def judge(
     feature_set: FeatureSet,
     xi_r,
@@ -176,13 +218,7 @@ def judge(
 ) -> Verdict:
     """Score every hypothesis (module doc) for the push u_h at `index` of xi_r
     and pick the verdict."""
-    features = list(feature_set.features)
-    meta: list[tuple[str, str, Candidate | None]] = [(f.name, "as-is", None) for f in features]
-    for c in candidates:
-        for f in feature_set.features:
-            features.append(Feature.shifted(f"{f.name}@{c.object}/{c.source}", f, c.delta))
-            meta.append((f.name, c.kind, c))
-    all_fs = FeatureSet(feature_set.robot, features, feature_set.objects)
+    all_fs, meta = hypothesis_set(feature_set, candidates)
     shares = explained_shares(all_fs, xi_r, u_h, deformation, index, basis)
     hyps = []
     for (name, kind, c), s in zip(meta, shares.features):
@@ -197,20 +233,7 @@ def judge(
                 explains=model.explains(s),
             )
         )
-    # Steepest explanation first; as-is before a shift on exact ties (no change
-    # to the representation without evidence for it).
-    ranked = sorted(
-        (h for h in hyps if h.explains),
-        key=lambda h: (-h.score.sensitivity, h.kind != "as-is"),
-    )
-    best = ranked[0] if ranked else None
-    runner = next((h for h in ranked[1:] if h.key != best.key), None) if best else None
-    ambiguous = bool(
-        best is not None
-        and runner is not None
-        and (runner.kind, runner.object) != (best.kind, best.object)
-        and runner.score.sensitivity * model.ambiguity_ratio >= best.score.sensitivity
-    )
+    best, runner, ambiguous = _pick([h for h in hyps if h.explains], model.tie)
     if best is None:
         decision = "missing"
     elif best.kind == "as-is":

@@ -6,7 +6,7 @@ the first factor is the push's size alone, so a gentle human is "understood"
 and a forceful one is not, whatever the features say. The decision here reads
 only the second part, the explained share, measured at first order:
 
-    share_i = cos^2(y_H, g_i),   g_i = B^T d Phi_i(xi_R + deform(B y)) / d y  at y = y_H,
+    share_i = max(0, cos(y_H, -g_i))^2,   g_i = B^T d Phi_i(xi_R + deform(B y)) / d y  at y = y_H,
 
 with B an orthonormal basis of the pushes the human can make (the span of
 J_v(q)^T for forces at the end effector, the joint space for torques) and y_H
@@ -15,6 +15,8 @@ feature i alone (the paper's Assumption 1) picks u_H minimising
 theta_i Phi_i + lambda ||u||^2, whose stationarity condition is exactly
 ``theta_i g_i + 2 lambda y_H = 0``: the push lies along the feature's gradient
 at the point it reached, so share_i = 1 for any theta_i, lambda and push size.
+Weights are costs (theta >= 0, as the update clips them), so a push that
+raises feature i cannot be explained by it: its share is 0, whatever the angle.
 It is also the paper's u* test to first order (rho = share when Phi_i is
 linear in u), without a solve that can fail to converge.
 
@@ -64,7 +66,8 @@ class FeatureShare:
     """One feature's account of one push (module doc)."""
 
     name: str
-    share: float  # cos^2 between the push and the feature's gradient, in [0, 1]
+    share: float  # cos^2 of the push and the feature's descent direction, 0 if it ascends
+    cosine: float  # the signed cosine (> 0: the push lowers the feature)
     sensitivity: float  # ||g||: change of Phi per unit of push (Nm)
     activity: float  # the feature's largest value on the moved waypoints, in [0, 1]
     change: float  # Phi(xi_H) - Phi(xi_R)
@@ -127,11 +130,14 @@ def explained_shares(
     out = []
     for i, name in enumerate(feature_set.names):
         gn2 = float(g[i] @ g[i])
-        share = float((g[i] @ y) ** 2 / (gn2 * y2)) if gn2 > 0.0 and y2 > 0.0 else 0.0
+        # cos > 0: the push lowers the feature, as a positive weight wants.
+        cos = float(-(g[i] @ y) / np.sqrt(gn2 * y2)) if gn2 > 0.0 and y2 > 0.0 else 0.0
+        cos = min(max(cos, -1.0), 1.0)
         out.append(
             FeatureShare(
                 name=name,
-                share=min(max(share, 0.0), 1.0),
+                share=max(cos, 0.0) ** 2,
+                cosine=cos,
                 sensitivity=float(np.sqrt(gn2)),
                 activity=float(activity[i]),
                 change=float(phi_h[i] - phi_r[i]),

@@ -280,7 +280,7 @@ def algorithm1(
             extra["beta_detected"] = d.beta
             extra.update(outcome.to_json())
             learner.feature_set, learner.theta = outcome.feature_set, outcome.theta
-            if outcome.decision in ("misaligned", "learned"):
+            if outcome.realigned or outcome.added or outcome.learned:
                 # Learner.detect itself: the paper's u* and beta-hat with the
                 # repaired features, for the record (not a second push).
                 d = Learner.detect(learner, xi, u_h, index)

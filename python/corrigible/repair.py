@@ -147,7 +147,9 @@ class Teacher:
         from ._core import raw_states, train_feature
 
         taught = self.feature_to_teach(xi_r, xi_h)
-        traces = self.human.feature_traces(taught, self.n_traces, self.n_steps, self.robot, xi_r[index])
+        traces = self.human.feature_traces(
+            taught, self.n_traces, self.n_steps, self.robot, xi_r[index]
+        )
         objects = learner.feature_set.objects
         states = [raw_states(self.robot, tr, objects) for tr in traces]
         feature, report = train_feature(
@@ -419,10 +421,11 @@ def _shifted_copy(fs, name: str, copy: str, delta):
 class Outcome:
     """What the diagnosis made of one push, for the loop to apply and record.
 
-    decision: "aligned", "misaligned", "missing" (no feature explains the push,
-    nothing learned), "learned" (a missing feature was learned and now explains
-    it) or "repair_failed" (a repair was tried and does not explain the push;
-    the representation is left as it was, `reason` says why).
+    decision: "aligned", "misaligned" (`realigned` or `added` say what was
+    repaired), "missing" (no feature explains the push; `learned` names the
+    feature learned for it, empty when nobody could teach) or "repair_failed"
+    (a repair was tried and does not explain the push; the representation is
+    left as it was, `reason` says why).
     gamma: the confidence the weight update uses (P(E = 1 | share) of the
     explanation after the repair; 0 when nothing explains the push).
     """
@@ -473,6 +476,9 @@ class Diagnoser:
     identities_known: False when the robot sees positions but not which object
         is which (the paper's object-uncertainty remark): every unexplained
         position is paired with every training object.
+    appearance: {object name: anything comparable, e.g. (shape, size)}: a new
+        object is paired only with training objects that look the same (the
+        paper's behaviour-invariant copies), when any does; None: with all.
     """
 
     def __init__(
@@ -482,6 +488,7 @@ class Diagnoser:
         push: str = "force",
         teacher=None,
         identities_known: bool = True,
+        appearance: dict | None = None,
     ):
         from .diagnosis import ShareModel
         from .explain import PUSH_KINDS
@@ -495,6 +502,7 @@ class Diagnoser:
         self.push = push
         self.teacher = teacher
         self.identities_known = identities_known
+        self.appearance = dict(appearance or {})
         self.learned_count = 0
         # Objects whose features are already realigned (or copied), by position.
         self.done: dict[str, np.ndarray] = {}
@@ -516,8 +524,8 @@ class Diagnoser:
             for name, pos in self.objects_now.items():
                 if name in trained or done(name, pos):
                     continue
-                for src, o_train in trained.items():
-                    out.append(Candidate(name, "new", src, o_train - pos, pos))
+                for src in self._lookalikes(name, trained):
+                    out.append(Candidate(name, "new", src, trained[src] - pos, pos))
             return out
         for pos in self.objects_now.values():
             if any(np.allclose(pos, t, atol=1e-6) for t in trained.values()):
@@ -533,16 +541,22 @@ class Diagnoser:
                 out.append(Candidate(key, kind, src, o_train - pos, pos))
         return out
 
+    def _lookalikes(self, name: str, trained: dict) -> list:
+        look = self.appearance.get(name)
+        same = [s for s in trained if look is not None and self.appearance.get(s) == look]
+        return same or list(trained)
+
     def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
         from ._core import Feature, realign
         from .diagnosis import judge
+        from .errors import Error
         from .explain import explained_shares, push_basis
 
         fs0, theta0 = learner.feature_set, np.asarray(learner.theta, float).copy()
         basis = push_basis(fs0.robot, xi_r[index], self.push)
         cands = self.candidates(fs0)
         v = judge(fs0, xi_r, u_h, learner.deformation, index, cands, self.model, basis)
-        out = Outcome(v.decision, v, fs0, theta0, 0.0)
+        out = Outcome(v.decision, v, fs0, theta0, 0.0, info={"threshold": self.model.threshold})
         best = v.best
         if v.decision == "aligned":
             out.gamma = self.model.gamma(best.score)
@@ -566,7 +580,11 @@ class Diagnoser:
         elif self.teacher is not None:
             xi_h = learner.deformation.apply(xi_r, u_h, index)
             name = f"learned_{self.learned_count + 1}"
-            feature, info = self.teacher.teach(learner, xi_r, xi_h, index, name)
+            try:
+                feature, info = self.teacher.teach(learner, xi_r, xi_h, index, name)
+            except Error as e:  # the teacher could not teach: say so, change nothing
+                out.decision, out.reason = "repair_failed", f"the teacher could not teach: {e}"
+                return out
             fs = with_feature(fs, feature, info.pop("objects", {}))
             theta = np.append(theta, 0.0)
             out.learned.append(name)
@@ -588,7 +606,6 @@ class Diagnoser:
             return out
         if out.learned:
             self.learned_count += 1
-            out.decision = "learned"
             theta[-1] = self._replay(learner, fs, theta[-1], history)
         elif mark is not None:
             self.done[mark[0]] = mark[1]
@@ -607,6 +624,7 @@ class Diagnoser:
             basis = push_basis(fs.robot, xi[index], self.push)
             s = explained_shares(fs, xi, u, learner.deformation, index, basis).features[i]
             change = float(fs.phi(xi_h)[i] - fs.phi(xi)[i])
-            weight = min(max(weight - learner.alpha * self.model.gamma(s) * change, 0.0),
-                         learner.theta_max)
+            weight = min(
+                max(weight - learner.alpha * self.model.gamma(s) * change, 0.0), learner.theta_max
+            )
         return weight

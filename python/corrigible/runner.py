@@ -131,6 +131,12 @@ def make_human(scenario: Scenario, robot: Robot, rng: np.random.Generator):
     )
 
 
+def appearance(scenario: Scenario) -> dict:
+    """{object: (shape, size)}: what the robot sees of each object, so a new
+    object can be paired with the training objects that look like it."""
+    return {o.name: (o.shape, tuple(round(float(v), 6) for v in o.size)) for o in scenario.objects}
+
+
 def make_scene(scenario: Scenario, gui: bool = False):
     """The PyBullet world with the objects where they stand now."""
     from .sim import Scene, SceneObject
@@ -200,6 +206,7 @@ def run_scenario(
                 push=scenario.human_push,
                 teacher=teacher,
                 identities_known=scenario.learner_identities == "known",
+                appearance=appearance(scenario),
             )
         elif policy is None:
             from .repair import AlignmentPolicy
@@ -417,6 +424,30 @@ def _diagnosis_lines(extra: dict) -> list[str]:
             )
         if diag.get("unreachable_waypoints"):
             out.append(f"  waypoints IK could not shift: {diag['unreachable_waypoints']}")
+    verdict = extra.get("verdict")
+    if verdict:
+        best = verdict.get("best")
+        out.append(
+            f"  explained share: {extra['share_detected']:.3f} as detected"
+            + (
+                f", {extra['share_repaired']:.3f} after the repair"
+                if extra.get("share_repaired") is not None
+                else ""
+            )
+            + f" (threshold {extra['threshold']}; pushes span {verdict['k']} dims)"
+        )
+        if best:
+            where = "as it is" if best["kind"] == "as-is" else f"following {best['object']}"
+            out.append(
+                f"  best explanation: {best['feature']} {where} (share {best['share']:.3f}, "
+                f"activity {best['activity']:.3g})" + ("  AMBIGUOUS" if extra["ambiguous"] else "")
+            )
+        if extra.get("reason"):
+            out.append(f"  repair failed: {extra['reason']}")
+        out.append(
+            f"  beta-hat (eq. 7): {extra['beta_detected']:.4g} detected, "
+            f"{extra['beta_repaired']:.4g} after the repair"
+        )
     if extra.get("realigned"):
         out.append(f"  realigned: {', '.join(extra['realigned'])}")
     if extra.get("learned"):

@@ -148,6 +148,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None) -> dict
             model=model,
             push=sc.human_push,
             teacher=_teacher(teacher, human, robot, sc),
+            appearance=runner.appearance(sc),
         )
     elif method == "always_learn":
         # Sees no objects elsewhere: its only answers are "aligned" and "learn".

@@ -66,8 +66,7 @@ def _pool_map(tasks: list[Task], workers: int, ray_address: str | None):
                 "--ray needs Ray: pip install 'corrigible[ray]' (or pip install ray)"
             ) from None
         if not ray.is_initialized():
-            ray.init(address=None if ray_address == "local" else ray_address,
-                     log_to_driver=False)
+            ray.init(address=None if ray_address == "local" else ray_address, log_to_driver=False)
         remote = ray.remote(_run_task)
         pending = [remote.remote(t) for t in tasks]
         while pending:
@@ -120,9 +119,10 @@ def run_sweep(
         raise ValueError(f"preset: unknown '{preset}' (known: {', '.join(PRESETS)})")
     if split not in SPLITS:
         raise ValueError(f"split: must be one of {tuple(SPLITS)}, got {split!r}")
-    bad = [f for f in families if f not in FAMILIES]
+    bad = [f for f in (families or ()) if f not in FAMILIES]
     if bad:
         raise ValueError(f"families: unknown {bad} (known: {', '.join(FAMILIES)})")
+    families = tuple(FAMILIES if families is None else families)
     n_default, m_default = PRESETS[preset]
     n = n_default if n is None else int(n)
     if n < 1:

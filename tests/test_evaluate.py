@@ -1,0 +1,148 @@
+"""`corrigible evaluate` end to end on the tiny preset: generated scenes are
+physically checked and disjoint between splits, results are bit-identical for
+a fixed seed (timings aside), a rerun resumes, and Ray gives the local answer."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import corrigible as cg
+import numpy as np
+import pytest
+from corrigible.evaluate import FAMILIES, generate, run_sweep
+from corrigible.evaluate.methods import is_right
+
+
+def _strip_times(r: dict) -> dict:
+    r = json.loads(json.dumps(r))
+    r.pop("seconds", None)
+    for m in r["methods"].values():
+        m.pop("seconds_per_correction", None)
+    return r
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_generated_scenes_are_physical_and_labelled(family):
+    for seed in range(3):
+        spec = generate(family, seed)
+        s = spec.scenario()  # parses and validates as a user's file would
+        robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
+        for o in s.objects:
+            # On the table: the centre at half the height, inside reach.
+            assert o.test[2] == pytest.approx(o.size[2] / 2, abs=1e-6)
+            assert 0.2 < np.linalg.norm(o.test[:2]) < 0.8
+        assert spec.label["decision"] in ("aligned", "misaligned", "missing")
+        if family == "moved":
+            moved = [o for o in s.objects if o.moved]
+            assert [o.name for o in moved] == [spec.label["object"]]
+            assert 0.1 - 1e-6 <= np.linalg.norm(moved[0].train - moved[0].test) <= 0.5 + 1e-6
+        if family == "missing":
+            assert spec.label["feature"] not in s.learner_features
+        assert robot.dof == 7
+        assert spec.params["first_push_norm"] > 0
+
+
+def test_generation_is_deterministic_and_splits_are_disjoint():
+    a, b = generate("moved", 3, "dev"), generate("moved", 3, "dev")
+    assert a.toml == b.toml and a.rejections == b.rejections
+    assert generate("moved", 3, "test").toml != a.toml
+    with pytest.raises(ValueError, match="split"):
+        generate("moved", 3, "train")
+    with pytest.raises(ValueError, match="family"):
+        generate("teleported", 3)
+
+
+def test_right_needs_the_object_and_feature_for_misaligned():
+    label = {"decision": "misaligned", "object": "obj0", "feature": "obj0"}
+    assert is_right({"decision": "misaligned", "object": "obj0", "feature": "obj0"}, label)
+    assert not is_right({"decision": "misaligned", "object": "obj1", "feature": "obj0"}, label)
+    assert not is_right({"decision": "aligned", "object": None, "feature": "obj0"}, label)
+    assert is_right(None, label) is None
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    summary = run_sweep(out, preset="tiny", workers=1, quiet=True)
+    return out, summary
+
+
+def test_tiny_preset_writes_the_report(tiny):
+    out, summary = tiny
+    for f in ("report.md", "summary.json", "regret.png", "confusion_repair.png"):
+        assert (out / f).exists(), f
+    assert "DEV" in (out / "report.md").read_text()
+    assert len(list((out / "scenes").glob("*.json"))) == 2 * len(FAMILIES)
+    assert summary["meta"]["split"] == "dev"
+    assert summary["overall"]["repair"]["verdicts"] == 2 * len(FAMILIES)
+
+
+def test_a_fixed_seed_gives_identical_results_and_a_rerun_resumes(tiny, tmp_path):
+    out, _ = tiny
+    again = tmp_path / "again"
+    run_sweep(again, preset="tiny", workers=2, quiet=True)  # other process count, same answer
+    for p in sorted((out / "scenes").glob("*.json")):
+        a = json.loads(p.read_text())
+        b = json.loads((again / "scenes" / p.name).read_text())
+        assert _strip_times(a) == _strip_times(b), p.name
+    # A rerun finds every scene done and computes nothing new.
+    stamp = {p.name: p.stat().st_mtime_ns for p in (again / "scenes").glob("*.json")}
+    run_sweep(again, preset="tiny", workers=1, quiet=True)
+    assert stamp == {p.name: p.stat().st_mtime_ns for p in (again / "scenes").glob("*.json")}
+
+
+def test_ray_gives_the_local_results(tiny, tmp_path):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'corrigible[ray]')")
+    out, _ = tiny
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run_sweep(tmp_path / "ray", preset="tiny", ray="local", quiet=True)
+    finally:
+        ray.shutdown()
+    for p in sorted((out / "scenes").glob("*.json")):
+        a = json.loads(p.read_text())
+        b = json.loads((tmp_path / "ray" / "scenes" / p.name).read_text())
+        assert _strip_times(a) == _strip_times(b), p.name
+
+
+def test_the_cli_runs_and_refuses_unknown_names(tmp_path):
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "corrigible",
+            "evaluate",
+            "--out",
+            str(tmp_path / "x"),
+            "--families",
+            "teleported",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 2 and "teleported" in p.stderr
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "corrigible",
+            "evaluate",
+            "--out",
+            str(tmp_path / "y"),
+            "--families",
+            "moved",
+            "--n",
+            "1",
+            "--methods",
+            "repair",
+            "--workers",
+            "1",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 0, p.stderr
+    assert "repair" in p.stdout and (tmp_path / "y" / "report.md").exists()

@@ -1,0 +1,207 @@
+"""The scale-free diagnosis (corrigible.diagnosis, corrigible.repair.Diagnoser):
+verdicts that do not follow the push' size, untouched features that explain
+nothing, checked repairs, and a moved object handled over several pushes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import corrigible as cg
+import numpy as np
+import pytest
+from corrigible import runner
+from corrigible import scenario as sc
+from corrigible.diagnosis import ShareModel
+from corrigible.evaluate.scenes import generate
+from corrigible.loop import Learner
+from corrigible.repair import Diagnoser, ExactTeacher
+
+EFFORTS = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)  # multiples of the scenario's human effort
+
+
+def first_push_verdict(s, effort_scale: float):
+    """(verdict, ||u_H||) for the first push of scenario s with the human's
+    effort scaled; the robot's features are the frozen analytic ones."""
+    s = dataclasses.replace(s, learner_model="frozen", human_effort=s.human_effort * effort_scale)
+    robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
+    start, goal = sc.endpoints(s, robot)
+    learner = runner.make_learner(s, robot)
+    human = runner.make_human(s, robot, np.random.default_rng(s.seed))
+    xi = learner.plan(start, goal, s.waypoints).xi
+    index = human.choose_index(xi, learner.deformation)
+    push = human.correct(xi, learner.deformation, index=index)
+    d = Diagnoser(s.positions("test"), push=s.human_push, appearance=runner.appearance(s))
+    out = d(learner, xi, push.u, index)
+    v = out.verdict
+    return (v.decision, None if v.best is None else v.best.key), float(np.linalg.norm(push.u))
+
+
+def assert_scale_free(s):
+    verdicts, norms = zip(*(first_push_verdict(s, e) for e in EFFORTS))
+    assert max(norms) / min(norms) >= 20, f"pushes span only {max(norms) / min(norms):.1f}x"
+    assert len(set(verdicts)) == 1, f"verdicts {verdicts} for pushes {np.round(norms, 3)} Nm"
+    return verdicts[0]
+
+
+@pytest.mark.parametrize(
+    "name, decision",
+    [
+        ("vase", "aligned"),
+        ("laptop_moved", "misaligned"),
+        ("missing_feature", "missing"),
+        ("new_object", "misaligned"),
+        ("unknown_identity", "misaligned"),
+    ],
+)
+def test_bundled_verdicts_do_not_depend_on_the_push_size(name, decision):
+    assert assert_scale_free(sc.load(name))[0] == decision
+
+
+def _rational_a1_seeds(family, k=2):
+    """The first k rational, one-feature-at-a-time dev scenes of a family
+    (picked by that rule, not by their outcome)."""
+    out, seed = [], 0
+    while len(out) < k:
+        spec = generate(family, seed)
+        if spec.human == "rational" and spec.assumption1:
+            out.append(seed)
+        seed += 1
+    return out
+
+
+@pytest.mark.parametrize(
+    "family",
+    [
+        "aligned",
+        "moved",
+        "new_object",
+        pytest.param(
+            "missing",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known limit: in missing dev seed 8 a robot feature explains the "
+                "pushes of 24 Nm and more (the big deformation reaches where its gradient "
+                "points the push's way); smaller pushes of the same human are 'missing'",
+            ),
+        ),
+    ],
+)
+def test_generated_verdicts_do_not_depend_on_the_push_size(family):
+    for seed in _rational_a1_seeds(family):
+        spec = generate(family, seed)
+        s = dataclasses.replace(spec.scenario(), human_rationality=None)
+        assert_scale_free(s)
+
+
+def test_a_push_that_changes_no_feature_is_never_aligned(panda, endpoints):
+    """Turning the wrist does not move the grasp point: the robot's features
+    are not changed, so they explain nothing, however small the push."""
+    fs = cg.FeatureSet(
+        panda,
+        [cg.features.Proximity("laptop", "laptop", 0.15)],
+        {"laptop": [0.5, 0.02, 0.22]},
+    )
+    learner = Learner(fs, [1.0], cg.Deformation(20, 0.05, window=5))
+    xi = np.linspace(*endpoints, 20)
+    for size in (0.01, 1.0, 50.0):
+        u = np.zeros(7)
+        u[6] = size
+        out = Diagnoser({"laptop": [0.5, 0.02, 0.22]}, push="torque")(learner, xi, u, 6)
+        assert out.decision == "missing"
+        assert out.gamma == 0.0
+
+
+def test_an_untouched_feature_is_never_tied_to_a_moved_object(panda, endpoints):
+    """The vase moved far from the path: its realigned feature is flat where the
+    push is, so it cannot explain the push even if its gradient points its way."""
+    objects = {"laptop": [0.5, 0.02, 0.22], "vase": [0.40, 0.28, 0.30]}
+    fs = cg.FeatureSet(
+        panda,
+        [
+            cg.features.Proximity("laptop", "laptop", 0.15),
+            cg.features.Proximity("vase", "vase", 0.1),
+        ],
+        objects,
+    )
+    learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
+    xi = np.linspace(*endpoints, 20)
+    human = cg.SimulatedHuman(fs, [3.0, 0.0], effort=0.01)
+    push = human.correct(xi, learner.deformation, index=6)
+    now = {"laptop": objects["laptop"], "vase": [-0.4, -0.6, 0.1]}  # far behind the robot
+    out = Diagnoser(now)(learner, xi, push.u, 6)
+    vase_moved = [h for h in out.verdict.hypotheses if h.feature == "vase" and h.kind == "moved"]
+    assert vase_moved and not any(h.explains for h in vase_moved)
+    assert out.decision == "aligned" and out.verdict.best.feature == "laptop"
+    assert out.realigned == []
+
+
+class WrongTeacher:
+    """Teaches the proximity to a point far behind the robot, whatever the push
+    was about."""
+
+    def teach(self, learner, xi_r, xi_h, index, name):
+        feature = cg.features.Proximity(name, "nowhere", 0.1)
+        return feature, {"taught_feature": "nowhere", "objects": {"nowhere": [-1.0, -1.0, 0.0]}}
+
+
+def test_a_repair_that_does_not_explain_the_push_is_reported_and_undone():
+    s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen")
+    r = runner.run_scenario(s, simulate=False, repair=True, teacher=WrongTeacher())
+    c = r.corrections[0]
+    assert c.extra["decision"] == "repair_failed"
+    assert "explains a share" in c.extra["reason"]
+    assert c.extra["learned"] == []
+    assert list(c.theta_after) == s.learner_features  # no feature was added
+    assert c.gamma == 0.0
+    assert c.theta_after == c.theta_before  # nothing explained, nothing learned
+
+
+def test_learning_a_feature_replays_only_the_new_weight():
+    """Two corrections, the first understood and the second needing a new
+    feature: the old weights after the second are those the first left plus
+    this push' own update, never the first push counted again."""
+    s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen", corrections=2)
+    r = runner.run_scenario(s, simulate=False, repair=True, teacher=None)
+    recs = r.corrections
+    for before, after in zip(recs, recs[1:]):
+        # Each record starts where the previous one ended.
+        assert {k: after.theta_before[k] for k in before.theta_after} == before.theta_after
+
+
+def test_a_moved_object_over_several_pushes():
+    """laptop_moved with three pushes: realigned at the first (the stale
+    laptop weight never grows), and the final plan within 5 % of the cost of a
+    robot whose laptop feature was learned at the true position."""
+    s = dataclasses.replace(sc.load("laptop_moved"), learner_model="frozen", corrections=3)
+    r = runner.run_scenario(s, simulate=False, repair=True)
+    first = r.corrections[0]
+    assert first.extra["decision"] == "misaligned"
+    assert first.extra["realigned"] == ["laptop"]
+    assert all(c.extra["decision"] in ("aligned", "misaligned") for c in r.corrections)
+    # The reference robot: the same, but trained where the laptop is now.
+    objects = [dataclasses.replace(o, train=o.test) for o in s.objects]
+    ref = runner.run_scenario(dataclasses.replace(s, objects=objects), simulate=False, repair=True)
+    assert ref.corrections[0].extra["decision"] == "aligned"
+    assert r.true_cost_after <= 1.05 * ref.true_cost_after
+    assert r.true_cost_after < 0.5 * r.true_cost_before
+
+
+def test_exact_teacher_learns_the_true_feature_and_it_explains_the_push():
+    s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen")
+    robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
+    human = runner.make_human(s, robot, np.random.default_rng(0))
+    r = runner.run_scenario(s, simulate=False, repair=True, teacher=ExactTeacher(human))
+    c = r.corrections[0]
+    assert c.extra["decision"] == "missing" and c.extra["learned"] == ["learned_1"]
+    assert c.extra["share_repaired"] > 0.99
+    assert c.extra["share_detected"] < 0.1
+    assert r.true_cost_after < 0.5 * r.true_cost_before
+
+
+def test_share_model_refuses_bad_constants():
+    for bad in ({"threshold": 1.5}, {"width": 0.0}, {"min_activity": -1}, {"tie": float("nan")}):
+        with pytest.raises(cg.errors.ParameterError):
+            ShareModel(**bad)
+    m = ShareModel()
+    assert m.p_explained(m.threshold) == pytest.approx(0.5)
+    assert m.p_explained(1.0) > 0.99 and m.p_explained(0.5) < 1e-6
