@@ -146,3 +146,31 @@ def test_the_cli_runs_and_refuses_unknown_names(tmp_path):
     )
     assert p.returncode == 0, p.stderr
     assert "repair" in p.stdout and (tmp_path / "y" / "report.md").exists()
+
+
+def test_the_logistic_fit_finds_the_midpoint_of_symmetric_classes():
+    from corrigible.evaluate.calibrate import fit_logistic
+
+    rng = np.random.default_rng(0)
+    pos = 0.9 + 0.05 * rng.standard_normal(400)
+    neg = 0.7 + 0.05 * rng.standard_normal(400)
+    t, w = fit_logistic(pos, neg)
+    assert t == pytest.approx(0.8, abs=0.01)
+    # Equal-variance Gaussians: the log-odds slope is (mu1 - mu0) / s^2 = 80.
+    assert 1 / w == pytest.approx(80, rel=0.2)
+    with pytest.raises(cg.errors.ParameterError):
+        fit_logistic([0.9], [0.1, 0.2])
+
+
+def test_share_model_files_round_trip_and_foreign_files_are_refused(tmp_path):
+    from corrigible.diagnosis import ShareModel
+    from corrigible.evaluate.calibrate import FORMAT, load_model, save
+
+    m = ShareModel(threshold=0.85, width=0.03)
+    save({"format": FORMAT, "version": 1, "model": m.to_json()}, tmp_path / "m.json")
+    assert load_model(tmp_path / "m.json") == m
+    (tmp_path / "bad.json").write_text('{"format": "something else"}')
+    with pytest.raises(cg.errors.ParameterError, match="not a"):
+        load_model(tmp_path / "bad.json")
+    with pytest.raises(cg.errors.ParameterError, match="cannot read"):
+        load_model(tmp_path / "missing.json")

@@ -57,6 +57,7 @@ def _run(args: argparse.Namespace) -> int:
         progress=say,
         relevance=_relevance(args),
         diagnosis=args.diagnosis,
+        model=_share_model(args),
     )
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
@@ -163,9 +164,36 @@ def _relevance(args: argparse.Namespace):
     return Calibration.load(args.calibration).relevance_model()
 
 
+def _share_model(args: argparse.Namespace):
+    """The ShareModel of `--share-model FILE`, or None (the built-in one)."""
+    if getattr(args, "share_model", None) is None:
+        return None
+    from .evaluate.calibrate import load_model
+
+    return load_model(args.share_model)
+
+
 def _calibrate(args: argparse.Namespace) -> int:
     from .calibrate import DEFAULT_SCENARIOS, calibrate, format_report
 
+    if args.share:
+        from .evaluate.calibrate import calibrate_share, save
+
+        print(
+            f"corrigible calibrate --share: the first pushes of {args.n} dev scenes per family",
+            file=sys.stderr,
+        )
+        doc = calibrate_share(args.n)
+        m = doc["model"]
+        print(
+            f"P(E = 1 | share): threshold {m['threshold']:.4f}, width {m['width']:.4f} "
+            f"({doc['samples']['positive']} explained and {doc['samples']['negative']} "
+            f"competing pushes; {doc['positive_below_threshold']:.1%} of the explained "
+            f"below it, {doc['negative_above_threshold']:.1%} of the competitors above)"
+        )
+        save(doc, args.out)
+        print(f"wrote {args.out}  (use it with run/evaluate --share-model {args.out})")
+        return 0
     names = args.scenarios or list(DEFAULT_SCENARIOS)
     print(
         f"corrigible calibrate: simulating {args.n} corrections per class on {', '.join(names)}",
@@ -183,10 +211,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import run_sweep
 
     model = None
-    if args.threshold is not None or args.min_activity is not None:
+    if args.threshold is not None or args.min_activity is not None or args.share_model:
         from .diagnosis import ShareModel
 
-        base = ShareModel()
+        base = _share_model(args) or ShareModel()
         model = {
             **base.to_json(),
             **({"threshold": args.threshold} if args.threshold is not None else {}),
@@ -204,6 +232,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             ray=args.ray,
             teacher=args.teacher,
             model=model,
+            features=args.features,
             quiet=args.quiet,
             command="corrigible " + " ".join(sys.argv[1:]),
         )
@@ -263,6 +292,11 @@ def main(argv: list[str] | None = None) -> int:
         help="the robot's features: learned from traces in training or frozen analytic "
         "copies (default: the scenario's)",
     )
+    run.add_argument(
+        "--share-model",
+        metavar="FILE",
+        help="the share model fitted by `corrigible calibrate --share` (default: built in)",
+    )
     run.set_defaults(func=_run)
     demo = sub.add_parser("demo", help="the paper's experiment on the bundled scenarios (headless)")
     demo.add_argument("--json", action="store_true", help="print one JSON object")
@@ -303,6 +337,12 @@ def main(argv: list[str] | None = None) -> int:
         default="auto",
         help="source of irrelevant corrections (see corrigible.calibrate)",
     )
+    cal.add_argument(
+        "--share",
+        action="store_true",
+        help="fit the share model P(E = 1 | share) of the default diagnosis instead, on the "
+        "dev seeds of the generated families (--n scenes per family)",
+    )
     cal.set_defaults(func=_calibrate)
     ev = sub.add_parser(
         "evaluate",
@@ -336,8 +376,16 @@ def main(argv: list[str] | None = None) -> int:
         help="who teaches a missing feature: the human's exact feature (default, measures "
         "the diagnosis) or FERL from traces (slow)",
     )
+    ev.add_argument(
+        "--features",
+        choices=("frozen", "learned"),
+        default="frozen",
+        help="the robot's features: frozen analytic copies at the training positions "
+        "(default) or learned from traces in the training layout (FERL; slower)",
+    )
     ev.add_argument("--threshold", type=float, help="the ShareModel threshold (default 0.8)")
     ev.add_argument("--min-activity", type=float, help="the ShareModel activity floor")
+    ev.add_argument("--share-model", metavar="FILE", help="from `corrigible calibrate --share`")
     ev.add_argument("--json", action="store_true", help="print the summary as JSON")
     ev.add_argument("--quiet", action="store_true", help="no progress output")
     ev.set_defaults(func=_evaluate)

@@ -18,6 +18,8 @@ import numpy as np
 from . import confidence_detail
 from . import features as F
 from ._core import Deformation, FeatureSet, Robot, optimal_correction, update_weights
+from .diagnosis import ShareModel
+from .explain import explained_shares, push_basis
 
 #: The scene: Panda moving a cup across the table, past a laptop and a vase.
 OBJECTS = {"laptop": [0.55, -0.15, 0.10], "vase": [0.48, 0.22, 0.25]}
@@ -46,6 +48,10 @@ class CaseResult:
     theta_before: dict
     theta_after: dict
     extra: dict = field(default_factory=dict)
+    #: The explained share (corrigible.explain) of the feature that explains the
+    #: push best, and its name: the scale-free reading of the same push.
+    share: float = 0.0
+    explained_by: str | None = None
 
 
 def build_scene():
@@ -82,6 +88,9 @@ def run_case(name: str, robot, xi_r, learner, deform, index: int, force) -> Case
             np.ones(len(learner)), phi_h, phi_r, alpha=ALPHA, beta=beta
         )
     names = learner.names
+    model = ShareModel()
+    shares = explained_shares(learner, xi_r, u_h, deform, index, push_basis(robot, xi_r[index]))
+    best = max(shares.features, key=lambda f: f.share if model.touched(f) else -1.0)
     return CaseResult(
         name=name,
         index=index,
@@ -96,6 +105,8 @@ def run_case(name: str, robot, xi_r, learner, deform, index: int, force) -> Case
         phi_h=dict(zip(names, map(float, phi_h))),
         theta_before=dict.fromkeys(names, 1.0),
         theta_after=dict(zip(names, map(float, theta_after))),
+        share=best.share if model.touched(best) else 0.0,
+        explained_by=best.name if model.explains(best) else None,
     )
 
 
@@ -144,6 +155,10 @@ def format_report(results: list[CaseResult]) -> str:
         )
         lines.append(f"  ||u_H|| = {r.u_h_norm:.4f}   ||u*|| = {r.u_star_norm:.4f}   u* {r.status}")
         lines.append(f"  beta-hat = {r.beta:.4g} ({r.beta_kind})   Gamma = {r.gamma:.4f}")
+        lines.append(
+            f"  explained share = {r.share:.3f}: "
+            + (f"explained by {r.explained_by}" if r.explained_by else "no feature explains it")
+        )
         lines.append(
             f"  {'feature':<8} {'Phi(xi_R)':>10} {'Phi(xi_H)':>10} {'theta':>7} -> {'theta':<7}"
         )

@@ -19,7 +19,13 @@ TRAINING_TRACE_STEPS = 40
 TRAINING_TRACE_END = 0.05
 
 
-def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10, seed: int = 0):
+def learn_training_features(
+    scenario: Scenario,
+    robot: Robot,
+    n_traces: int = 10,
+    seed: int = 0,
+    end_fraction: float = TRAINING_TRACE_END,
+):
     """The robot's features as FERL would have learned them in training: for
     each learner feature, traces from the simulated human in the training
     layout, and a network trained on them (`[learner] model = "learned"`).
@@ -49,7 +55,7 @@ def learn_training_features(scenario: Scenario, robot: Robot, n_traces: int = 10
             (start + goal) / 2,
             step=0.03,
             start="top",
-            end_fraction=TRAINING_TRACE_END,
+            end_fraction=end_fraction,
             wander=0.5,
         )
         states = [raw_states(robot, t, train) for t in traces]
@@ -89,11 +95,13 @@ def irl_weights(scenario: Scenario, robot: Robot, feature_set) -> np.ndarray:
     return np.maximum(result.theta, 0.0)
 
 
-def make_learner(scenario: Scenario, robot: Robot) -> Learner:
+def make_learner(scenario: Scenario, robot: Robot, trace_end: float | None = None) -> Learner:
     """The robot as it left training: the scenario's learner features, frozen at
     the objects' training positions, with the learner's weights."""
     if scenario.learner_model == "learned":
-        fs = learn_training_features(scenario, robot)
+        fs = learn_training_features(
+            scenario, robot, end_fraction=TRAINING_TRACE_END if trace_end is None else trace_end
+        )
     else:
         fs = build_features(scenario, scenario.learner_features, "train", robot)
     deform = Deformation(scenario.waypoints, scenario.mu, window=scenario.window)

@@ -122,9 +122,42 @@ def is_right(verdict: dict | None, label: dict) -> bool | None:
     return True
 
 
-def run_method(method: str, spec, *, teacher: str = "exact", model=None) -> dict:
+def base_learner(spec, features: str = "frozen", trace_end: float | None = None):
+    """The robot as it left training, built once per scene and shared by the
+    methods: its features frozen analytic copies or learned from traces (FERL)."""
+    import dataclasses
+
+    from .. import runner
+    from .._core import Robot
+
+    if features not in ("frozen", "learned"):
+        raise ValueError(f"features: must be 'frozen' or 'learned', got {features!r}")
+    sc = dataclasses.replace(spec.scenario(), learner_model=features)
+    robot = Robot.from_urdf(sc.urdf, sc.ee_link)
+    return runner.make_learner(sc, robot, trace_end=trace_end)
+
+
+def _fresh(template):
+    """A new Learner with the template's features and weights (nothing shared
+    that a method changes: feature sets are rebuilt, not edited, by repairs)."""
+    from ..loop import Learner
+
+    t = template
+    return Learner(
+        t.feature_set,
+        t.theta.copy(),
+        t.deformation,
+        alpha=t.alpha,
+        effort=t.effort,
+        smoothness=t.smoothness,
+        theta_max=t.theta_max,
+    )
+
+
+def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=None) -> dict:
     """One method on one generated scene (a SceneSpec): its verdict on the
-    first push, the final plan's true cost, growth and time."""
+    first push, the final plan's true cost, growth and time. `base` is the
+    robot from :func:`base_learner` (default: frozen features)."""
     from .. import runner
     from .._core import Robot
     from ..loop import algorithm1
@@ -134,7 +167,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None) -> dict
     sc = spec.scenario()
     robot = Robot.from_urdf(sc.urdf, sc.ee_link)
     start, goal = endpoints(sc, robot)
-    learner = runner.make_learner(sc, robot)
+    learner = _fresh(base if base is not None else base_learner(spec))
     human = runner.make_human(sc, robot, np.random.default_rng(sc.seed))
     kw: dict = {}
     if method == "plain":
@@ -189,14 +222,23 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None) -> dict
     }
 
 
-def run_scene(spec, methods=METHODS, *, teacher: str = "exact", model=None) -> dict:
+def run_scene(
+    spec,
+    methods=METHODS,
+    *,
+    teacher: str = "exact",
+    model=None,
+    features: str = "frozen",
+    trace_end: float | None = None,
+) -> dict:
     """Every method on one scene, with regret against the oracle."""
     from ..errors import Error
 
+    base = base_learner(spec, features, trace_end)
     out = {}
     for m in methods:
         try:
-            out[m] = run_method(m, spec, teacher=teacher, model=model)
+            out[m] = run_method(m, spec, teacher=teacher, model=model, base=base)
         except (Error, ValueError, RuntimeError) as e:  # a failure is a result, not a crash
             out[m] = {"error": f"{type(e).__name__}: {e}", "verdict": None, "right": None}
     oracle = out.get("oracle", {}).get("true_cost_final")

@@ -251,6 +251,9 @@ def _draw(family: str, rng: np.random.Generator, robot: str, noisy: bool, a1: bo
         "objects": objects,
         "features": features,
         "learner": {
+            # Learned features (--features learned) read where the cup is, not how
+            # it is turned (as the bundled scenarios say).
+            "inputs": ["position", "objects"],
             "features": learner_features,
             "theta": {n: robot_theta.get(n, 1.0) for n in learner_features},
         },

@@ -34,6 +34,17 @@ class Task:
     methods: tuple
     teacher: str
     model: dict | None
+    features: str = "frozen"
+    trace_end: float | None = None
+
+    def settings(self) -> dict:
+        """What a stored result must match to be reused by a rerun."""
+        return {
+            "teacher": self.teacher,
+            "model": self.model,
+            "features": self.features,
+            "trace_end": self.trace_end,
+        }
 
     @property
     def id(self) -> str:
@@ -48,8 +59,16 @@ def _run_task(task: Task) -> dict:
     t0 = time.perf_counter()
     spec = generate(task.family, task.seed, task.split)
     model = ShareModel(**task.model) if task.model else None
-    out = run_scene(spec, task.methods, teacher=task.teacher, model=model)
+    out = run_scene(
+        spec,
+        task.methods,
+        teacher=task.teacher,
+        model=model,
+        features=task.features,
+        trace_end=task.trace_end,
+    )
     out["scene"]["rejections"] = spec.rejections
+    out["settings"] = task.settings()
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -108,6 +127,8 @@ def run_sweep(
     teacher: str = "exact",
     model: dict | None = None,
     first_seed: int = 0,
+    features: str = "frozen",
+    trace_end: float | None = None,
     quiet: bool = False,
     command: str = "",
 ) -> dict:
@@ -138,7 +159,7 @@ def run_sweep(
     scenes = root / "scenes"
     scenes.mkdir(parents=True, exist_ok=True)
     tasks = [
-        Task(f, s, split, methods, teacher, model)
+        Task(f, s, split, methods, teacher, model, features, trace_end)
         for f in families
         for s in range(first_seed, first_seed + n)
     ]
@@ -148,7 +169,7 @@ def run_sweep(
         if p.exists():
             try:
                 r = json.loads(p.read_text())
-                if set(r["methods"]) >= set(methods):
+                if set(r["methods"]) >= set(methods) and r.get("settings") == t.settings():
                     results.append(r)
                     continue
             except (OSError, ValueError, KeyError):
@@ -186,6 +207,7 @@ def run_sweep(
         "workers": workers if not ray else f"ray {ray}",
         "command": command,
         "teacher": teacher,
+        "robot_features": features,
         "constants": (ShareModel(**model) if model else ShareModel()).to_json(),
     }
     summary = write_report(results, root, meta=meta)
