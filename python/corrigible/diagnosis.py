@@ -11,7 +11,9 @@ Hypotheses, scored with the same measure (:mod:`corrigible.explain`):
   another pose);
 * ``new``: feature i applies to a new object j as it did to training object
   j' (a behaviour-invariant copy, shifted by o_j' - o_j);
-* ``missing``: none of them does.
+* ``missing``: none of them does, or a feature the robot lacks but knows the
+  kind of (the proximity to an object it sees, the height: :func:`templates`)
+  explains the push better than its features as they are.
 
 A hypothesis *explains* the push when its feature is touched by the push
 (activity >= ``min_activity``) and the push lies along its descent direction
@@ -148,6 +150,9 @@ class Verdict:
     hypotheses: list[Hypothesis] = field(default_factory=list)
     push_norm: float = 0.0
     k: int = 0
+    #: For "missing": the missing feature of a known kind that explains the push
+    #: best (corrigible.diagnosis.templates), if any: what to ask the human about.
+    suggested: Hypothesis | None = None
 
     @property
     def share(self) -> float:
@@ -164,6 +169,7 @@ class Verdict:
             "ambiguous": self.ambiguous,
             "best": None if self.best is None else self.best.to_json(),
             "runner_up": None if self.runner_up is None else self.runner_up.to_json(),
+            "suggested": None if self.suggested is None else self.suggested.to_json(),
             "share": self.share,
             "k": self.k,
             "hypotheses": [h.to_json() for h in self.hypotheses],
@@ -193,17 +199,40 @@ def _pick(explaining: list[Hypothesis], tie: float):
     return best, runner, runner is not None
 
 
-def hypothesis_set(feature_set: FeatureSet, candidates: list[Candidate]):
+def templates(objects_now: dict, table_z: float = 0.0) -> list[tuple[str, Feature]]:
+    """Features the robot does not have but knows the kind of, as (name,
+    Feature reading objects named "now:<object>"): the proximity (in 3-D and in
+    the table plane) to every object it sees, and the height above the table.
+    Only their directions matter to the share (a proximity's gradient points
+    to the object's centre whatever its width), so one wide width serves."""
+    out = [("height", Feature.height("template:height", float(table_z), 1.0))]
+    for name in objects_now:
+        for planar in (False, True):
+            label = f"{'planar ' if planar else ''}proximity to {name}"
+            out.append((label, Feature.proximity(f"template:{label}", f"now:{name}", 0.3, planar)))
+    return out
+
+
+def hypothesis_set(
+    feature_set: FeatureSet, candidates: list[Candidate], objects_now: dict | None = None
+):
     """One FeatureSet holding every hypothesis' feature: the robot's features as
-    they are, then each feature shifted for each candidate; and, per feature,
-    (robot feature name, kind, Candidate or None)."""
+    they are, then each feature shifted for each candidate, then (with
+    `objects_now`) the :func:`templates` of missing features; and, per feature,
+    (name, kind, Candidate or None)."""
     features = list(feature_set.features)
     meta: list[tuple[str, str, Candidate | None]] = [(f.name, "as-is", None) for f in features]
     for c in candidates:
         for f in feature_set.features:
             features.append(Feature.shifted(f"{f.name}@{c.object}/{c.source}", f, c.delta))
             meta.append((f.name, c.kind, c))
-    return FeatureSet(feature_set.robot, features, feature_set.objects), meta
+    objects = dict(feature_set.objects)
+    if objects_now is not None:
+        objects.update({f"now:{k}": np.asarray(v, float) for k, v in objects_now.items()})
+        for label, f in templates(objects_now):
+            features.append(f)
+            meta.append((label, "missing", None))
+    return FeatureSet(feature_set.robot, features, objects), meta
 
 
 def judge(
@@ -215,10 +244,14 @@ def judge(
     candidates: list[Candidate],
     model: ShareModel,
     basis: np.ndarray | None = None,
+    objects_now: dict | None = None,
 ) -> Verdict:
     """Score every hypothesis (module doc) for the push u_h at `index` of xi_r
-    and pick the verdict."""
-    all_fs, meta = hypothesis_set(feature_set, candidates)
+    and pick the verdict. With `objects_now`, missing features of known kinds
+    (:func:`templates`) compete too: the push is "missing" when one of them
+    explains it better, by more than the tie, than the robot's features as
+    they are (a realigned feature keeps its verdict)."""
+    all_fs, meta = hypothesis_set(feature_set, candidates, objects_now)
     shares = explained_shares(all_fs, xi_r, u_h, deformation, index, basis)
     hyps = []
     for (name, kind, c), s in zip(meta, shares.features):
@@ -233,7 +266,21 @@ def judge(
                 explains=model.explains(s),
             )
         )
-    best, runner, ambiguous = _pick([h for h in hyps if h.explains], model.tie)
+    mine = [h for h in hyps if h.kind != "missing"]
+    best, runner, ambiguous = _pick([h for h in mine if h.explains], model.tie)
+    unknown = max(
+        (h for h in hyps if h.kind == "missing" and h.explains),
+        key=lambda h: h.score.share,
+        default=None,
+    )
+    # A missing feature of a known kind wins over a feature as the robot has it
+    # when it explains the push better by more than the tie; not over a feature
+    # that follows an object the robot saw move (perception backs that one).
+    if unknown is not None and (
+        best is None
+        or (best.kind == "as-is" and unknown.score.share > best.score.share + model.tie)
+    ):
+        best, runner, ambiguous = None, None, False
     if best is None:
         decision = "missing"
     elif best.kind == "as-is":
@@ -246,6 +293,7 @@ def judge(
         runner_up=runner,
         ambiguous=ambiguous,
         hypotheses=hyps,
+        suggested=unknown if decision == "missing" else None,
         push_norm=shares.push_norm,
         k=shares.k,
     )

@@ -479,6 +479,9 @@ class Diagnoser:
     appearance: {object name: anything comparable, e.g. (shape, size)}: a new
         object is paired only with training objects that look the same (the
         paper's behaviour-invariant copies), when any does; None: with all.
+    templates: let missing features of known kinds (the proximity to each
+        object seen, the height) compete with the robot's own
+        (corrigible.diagnosis.templates).
     """
 
     def __init__(
@@ -489,6 +492,7 @@ class Diagnoser:
         teacher=None,
         identities_known: bool = True,
         appearance: dict | None = None,
+        templates: bool = True,
     ):
         from .diagnosis import ShareModel
         from .explain import PUSH_KINDS
@@ -503,6 +507,7 @@ class Diagnoser:
         self.teacher = teacher
         self.identities_known = identities_known
         self.appearance = dict(appearance or {})
+        self.templates = templates
         self.learned_count = 0
         # Objects whose features are already realigned (or copied), by position.
         self.done: dict[str, np.ndarray] = {}
@@ -555,7 +560,17 @@ class Diagnoser:
         fs0, theta0 = learner.feature_set, np.asarray(learner.theta, float).copy()
         basis = push_basis(fs0.robot, xi_r[index], self.push)
         cands = self.candidates(fs0)
-        v = judge(fs0, xi_r, u_h, learner.deformation, index, cands, self.model, basis)
+        v = judge(
+            fs0,
+            xi_r,
+            u_h,
+            learner.deformation,
+            index,
+            cands,
+            self.model,
+            basis,
+            objects_now=self.objects_now if self.templates else None,
+        )
         out = Outcome(v.decision, v, fs0, theta0, 0.0, info={"threshold": self.model.threshold})
         best = v.best
         if v.decision == "aligned":
