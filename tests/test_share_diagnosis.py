@@ -75,15 +75,7 @@ def _rational_a1_seeds(family, k=2):
         "aligned",
         "moved",
         "new_object",
-        pytest.param(
-            "missing",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known limit: in missing dev seed 8 a robot feature explains the "
-                "pushes of 24 Nm and more (the big deformation reaches where its gradient "
-                "points the push's way); smaller pushes of the same human are 'missing'",
-            ),
-        ),
+        "missing",
     ],
 )
 def test_generated_verdicts_do_not_depend_on_the_push_size(family):
@@ -205,3 +197,38 @@ def test_share_model_refuses_bad_constants():
     m = ShareModel()
     assert m.p_explained(m.threshold) == pytest.approx(0.5)
     assert m.p_explained(1.0) > 0.99 and m.p_explained(0.5) < 1e-6
+
+
+def test_a_between_feature_realigned_for_one_object_moves_only_that_end(panda):
+    """The gap between laptop and vase, learned with the vase elsewhere: followed
+    to the vase's new place it equals the true gap feature there, on a path
+    through the new gap. Displacing the end effector instead (the black-box
+    form) moves both ends and does not."""
+    from corrigible.diagnosis import follow
+
+    laptop, vase_train, vase_now = [0.55, 0.0, 0.1], [0.30, -0.35, 0.1], [0.45, 0.35, 0.1]
+    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
+    robot_fs = cg.FeatureSet(panda, [gap], {"laptop": laptop, "vase": vase_train})
+    true_fs = cg.FeatureSet(panda, [gap], {"laptop": laptop, "vase": vase_now})
+    delta = np.subtract(vase_train, vase_now)
+    followed, reads_now = follow(gap, "gap", "vase", "now:vase", delta)
+    assert reads_now
+    fs = cg.FeatureSet(
+        panda, [followed], {"laptop": laptop, "vase": vase_train, "now:vase": vase_now}
+    )
+    shifted = cg.FeatureSet(
+        panda, [cg.Feature.shifted("gap", gap, delta)], {"laptop": laptop, "vase": vase_train}
+    )
+    down = np.diag([1.0, -1.0, -1.0])
+    seed = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    # Waypoints on the new gap.
+    pts = [np.add(laptop, t * np.subtract(vase_now, laptop)) for t in (0.2, 0.5, 0.8)]
+    qs, q = [], seed
+    for p in pts:
+        q = panda.ik(p, q, orientation=down)
+        qs.append(q)
+    xi = np.array(qs)
+    truth = true_fs.waypoint_values(xi)[:, 0]
+    assert truth.min() > 0.9  # the path really runs along the gap
+    assert np.allclose(fs.waypoint_values(xi)[:, 0], truth, atol=1e-12)
+    assert not np.allclose(shifted.waypoint_values(xi)[:, 0], truth, atol=0.1)

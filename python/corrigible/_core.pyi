@@ -202,6 +202,7 @@ def explain_push(
     feature_tolerance are the constraints; a solve from 0 that fails or ends longer than
     ||u_h|| is repeated from u_h. Returns (Correction, names of the features solved for --
     all of them, with u* = 0, when the push changed none -- Phi(xi_r) (M,), Phi(xi_h) (M,))."""
+
 def human_correction(
     feature_set: FeatureSet,
     theta: ArrayLike,
@@ -215,6 +216,7 @@ def human_correction(
     tolerance: float = 1e-9,
 ) -> HumanCorrection:
     """argmin_z theta^T Phi(xi + deform(B z, index)) + effort ||B z||^2 (B = basis or I)."""
+
 def confidence_detail(
     u_h: ArrayLike,
     u_star: ArrayLike,
@@ -274,6 +276,7 @@ def plan(
 ) -> Plan:
     """argmin theta . Phi(xi) + smoothness * sum ||q_{t+1} - q_t||^2,
     endpoints fixed, within joint limits."""
+
 def trajectory_cost(
     feature_set: FeatureSet, theta: ArrayLike, xi: ArrayLike, smoothness: float = 1.0
 ) -> tuple[float, float, float]:
@@ -352,6 +355,7 @@ def diagnose(
 ) -> Diagnosis:
     """Per feature (one at a time), u*_Delta = argmin ||u||^2 s.t.
     Phi_i(xi_R + delta + deform(u)) = Phi_i(xi_H + delta), and beta_Delta."""
+
 def realign(
     feature_set: FeatureSet, features: Sequence[str], object: str, new_position: ArrayLike
 ) -> FeatureSet:
@@ -381,6 +385,7 @@ def train_feature(
     state read, of "position", "rotation", "objects" (None: all); unread parts and
     coordinates constant over the traces get zero weights. progress(epoch, loss) is
     called after every epoch (epoch from 1)."""
+
 def raw_states(robot: Robot, qs: ArrayLike, objects: dict[str, ArrayLike] | None = None) -> F64:
     """(N, D) task states [p_ee, R_ee row-major, objects in dict order] of qs (N, dof)."""
 
@@ -403,6 +408,7 @@ def batch_optimal_correction(
     tolerance: float = 1e-10,
 ) -> list[Correction]:
     """optimal_correction of every item: xi_bases (N, T, dof), targets (N, |S|), indices (N,)."""
+
 def batch_detect(
     feature_set: FeatureSet,
     xi_r: ArrayLike,
@@ -418,6 +424,7 @@ def batch_detect(
     """Per push (xi_r (N, T, dof), u_h (N, dof), indices (N,)): u* by explain_push and
     beta-hat, as Learner.detect does it. Returns (betas (N,), u_star_norms (N,), u*
     statuses); beta is 0.0 where u* did not converge."""
+
 def batch_diagnose(
     feature_set: FeatureSet,
     xi_r: ArrayLike,

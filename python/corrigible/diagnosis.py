@@ -112,6 +112,11 @@ class Candidate:
     delta: np.ndarray  # o_train(source) - o_now(object)
     position: np.ndarray  # o_now(object)
 
+    @property
+    def alias(self) -> str:
+        """The name a realigned feature reads the object's new position by."""
+        return f"now:{self.object}"
+
 
 @dataclass
 class Hypothesis:
@@ -156,11 +161,13 @@ class Verdict:
 
     @property
     def share(self) -> float:
-        """The winner's explained share (the best share of any touched feature
-        when nothing explains the push)."""
+        """The winner's explained share (when nothing the robot has explains the
+        push, the best share of any of its touched hypotheses)."""
         if self.best is not None:
             return self.best.score.share
-        touched = [h.score.share for h in self.hypotheses if h.score.activity > 0]
+        touched = [
+            h.score.share for h in self.hypotheses if h.kind != "missing" and h.score.activity > 0
+        ]
         return max(touched, default=0.0)
 
     def to_json(self) -> dict:
@@ -213,26 +220,53 @@ def templates(objects_now: dict, table_z: float = 0.0) -> list[tuple[str, Featur
     return out
 
 
-def hypothesis_set(
+def follow(feature: Feature, name: str, source: str, alias: str, delta) -> tuple[Feature, bool]:
+    """`feature` as it would be if it followed object `source` to where the
+    object `alias` names (eq. 14, phi~(R, o~) = phi(R, o - Delta)), and whether
+    it reads `alias`. A `between` feature that names `source` reads it at
+    `alias` instead, its other end staying where it is (realigned for one
+    object, it moves only that end); any other feature is evaluated with the
+    end effector displaced by Delta = o_train - o_now, the paper's form for a
+    black box, which for a proximity to `source` is the same function."""
+    from .persist import feature_from_dict
+
+    d = feature.to_dict()
+    if d["kind"] == "between" and source in d.get("objects", ()):
+        objs = [alias if o == source else o for o in d["objects"]]
+        return feature_from_dict({**d, "name": name, "objects": objs}), True
+    return Feature.shifted(name, feature, np.asarray(delta, float)), False
+
+
+def hypothesis_sets(
     feature_set: FeatureSet, candidates: list[Candidate], objects_now: dict | None = None
 ):
-    """One FeatureSet holding every hypothesis' feature: the robot's features as
-    they are, then each feature shifted for each candidate, then (with
-    `objects_now`) the :func:`templates` of missing features; and, per feature,
-    (name, kind, Candidate or None)."""
-    features = list(feature_set.features)
-    meta: list[tuple[str, str, Candidate | None]] = [(f.name, "as-is", None) for f in features]
+    """Every hypothesis' feature, in one or two FeatureSets: [(FeatureSet,
+    meta)], meta per feature (name, kind, Candidate or None). The first holds
+    the robot's features as they are and each shifted for each candidate, with
+    the robot's own objects (its learned features read exactly those). The
+    second, when needed, holds what reads objects where they are now: realigned
+    multi-object features and (with `objects_now`) the :func:`templates`."""
+    own = list(feature_set.features)
+    own_meta: list = [(f.name, "as-is", None) for f in own]
+    now, now_meta = [], []
+    objects_now_named: dict = {}
     for c in candidates:
         for f in feature_set.features:
-            features.append(Feature.shifted(f"{f.name}@{c.object}/{c.source}", f, c.delta))
-            meta.append((f.name, c.kind, c))
-    objects = dict(feature_set.objects)
+            g, reads_now = follow(f, f"{f.name}@{c.object}/{c.source}", c.source, c.alias, c.delta)
+            (now if reads_now else own).append(g)
+            (now_meta if reads_now else own_meta).append((f.name, c.kind, c))
+            if reads_now:
+                objects_now_named[c.alias] = np.asarray(c.position, float)
     if objects_now is not None:
-        objects.update({f"now:{k}": np.asarray(v, float) for k, v in objects_now.items()})
+        objects_now_named.update({f"now:{k}": np.asarray(v, float) for k, v in objects_now.items()})
         for label, f in templates(objects_now):
-            features.append(f)
-            meta.append((label, "missing", None))
-    return FeatureSet(feature_set.robot, features, objects), meta
+            now.append(f)
+            now_meta.append((label, "missing", None))
+    out = [(FeatureSet(feature_set.robot, own, feature_set.objects), own_meta)]
+    if now:
+        objects = {**feature_set.objects, **objects_now_named}
+        out.append((FeatureSet(feature_set.robot, now, objects), now_meta))
+    return out
 
 
 def judge(
@@ -251,8 +285,14 @@ def judge(
     (:func:`templates`) compete too: the push is "missing" when one of them
     explains it better, by more than the tie, than the robot's features as
     they are (a realigned feature keeps its verdict)."""
-    all_fs, meta = hypothesis_set(feature_set, candidates, objects_now)
-    shares = explained_shares(all_fs, xi_r, u_h, deformation, index, basis)
+    hyps = []
+    for fs, meta in hypothesis_sets(feature_set, candidates, objects_now):
+        shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
+        hyps += _hypotheses(meta, shares, model)
+    return _verdict(hyps, model, shares)
+
+
+def _hypotheses(meta, shares, model) -> list:
     hyps = []
     for (name, kind, c), s in zip(meta, shares.features):
         hyps.append(
@@ -266,6 +306,10 @@ def judge(
                 explains=model.explains(s),
             )
         )
+    return hyps
+
+
+def _verdict(hyps, model, shares) -> Verdict:
     mine = [h for h in hyps if h.kind != "missing"]
     best, runner, ambiguous = _pick([h for h in mine if h.explains], model.tie)
     unknown = max(

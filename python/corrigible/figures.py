@@ -42,9 +42,7 @@ def _matplotlib():
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as e:  # pragma: no cover - matplotlib is a dependency
-        raise ImportError(
-            "corrigible.figures needs matplotlib: pip install matplotlib"
-        ) from e
+        raise ImportError("corrigible.figures needs matplotlib: pip install matplotlib") from e
     return Figure, FigureCanvasAgg
 
 

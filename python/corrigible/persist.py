@@ -67,8 +67,11 @@ def _payload(learner: Learner, urdf: str, ee_link: str) -> dict:
         "smoothness": learner.smoothness,
         "theta_max": None if np.isinf(learner.theta_max) else learner.theta_max,
         "feature_tolerance": learner.feature_tolerance,
-        "relevance": {"relevant": list(rel.relevant), "irrelevant": list(rel.irrelevant),
-                      "prior_relevant": rel.prior_relevant},
+        "relevance": {
+            "relevant": list(rel.relevant),
+            "irrelevant": list(rel.irrelevant),
+            "prior_relevant": rel.prior_relevant,
+        },
     }
 
 
@@ -76,8 +79,12 @@ def save(learner: Learner, path: str | os.PathLike, *, urdf: str, ee_link: str) 
     """Write `learner` to `path` (atomically: a temporary file is renamed)."""
     payload = _payload(learner, urdf, ee_link)
     body = json.dumps(payload, sort_keys=True)
-    doc = {"format": FORMAT, "version": VERSION,
-           "sha256": hashlib.sha256(body.encode()).hexdigest(), "payload": payload}
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "sha256": hashlib.sha256(body.encode()).hexdigest(),
+        "payload": payload,
+    }
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1))
@@ -98,23 +105,30 @@ def load(path: str | os.PathLike) -> Learner:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ParameterError(f"'{path}' is not a corrigible learner file")
     if doc.get("version") != VERSION:
-        raise ParameterError(f"'{path}': version {doc.get('version')!r}, this corrigible reads "
-                             f"version {VERSION}")
+        raise ParameterError(
+            f"'{path}': version {doc.get('version')!r}, this corrigible reads version {VERSION}"
+        )
     payload = doc.get("payload")
     body = json.dumps(payload, sort_keys=True)
     if hashlib.sha256(body.encode()).hexdigest() != doc.get("sha256"):
         raise ParameterError(f"'{path}': checksum mismatch (the file was altered or corrupted)")
     try:
         robot = Robot.from_urdf(payload["robot"]["urdf"], payload["robot"]["ee_link"])
-        fs = FeatureSet(robot, [feature_from_dict(f) for f in payload["features"]],
-                        payload["objects"])
+        fs = FeatureSet(
+            robot, [feature_from_dict(f) for f in payload["features"]], payload["objects"]
+        )
         d = payload["deformation"]
         rel = payload["relevance"]
         learner = Learner(
-            fs, payload["theta"], Deformation(d["n_waypoints"], d["mu"], window=d["window"]),
-            alpha=payload["alpha"], effort=payload["effort"], k=payload["k"],
-            relevance=RelevanceModel(tuple(rel["relevant"]), tuple(rel["irrelevant"]),
-                                     rel["prior_relevant"]),
+            fs,
+            payload["theta"],
+            Deformation(d["n_waypoints"], d["mu"], window=d["window"]),
+            alpha=payload["alpha"],
+            effort=payload["effort"],
+            k=payload["k"],
+            relevance=RelevanceModel(
+                tuple(rel["relevant"]), tuple(rel["irrelevant"]), rel["prior_relevant"]
+            ),
             smoothness=payload["smoothness"],
             theta_max=float("inf") if payload["theta_max"] is None else payload["theta_max"],
             feature_tolerance=payload["feature_tolerance"],

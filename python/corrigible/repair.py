@@ -387,6 +387,14 @@ class Repairer:
         context["extra"].update(info)
 
 
+def _reads_every_object(feature) -> bool:
+    """A learned feature (possibly shifted) reads the whole task state."""
+    d = feature.to_dict()
+    while d["kind"] == "shifted":
+        d = d["inner"]
+    return d["kind"] == "learned"
+
+
 def with_feature(fs, feature, objects: dict | None = None):
     """`fs` with `feature` appended and, if given, objects it did not have."""
     if not objects:
@@ -552,8 +560,8 @@ class Diagnoser:
         return same or list(trained)
 
     def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
-        from ._core import Feature, realign
-        from .diagnosis import judge
+        from ._core import Feature, FeatureSet
+        from .diagnosis import follow, judge
         from .errors import Error
         from .explain import explained_shares, push_basis
 
@@ -579,18 +587,30 @@ class Diagnoser:
         fs, theta = fs0, theta0.copy()
         if v.decision == "misaligned":
             cand = next(c for c in cands if c.object == best.object and c.source == best.source)
+            inner = fs.features[fs.names.index(best.feature)]
             if best.kind == "moved":
-                fs = realign(fs, [best.feature], cand.source, list(cand.position))
-                out.realigned.append(best.feature)
+                # Realigned in place (eq. 14): same name, same weight.
                 name = best.feature
+                new, reads_now = follow(inner, name, cand.source, cand.alias, cand.delta)
+                feats = [new if f.name == name else f for f in fs.features]
+                out.realigned.append(name)
             else:
-                # A behaviour-invariant copy for the new object (phi_{M+1}), or
-                # a moved object whose identity the robot could not see.
-                inner = fs.features[fs.names.index(best.feature)]
+                # A behaviour-invariant copy for the new object (phi_{M+1}).
                 name = f"{best.feature}@{best.object}"
-                fs = fs.with_feature(Feature.shifted(name, inner, cand.delta))
+                new, reads_now = follow(inner, name, cand.source, cand.alias, cand.delta)
+                feats = [*fs.features, new]
                 theta = np.append(theta, theta[fs0.names.index(best.feature)])
                 out.added.append(name)
+            objects = dict(fs.objects)
+            if reads_now:
+                if any(_reads_every_object(f) for f in fs.features):
+                    # A learned feature reads every object: adding one would
+                    # change its input. Fall back to the black-box shift.
+                    new = Feature.shifted(name, inner, cand.delta)
+                    feats = [new if f.name == name else f for f in feats]
+                else:
+                    objects[cand.alias] = np.asarray(cand.position, float)
+            fs = FeatureSet(fs.robot, feats, objects)
             mark = (best.object, cand.position)
         elif self.teacher is not None:
             xi_h = learner.deformation.apply(xi_r, u_h, index)

@@ -405,6 +405,7 @@ def parse(text: str, source: str = "<string>") -> Scenario:
     demonstrations = learner.get(
         "demonstrations", int, 5, check=lambda v: None if v >= 1 else "must be >= 1"
     )
+
     def known_parts(v):
         if not v or any(x not in STATE_PARTS for x in v):
             return f"must name one or more of {', '.join(STATE_PARTS)} (got {v!r})"
