@@ -208,7 +208,6 @@ def test_a_between_feature_realigned_for_one_object_moves_only_that_end(panda):
 
     laptop, vase_train, vase_now = [0.55, 0.0, 0.1], [0.30, -0.35, 0.1], [0.45, 0.35, 0.1]
     gap = cg.features.Between("gap", "laptop", "vase", 0.08)
-    robot_fs = cg.FeatureSet(panda, [gap], {"laptop": laptop, "vase": vase_train})
     true_fs = cg.FeatureSet(panda, [gap], {"laptop": laptop, "vase": vase_now})
     delta = np.subtract(vase_train, vase_now)
     followed, reads_now = follow(gap, "gap", "vase", "now:vase", delta)
