@@ -182,6 +182,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
             push=sc.human_push,
             teacher=_teacher(teacher, human, robot, sc),
             appearance=runner.appearance(sc),
+            identities_known=sc.learner_identities == "known",
         )
     elif method == "always_learn":
         # Sees no objects elsewhere: its only answers are "aligned" and "learn".
@@ -195,12 +196,24 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
             sc.positions("test"),
             policy=AlignmentPolicy(**sc.policy),
             teacher=_teacher(teacher, human, robot, sc),
+            identities_known=sc.learner_identities == "known",
         )
     elif method != "beta_adaptive":
         raise ValueError(f"method: unknown '{method}' (known: {', '.join(METHODS)})")
+    scene = runner.make_scene(sc) if spec.sensed else None
+    if scene is not None:
+
+        def execute(xi, push):
+            return scene.execute(xi, push=(push.index, push.force, runner.PUSH_SECONDS)).u_h
+
+        kw["execute"] = execute
     n0 = len(learner.feature_set)
     t0 = time.perf_counter()
-    result = algorithm1(learner, human, start, goal, sc.waypoints, sc.corrections, **kw)
+    try:
+        result = algorithm1(learner, human, start, goal, sc.waypoints, sc.corrections, **kw)
+    finally:
+        if scene is not None:
+            scene.close()
     seconds = time.perf_counter() - t0
     recs = result.corrections
     verdict = verdict_of(method, recs[0]) if recs else None

@@ -82,6 +82,8 @@ def aggregate(results: list[dict]) -> dict:
     )
     humans = _ordered({_human(r["scene"]) for r in results}, HUMAN_ORDER)
     a1 = _ordered({_assumption1(r["scene"]) for r in results}, ("true", "false"))
+    sensed = _ordered({_sensed(r["scene"]) for r in results}, ("exact", "sensed"))
+    robots = sorted({_str(r["scene"].get("robot")) for r in results})
     return {
         "n_results": len(results),
         "methods": methods,
@@ -93,6 +95,7 @@ def aggregate(results: list[dict]) -> dict:
             "robot": _count(_str(r["scene"].get("robot")) for r in results),
             "human": _count(_human(r["scene"]) for r in results),
             "assumption1": _count(_assumption1(r["scene"]) for r in results),
+            "pushes": _count(_sensed(r["scene"]) for r in results),
             "label": _count(_label_decision(r["scene"]) for r in results),
             "push_bin": _count(_push_bin(r["scene"]) for r in results),
         },
@@ -109,6 +112,8 @@ def aggregate(results: list[dict]) -> dict:
         "by_push": cells(_push_bin, push_groups, _verdict_cell, diagnosing),
         "by_human": cells(_human, humans, _verdict_cell, diagnosing),
         "by_assumption1": cells(_assumption1, a1, _verdict_cell, diagnosing),
+        "by_pushes": cells(_sensed, sensed, _verdict_cell, diagnosing),
+        "by_robot": cells(lambda s: _str(s.get("robot")), robots, _verdict_cell, diagnosing),
         "confusion": {m: _confusion([(s, e) for s, mm, e in ok if mm == m]) for m in diagnosing},
         "growth": {m: _growth([e for _, mm, e in ok if mm == m]) for m in methods},
         "errors": {
@@ -247,6 +252,10 @@ def _human(scene: dict) -> str:
 def _assumption1(scene: dict) -> str:
     a = scene.get("assumption1")
     return UNKNOWN if a is None else ("true" if a else "false")
+
+
+def _sensed(scene: dict) -> str:
+    return "sensed" if scene.get("sensed") else "exact"
 
 
 def _label_decision(scene: dict) -> str:
@@ -399,7 +408,7 @@ def _run_section(agg: dict, meta: dict) -> list[str]:
         "push_bin": agg["push_bins"]["labels"],
     }
     lines += ["Scenes by:", ""]
-    for k in ("family", "human", "robot", "assumption1", "label", "push_bin"):
+    for k in ("family", "human", "robot", "assumption1", "pushes", "label", "push_bin"):
         counts = agg["counts"][k]
         ordered = {g: counts[g] for g in _ordered(set(counts), order.get(k, ()))}
         lines.append(f"- {k}: {_inline_counts(ordered)}")
@@ -496,6 +505,13 @@ def _accuracy_sections(agg: dict) -> list[str]:
             "by_assumption1",
             list(agg["by_assumption1"]),
         ),
+        (
+            "## Verdict accuracy by pushes (exact, or sensed in PyBullet)",
+            "pushes",
+            "by_pushes",
+            list(agg["by_pushes"]),
+        ),
+        ("## Verdict accuracy by robot", "robot", "by_robot", list(agg["by_robot"])),
     ]
     lines = []
     for title, key_name, key, groups in parts:

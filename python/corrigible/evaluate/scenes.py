@@ -24,6 +24,12 @@ Families (label: decision, object, feature):
   the path; the original is still where it was.
 * ``missing``: the human cares about the height above the table, or the
   proximity to an object the robot has no feature for.
+* ``unknown_identity``: as ``moved``, but the robot sees positions, not which
+  object is which (the paper's object-uncertainty remark).
+
+Each scene has 1-10 corrections; one in ten is sensed in PyBullet (the push
+applied as a force to the simulated arm and u_H read from its joint torques)
+instead of handed over exactly.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FAMILIES = ("aligned", "moved", "new_object", "missing")
+FAMILIES = ("aligned", "moved", "new_object", "missing", "unknown_identity")
 
 #: Seeds: `dev` seeds are the ones constants may be chosen on; `test` seeds
 #: are disjoint and only reported on.
@@ -61,6 +67,7 @@ class SceneSpec:
     n_corrections: int
     label: dict  # {"decision", "object", "feature"}
     toml: str
+    sensed: bool = False  # pushes sensed in PyBullet (True) or exact
     rejections: dict = field(default_factory=dict)  # reason -> count
     params: dict = field(default_factory=dict)
 
@@ -79,6 +86,7 @@ class SceneSpec:
             "human": self.human,
             "assumption1": self.assumption1,
             "n_corrections": self.n_corrections,
+            "sensed": self.sensed,
             "label": self.label,
             "params": self.params,
         }
@@ -171,7 +179,7 @@ def _draw(family: str, rng: np.random.Generator, robot: str, noisy: bool, a1: bo
     if family == "aligned":
         robot_theta[names[0]] = float(rng.uniform(0.1, 0.5))
         human_theta[names[0]] = float(rng.uniform(2.0, 5.0))
-    elif family == "moved":
+    elif family in ("moved", "unknown_identity"):
         shift = rng.uniform(0.1, 0.5)
         for _ in range(100):
             d = rng.normal(size=2)
@@ -236,7 +244,7 @@ def _draw(family: str, rng: np.random.Generator, robot: str, noisy: bool, a1: bo
     ] + extra_features
     # The human's effort sets how hard it pushes: log-uniform over two decades.
     effort = float(10 ** rng.uniform(-4.0, -1.0))
-    n_corr = int(rng.integers(1, 4))
+    n_corr = int(rng.integers(1, 11))
     doc = {
         "name": "generated",
         "seed": int(rng.integers(0, 2**31)),
@@ -264,6 +272,9 @@ def _draw(family: str, rng: np.random.Generator, robot: str, noisy: bool, a1: bo
             "one_feature_at_a_time": a1,
         },
     }
+    if family == "unknown_identity":
+        # The robot sees where things are, not which is which.
+        doc["learner"]["identities"] = "unknown"
     return doc, label
 
 
@@ -342,6 +353,7 @@ def generate(family: str, seed: int, split: str = "dev") -> SceneSpec:
         robot = "panda" if rng.random() < 0.5 else "iiwa"
         noisy = bool(rng.random() < 0.5)
         a1 = bool(rng.random() < 0.7)
+        sensed = bool(rng.random() < 0.1)
         try:
             doc, label = _draw(family, rng, robot, noisy, a1)
             checked = _check(doc, label, noisy, rng)
@@ -359,6 +371,7 @@ def generate(family: str, seed: int, split: str = "dev") -> SceneSpec:
             human="noisy" if noisy else "rational",
             assumption1=a1,
             n_corrections=int(doc["human"]["corrections"]),
+            sensed=sensed,
             label=label,
             toml=to_toml(doc),
             rejections=rejections,
