@@ -26,6 +26,8 @@ Families (label: decision, object, feature):
   proximity to an object the robot has no feature for.
 * ``unknown_identity``: as ``moved``, but the robot sees positions, not which
   object is which (the paper's object-uncertainty remark).
+* ``multi_object``: the human cares about the gap between two objects (a
+  ``between`` feature) that the path crosses; one end moved since training.
 
 Each scene has 1-10 corrections; one in ten is sensed in PyBullet (the push
 applied as a force to the simulated arm and u_H read from its joint torques)
@@ -38,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FAMILIES = ("aligned", "moved", "new_object", "missing", "unknown_identity")
+FAMILIES = ("aligned", "moved", "new_object", "missing", "unknown_identity", "multi_object")
 
 #: Seeds: `dev` seeds are the ones constants may be chosen on; `test` seeds
 #: are disjoint and only reported on.
@@ -50,7 +52,7 @@ ROBOTS = {
 }
 
 #: How many draws a scene may take before the generator gives up on its seed.
-MAX_DRAWS = 50
+MAX_DRAWS = 200
 
 
 @dataclass
@@ -160,7 +162,15 @@ def _draw(family: str, rng: np.random.Generator, robot: str, noisy: bool, a1: bo
     normal = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
     target_now = along + normal * rng.uniform(-0.08, 0.08)
     now = {names[0]: target_now}
+    if family == "multi_object":
+        # The two ends of a gap that the path crosses.
+        d1, d2 = rng.uniform(0.1, 0.22, size=2)
+        now = {names[0]: along + normal * d1, names[1]: along - normal * d2}
+        if any(not 0.2 < np.linalg.norm(p) < 0.8 for p in now.values()):
+            raise Rejected("the gap's ends are out of reach")
     for n in names[1:]:
+        if n in now:
+            continue
         for _ in range(100):
             p = _reach_xy(rng, robot)
             if _dist_to_segment(p, a, b) > 0.2 and all(
@@ -220,6 +230,36 @@ def _draw(family: str, rng: np.random.Generator, robot: str, noisy: bool, a1: bo
             learner_features = names[1:]
             human_theta[names[0]] = float(rng.uniform(2.0, 5.0))
             label = {"decision": "missing", "object": None, "feature": names[0]}
+    elif family == "multi_object":
+        # One end of the gap moved since training, so the gap the robot
+        # learned is elsewhere.
+        train = dict(now)
+        shift = rng.uniform(0.1, 0.5)
+        for _ in range(100):
+            d = rng.normal(size=2)
+            p = now[names[1]] + shift * d / np.linalg.norm(d)
+            if 0.3 < np.linalg.norm(p) < 0.75 and all(
+                np.linalg.norm(p - now[n]) > 0.15 for n in names if n != names[1]
+            ):
+                train[names[1]] = p
+                break
+        else:
+            raise Rejected("no in-reach training position at that shift")
+        extra_features.append(
+            {
+                "name": "gap",
+                "kind": "between",
+                "objects": [names[0], names[1]],
+                "sigma": float(rng.uniform(0.04, 0.1)),
+            }
+        )
+        human_theta["gap"] = float(rng.uniform(2.0, 5.0))
+        robot_theta["gap"] = 1.0
+        # The ends themselves matter little (to both), so the push is about the gap.
+        for n in names[:2]:
+            human_theta[n] = robot_theta[n] = 0.2
+        learner_features = [*names, "gap"]
+        label = {"decision": "misaligned", "object": names[1], "feature": "gap"}
     else:  # pragma: no cover - FAMILIES is checked by the caller
         raise ValueError(family)
     objects = []
