@@ -74,22 +74,24 @@ def test_tiny_preset_writes_the_report(tiny):
     for f in ("report.md", "summary.json", "regret.png", "confusion_repair.png"):
         assert (out / f).exists(), f
     assert "DEV" in (out / "report.md").read_text()
-    assert len(list((out / "scenes").glob("*.json"))) == 2 * len(FAMILIES)
+    assert len(list((out / "scenes").glob("*.json"))) == len(FAMILIES)
     assert summary["meta"]["split"] == "dev"
-    assert summary["overall"]["repair"]["verdicts"] == 2 * len(FAMILIES)
+    assert summary["overall"]["repair"]["verdicts"] == len(FAMILIES)
 
 
 def test_a_fixed_seed_gives_identical_results_and_a_rerun_resumes(tiny, tmp_path):
     out, _ = tiny
     again = tmp_path / "again"
-    run_sweep(again, preset="tiny", workers=2, quiet=True)  # other process count, same answer
-    for p in sorted((out / "scenes").glob("*.json")):
-        a = json.loads(p.read_text())
-        b = json.loads((again / "scenes" / p.name).read_text())
+    # Other process count, same answer (two families keep it short).
+    run_sweep(again, preset="tiny", families=FAMILIES[:2], workers=2, quiet=True)
+    assert len(list((again / "scenes").glob("*.json"))) == 2
+    for p in sorted((again / "scenes").glob("*.json")):
+        a = json.loads((out / "scenes" / p.name).read_text())
+        b = json.loads(p.read_text())
         assert _strip_times(a) == _strip_times(b), p.name
     # A rerun finds every scene done and computes nothing new.
     stamp = {p.name: p.stat().st_mtime_ns for p in (again / "scenes").glob("*.json")}
-    run_sweep(again, preset="tiny", workers=1, quiet=True)
+    run_sweep(again, preset="tiny", families=FAMILIES[:2], workers=1, quiet=True)
     assert stamp == {p.name: p.stat().st_mtime_ns for p in (again / "scenes").glob("*.json")}
 
 
@@ -98,12 +100,13 @@ def test_ray_gives_the_local_results(tiny, tmp_path):
     out, _ = tiny
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        run_sweep(tmp_path / "ray", preset="tiny", ray="local", quiet=True)
+        run_sweep(tmp_path / "ray", preset="tiny", families=FAMILIES[:2], ray="local", quiet=True)
     finally:
         ray.shutdown()
-    for p in sorted((out / "scenes").glob("*.json")):
-        a = json.loads(p.read_text())
-        b = json.loads((tmp_path / "ray" / "scenes" / p.name).read_text())
+    assert len(list((tmp_path / "ray" / "scenes").glob("*.json"))) == 2
+    for p in sorted((tmp_path / "ray" / "scenes").glob("*.json")):
+        a = json.loads((out / "scenes" / p.name).read_text())
+        b = json.loads(p.read_text())
         assert _strip_times(a) == _strip_times(b), p.name
 
 

@@ -353,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         "--preset",
         choices=("tiny", "small", "full"),
         default="small",
-        help="tiny: 2 scenes per family, 3 methods (CI); small: 25 per family (a few minutes); "
+        help="tiny: 1 scene per family, 3 methods (CI); small: 25 per family (a few minutes); "
         "full: 250 per family (the benchmark)",
     )
     ev.add_argument("--families", help="comma-separated (default: all: aligned,moved,...)")

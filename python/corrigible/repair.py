@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._core import RelevanceModel
+from .errors import Error, ParameterError
 
 
 @dataclass
@@ -189,11 +190,27 @@ class ExactTeacher:
         # The human's feature reads the objects where they are now; the robot's
         # feature set keeps training positions, so shift by their difference
         # for the objects the feature reads (none for height or upright).
+        fs = learner.feature_set
         delta, extra = np.zeros(3), {}
         for obj in inner.objects:
             now = np.asarray(hfs.objects[obj], float)
-            if obj in learner.feature_set.objects:
-                delta = np.asarray(learner.feature_set.objects[obj], float) - now
+            if obj in fs.objects:
+                delta = np.asarray(fs.objects[obj], float) - now
+            elif fs.objects and any(_reads_every_object(f) for f in fs.features):
+                # The robot's learned features read exactly its objects, so no
+                # object may be added: read a proximity to `obj` off one it has,
+                # shifted to where `obj` is (the same function of the pose).
+                from .persist import feature_from_dict
+
+                d = inner.to_dict()
+                if d["kind"] != "proximity":
+                    raise ParameterError(
+                        f"cannot teach '{taught}' beside learned features: it reads "
+                        f"'{obj}', which the robot has no position for"
+                    )
+                ref = next(iter(fs.objects))
+                inner = feature_from_dict({**d, "object": ref})
+                delta = np.asarray(fs.objects[ref], float) - now
             else:
                 extra[obj] = now  # an object the robot had no feature for
         feature = Feature.shifted(name, inner, delta) if np.any(delta) else _renamed(inner, name)
@@ -373,10 +390,14 @@ class Repairer:
     def _learn(self, learner, detection, context, result: Repair) -> None:
         xi_r = context["xi_r"]
         xi_h = learner.deformation.apply(xi_r, detection.u_h, detection.index)
+        try:
+            feature, info = self.teacher.teach(
+                learner, xi_r, xi_h, detection.index, f"learned_{self.learned_count + 1}"
+            )
+        except Error as e:  # the teacher could not teach: nothing is learned
+            context["extra"]["reason"] = f"the teacher could not teach: {e}"
+            return
         self.learned_count += 1
-        feature, info = self.teacher.teach(
-            learner, xi_r, xi_h, detection.index, f"learned_{self.learned_count}"
-        )
         learner.feature_set = with_feature(learner.feature_set, feature, info.pop("objects", {}))
         # The new weight starts at 0; the stored corrections are replayed.
         learner.theta = np.append(learner.theta, 0.0)

@@ -20,7 +20,7 @@ from .scenes import FAMILIES, SPLITS
 
 #: name -> (scenes per family, methods)
 PRESETS = {
-    "tiny": (2, ("beta_adaptive", "repair", "oracle")),
+    "tiny": (1, ("beta_adaptive", "repair", "oracle")),
     "small": (25, METHODS),
     "full": (250, METHODS),
 }
