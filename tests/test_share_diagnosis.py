@@ -149,15 +149,23 @@ def test_a_repair_that_does_not_explain_the_push_is_reported_and_undone():
 
 
 def test_learning_a_feature_replays_only_the_new_weight():
-    """Two corrections, the first understood and the second needing a new
-    feature: the old weights after the second are those the first left plus
-    this push' own update, never the first push counted again."""
-    s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen", corrections=2)
-    r = runner.run_scenario(s, simulate=False, repair=True, teacher=None)
+    """Corrections until one needs a new feature: every record starts where the
+    previous one ended, and in the record that learns, each old weight moves by
+    this push' own update alone (alpha Gamma (Phi_H - Phi_R)), never by the
+    stored pushes again; only the new weight is replayed."""
+    s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen", corrections=3)
+    robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
+    human = runner.make_human(s, robot, np.random.default_rng(0))
+    r = runner.run_scenario(s, simulate=False, repair=True, teacher=ExactTeacher(human))
     recs = r.corrections
     for before, after in zip(recs, recs[1:]):
-        # Each record starts where the previous one ended.
         assert {k: after.theta_before[k] for k in before.theta_after} == before.theta_after
+    learning = [c for c in recs if c.extra.get("learned")]
+    assert learning, "a feature should have been learned"
+    c = learning[0]
+    for k in c.theta_before:  # the weights that existed before this push
+        own = -s.learner_alpha * c.gamma * (c.phi_h[k] - c.phi_r[k])
+        assert c.theta_after[k] == pytest.approx(max(c.theta_before[k] + own, 0.0), abs=1e-12)
 
 
 def test_a_moved_object_over_several_pushes():
@@ -231,3 +239,35 @@ def test_a_between_feature_realigned_for_one_object_moves_only_that_end(panda):
     assert truth.min() > 0.9  # the path really runs along the gap
     assert np.allclose(fs.waypoint_values(xi)[:, 0], truth, atol=1e-12)
     assert not np.allclose(shifted.waypoint_values(xi)[:, 0], truth, atol=0.1)
+
+
+def test_the_replay_counts_each_stored_push_once_for_the_new_weight_only():
+    """Two stored pushes about the missing height: after learning it, the old
+    weights are the learner's (the stored pushes already updated them) and the
+    new weight is 0 - alpha sum_i Gamma_i dPhi_i over the stored pushes."""
+    from corrigible.explain import explained_shares, push_basis
+
+    s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen")
+    robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
+    start, goal = sc.endpoints(s, robot)
+    learner = runner.make_learner(s, robot)
+    human = runner.make_human(s, robot, np.random.default_rng(0))
+    xi = learner.plan(start, goal, s.waypoints).xi
+    index = human.choose_index(xi, learner.deformation)
+    u = human.correct(xi, learner.deformation, index=index).u
+    history = [(xi, u, index), (xi, 0.5 * u, index)]
+    d = Diagnoser(s.positions("test"), push=s.human_push, teacher=ExactTeacher(human))
+    out = d(learner, xi, u, index, history)
+    assert out.learned == ["learned_1"]
+    m = len(learner.theta)
+    assert np.array_equal(out.theta[:m], learner.theta)
+    fs = out.feature_set
+    expected = 0.0
+    for x, uu, i in history:
+        share = explained_shares(
+            fs, x, uu, learner.deformation, i, push_basis(robot, x[i])
+        ).features[m]
+        dphi = fs.phi(learner.deformation.apply(x, uu, i))[m] - fs.phi(x)[m]
+        expected = max(expected - learner.alpha * d.model.gamma(share) * dphi, 0.0)
+    assert out.theta[m] == pytest.approx(expected, abs=1e-12)
+    assert out.theta[m] > 0  # the stored pushes were about it: its weight grew
