@@ -127,6 +127,16 @@ class Hypothesis:
     delta: list | None
     score: FeatureShare
     explains: bool
+    #: The robot's weight of the feature (1 when not given; 0 for a missing one).
+    weight: float = 1.0
+
+    @property
+    def strength(self) -> float:
+        """weight x sensitivity: how hard the robot's model says a human with
+        its weights would push for this feature here. Within one push the human's
+        effort lambda is common to all hypotheses, so the largest strength needs
+        the smallest change of weight to explain the push's size."""
+        return self.weight * self.score.sensitivity
 
     @property
     def key(self) -> str:
@@ -189,8 +199,9 @@ def _pick(explaining: list[Hypothesis], tie: float):
         return None, None, False
     top = max(h.score.share for h in explaining)
     near = [h for h in explaining if h.score.share >= top - tie]
-    # Within the tie, the steepest (the least weight needed); as-is first on exact ties.
-    near.sort(key=lambda h: (-h.score.sensitivity, h.kind != "as-is"))
+    # Within the tie, the strongest (the least change of weight needed); as-is
+    # first on exact ties.
+    near.sort(key=lambda h: (-h.strength, h.kind != "as-is"))
     best = near[0]
     if best.kind == "as-is":
         # The robot sees its objects move: a feature that explains the push as it
@@ -198,6 +209,13 @@ def _pick(explaining: list[Hypothesis], tie: float):
         moved = [h for h in explaining if h.feature == best.feature and h.kind != "as-is"]
         if moved:
             best = max(moved, key=lambda h: h.score.share)
+    if best.kind == "new":
+        # Objects do not vanish: a position that pairs, within the tie, with a
+        # training object no longer where it was is that object, moved, rather
+        # than a copy of one still standing (unknown identities).
+        moved = [h for h in near if h.kind == "moved" and h.object == best.object]
+        if moved:
+            best = max(moved, key=lambda h: (h.score.share, h.strength))
     others = [
         h for h in near if (h.kind, h.object, h.feature) != (best.kind, best.object, best.feature)
     ]
@@ -279,20 +297,24 @@ def judge(
     model: ShareModel,
     basis: np.ndarray | None = None,
     objects_now: dict | None = None,
+    theta=None,
 ) -> Verdict:
     """Score every hypothesis (module doc) for the push u_h at `index` of xi_r
     and pick the verdict. With `objects_now`, missing features of known kinds
     (:func:`templates`) compete too: the push is "missing" when one of them
     explains it better, by more than the tie, than the robot's features as
-    they are (a realigned feature keeps its verdict)."""
+    they are (a realigned feature keeps its verdict). `theta`: the robot's
+    weights, which tell apart near-tied explanations by different features
+    (Hypothesis.strength); None treats every feature alike."""
+    weights = dict(zip(feature_set.names, np.ones(len(feature_set)) if theta is None else theta))
     hyps = []
     for fs, meta in hypothesis_sets(feature_set, candidates, objects_now):
         shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
-        hyps += _hypotheses(meta, shares, model)
+        hyps += _hypotheses(meta, shares, model, weights)
     return _verdict(hyps, model, shares)
 
 
-def _hypotheses(meta, shares, model) -> list:
+def _hypotheses(meta, shares, model, weights: dict) -> list:
     hyps = []
     for (name, kind, c), s in zip(meta, shares.features):
         hyps.append(
@@ -304,6 +326,7 @@ def _hypotheses(meta, shares, model) -> list:
                 delta=None if c is None else [float(v) for v in c.delta],
                 score=s,
                 explains=model.explains(s),
+                weight=float(weights.get(name, 0.0)),
             )
         )
     return hyps

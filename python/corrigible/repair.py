@@ -599,6 +599,7 @@ class Diagnoser:
             self.model,
             basis,
             objects_now=self.objects_now if self.templates else None,
+            theta=theta0,
         )
         out = Outcome(v.decision, v, fs0, theta0, 0.0, info={"threshold": self.model.threshold})
         best = v.best
