@@ -6,7 +6,7 @@ The numbers run in Rust (``corrigible._core``); this package is the Python face.
 
 from __future__ import annotations
 
-from . import errors, features, human
+from . import diagnosis, errors, explain, features, human
 from ._core import (
     Correction,
     Deformation,
@@ -75,7 +75,9 @@ __all__ = [
     "confidence",
     "confidence_detail",
     "diagnose",
+    "diagnosis",
     "errors",
+    "explain",
     "features",
     "human",
     "human_correction",

@@ -19,18 +19,26 @@ A hypothesis *explains* the push when its feature is touched by the push
 (activity >= ``min_activity``) and the push lies along its descent direction
 (share >= the :class:`ShareModel` threshold). The explaining hypothesis with
 the largest share wins (a rational push about the feature has share 1). Shares
-within ``tie`` of each other are told apart by sensitivity: every hypothesis
-about feature i carries the human's one weight theta_i, and a rational push has
-size theta_i * sensitivity / (2 lambda), so the steepest explanation needs the
-least weight. A feature that explains the push both as it is and following an
-object the robot sees elsewhere is taken to follow the object: a stale feature
-must not gain weight from a push its realigned copy explains. When another
-hypothesis is within the tie, the verdict says ``ambiguous``: the robot acts on
-the winner and reports that it could ask.
+within ``tie`` of each other are told apart by strength, the robot's weight
+times the sensitivity: a rational push has size theta_i * sensitivity /
+(2 lambda), lambda is common to all hypotheses of one push, so the strongest
+explanation needs the smallest change of weight (for one feature, as-is or
+moved, the weight is the same and the steeper explanation wins). Then:
+
+* a feature that explains the push both as it is and following an object the
+  robot sees elsewhere is taken to follow the object (a stale feature must not
+  gain weight from a push its realigned copy explains);
+* with unknown identities, a position that pairs with a training object no
+  longer where it was is that object, moved, before a copy of one still there;
+* a missing feature of a known kind wins only over as-is explanations, by more
+  than the tie (perception backs a realigned feature).
+
+When another hypothesis is within the tie, the verdict says ``ambiguous``: the
+robot acts on the winner and reports that it could ask.
 
 Nothing here depends on the push's size, on the human's effort lambda or on the
 units of u: shares are cosines, activities are feature values in [0, 1], and
-sensitivities are only compared with each other within one push.
+strengths are only compared with each other within one push.
 """
 
 from __future__ import annotations
@@ -52,19 +60,19 @@ class ShareModel:
     threshold both Algorithm 1 and Algorithm 2 decide with).
 
     A logistic in the share, 1/2 at ``threshold``; ``width`` sets how soft it is.
-    ``corrigible calibrate`` fits both from labelled simulated pushes.
+    ``corrigible calibrate --share`` fits both from labelled simulated pushes.
     """
 
-    #: Chosen on the dev seeds of `corrigible evaluate` (0.8-0.95 tried; see the
-    #: README's known limits): a lower one lets other features' gradients
-    #: explain pushes by chance, a higher one rejects noisy humans' pushes.
+    #: Chosen on the dev seeds of `corrigible evaluate` (0.7-0.95 tried; see the
+    #: README): a lower one lets other features' gradients explain pushes by
+    #: chance, a higher one rejects noisy humans' pushes.
     threshold: float = 0.9
     width: float = 0.02
     #: A feature whose largest value on the moved waypoints is below this is
     #: untouched by the push (features are in [0, 1]); dev: 0, 1e-3, 3e-3, 1e-2 tried.
     min_activity: float = 1e-3
     #: Explanations whose shares are within `tie` of the best are told apart by
-    #: sensitivity, and the verdict is ambiguous when they are different hypotheses.
+    #: strength, and the verdict is ambiguous when they are different hypotheses.
     tie: float = 0.01
 
     def __post_init__(self):

@@ -10,8 +10,14 @@ tied to the moved object and realigned (eq. 14); if none does, the feature is
 missing and is learned from the human's traces (FERL). Either way u* and
 beta-hat are recomputed from the same push before the weights are updated.
 
-Which betas "explain" is the policy's call (:class:`AlignmentPolicy`), from the
-relevance model P(E | beta), not a constant in this file.
+Two ways to decide, one module:
+
+* :class:`Diagnoser` (the default of ``corrigible run`` and ``evaluate``): on
+  every push, every hypothesis scored by the explained share, which does not
+  depend on the push's size (:mod:`corrigible.diagnosis`); repairs checked.
+* :class:`Repairer`: the paper's rule as written, after a low beta-hat, with
+  beta_Delta on IK-shifted trajectories against the relevance model P(E | beta)
+  (:class:`AlignmentPolicy`); ``corrigible demo`` and ``--diagnosis beta``.
 """
 
 from __future__ import annotations
