@@ -25,6 +25,7 @@ def learn_training_features(
     n_traces: int = 10,
     seed: int = 0,
     end_fraction: float = TRAINING_TRACE_END,
+    tail_margin: float = 0.0,
 ):
     """The robot's features as FERL would have learned them in training: for
     each learner feature, traces from the simulated human in the training
@@ -60,8 +61,23 @@ def learn_training_features(
         )
         states = [raw_states(robot, t, train) for t in traces]
         feature, _ = train_feature(name, states, seed=seed + i, inputs=scenario.learner_inputs)
-        learned.append(feature)
+        learned.append(with_tail(feature, tail_margin))
     return FeatureSet(robot, learned, train)
+
+
+def with_tail(feature, margin: float):
+    """A learned feature whose [0, 1] normalisation starts `margin` spans below
+    its lowest training state, so that beyond the traces the network's own
+    extrapolation, not a clamp at 0, gives the value and the gradient. 0: as
+    trained."""
+    if margin <= 0:
+        return feature
+    from ._core import Feature
+
+    d = feature.to_dict()
+    lo, hi = d["output_range"]
+    layers = [(np.asarray(w, float), np.asarray(b, float)) for w, b in d["layers"]]
+    return Feature.learned(d["name"], layers, d["leaky_slope"], (lo - margin * (hi - lo), hi))
 
 
 def irl_weights(scenario: Scenario, robot: Robot, feature_set) -> np.ndarray:
@@ -95,12 +111,20 @@ def irl_weights(scenario: Scenario, robot: Robot, feature_set) -> np.ndarray:
     return np.maximum(result.theta, 0.0)
 
 
-def make_learner(scenario: Scenario, robot: Robot, trace_end: float | None = None) -> Learner:
+def make_learner(
+    scenario: Scenario,
+    robot: Robot,
+    trace_end: float | None = None,
+    tail_margin: float = 0.0,
+) -> Learner:
     """The robot as it left training: the scenario's learner features, frozen at
     the objects' training positions, with the learner's weights."""
     if scenario.learner_model == "learned":
         fs = learn_training_features(
-            scenario, robot, end_fraction=TRAINING_TRACE_END if trace_end is None else trace_end
+            scenario,
+            robot,
+            end_fraction=TRAINING_TRACE_END if trace_end is None else trace_end,
+            tail_margin=tail_margin,
         )
     else:
         fs = build_features(scenario, scenario.learner_features, "train", robot)

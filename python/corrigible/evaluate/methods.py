@@ -122,7 +122,9 @@ def is_right(verdict: dict | None, label: dict) -> bool | None:
     return True
 
 
-def base_learner(spec, features: str = "frozen", trace_end: float | None = None):
+def base_learner(
+    spec, features: str = "frozen", trace_end: float | None = None, tail_margin: float = 0.0
+):
     """The robot as it left training, built once per scene and shared by the
     methods: its features frozen analytic copies or learned from traces (FERL)."""
     import dataclasses
@@ -134,7 +136,7 @@ def base_learner(spec, features: str = "frozen", trace_end: float | None = None)
         raise ValueError(f"features: must be 'frozen' or 'learned', got {features!r}")
     sc = dataclasses.replace(spec.scenario(), learner_model=features)
     robot = Robot.from_urdf(sc.urdf, sc.ee_link)
-    return runner.make_learner(sc, robot, trace_end=trace_end)
+    return runner.make_learner(sc, robot, trace_end=trace_end, tail_margin=tail_margin)
 
 
 def _fresh(template):
@@ -243,11 +245,12 @@ def run_scene(
     model=None,
     features: str = "frozen",
     trace_end: float | None = None,
+    tail_margin: float = 0.0,
 ) -> dict:
     """Every method on one scene, with regret against the oracle."""
     from ..errors import Error
 
-    base = base_learner(spec, features, trace_end)
+    base = base_learner(spec, features, trace_end, tail_margin)
     out = {}
     for m in methods:
         try:

@@ -36,6 +36,7 @@ class Task:
     model: dict | None
     features: str = "frozen"
     trace_end: float | None = None
+    tail_margin: float = 0.0
 
     def settings(self) -> dict:
         """What a stored result must match to be reused by a rerun."""
@@ -44,6 +45,7 @@ class Task:
             "model": self.model,
             "features": self.features,
             "trace_end": self.trace_end,
+            "tail_margin": self.tail_margin,
         }
 
     @property
@@ -66,6 +68,7 @@ def _run_task(task: Task) -> dict:
         model=model,
         features=task.features,
         trace_end=task.trace_end,
+        tail_margin=task.tail_margin,
     )
     out["scene"]["rejections"] = spec.rejections
     out["settings"] = task.settings()
@@ -129,6 +132,7 @@ def run_sweep(
     first_seed: int = 0,
     features: str = "frozen",
     trace_end: float | None = None,
+    tail_margin: float = 0.0,
     quiet: bool = False,
     command: str = "",
 ) -> dict:
@@ -159,7 +163,7 @@ def run_sweep(
     scenes = root / "scenes"
     scenes.mkdir(parents=True, exist_ok=True)
     tasks = [
-        Task(f, s, split, methods, teacher, model, features, trace_end)
+        Task(f, s, split, methods, teacher, model, features, trace_end, tail_margin)
         for f in families
         for s in range(first_seed, first_seed + n)
     ]
