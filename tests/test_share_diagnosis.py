@@ -279,3 +279,37 @@ def test_the_replay_counts_each_stored_push_once_for_the_new_weight_only():
         expected = max(expected - learner.alpha * d.model.gamma(share) * dphi, 0.0)
     assert out.theta[m] == pytest.approx(expected, abs=1e-12)
     assert out.theta[m] > 0  # the stored pushes were about it: its weight grew
+
+
+def test_an_ambiguous_verdict_can_ask_the_human_and_the_answer_is_recorded():
+    """A scene whose first verdict is ambiguous: with ask=HumanChoice the
+    simulated human chooses, the choice is the explanation that behaves like
+    its true feature, and the outcome records the question and the answer."""
+    from corrigible.repair import HumanChoice
+
+    found = None
+    for seed in range(40):
+        spec = generate("multi_object", seed)
+        s = spec.scenario()
+        robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
+        start, goal = sc.endpoints(s, robot)
+        learner = runner.make_learner(s, robot)
+        human = runner.make_human(s, robot, np.random.default_rng(s.seed))
+        xi = learner.plan(start, goal, s.waypoints).xi
+        index = human.choose_index(xi, learner.deformation)
+        u = human.correct(xi, learner.deformation, index=index).u
+        plain = Diagnoser(s.positions("test"), appearance=runner.appearance(s))
+        if plain(learner, xi, u, index).verdict.ambiguous:
+            found = (s, robot, learner, human, xi, index, u)
+            break
+    assert found, "no ambiguous first push in 40 multi-object dev scenes"
+    s, robot, learner, human, xi, index, u = found
+    choice = HumanChoice(human)
+    d = Diagnoser(s.positions("test"), appearance=runner.appearance(s), ask=choice)
+    out = d(learner, xi, u, index)
+    assert choice.queries == 1
+    assert len(out.info["asked"]) >= 2
+    # The human names the true explanation: the gap, following its moved end.
+    label = spec.label
+    assert out.info["answer"] == f"{label['feature']}@{label['object']}"
+    assert out.decision == "misaligned" and out.realigned == [label["feature"]]

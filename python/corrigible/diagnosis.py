@@ -176,6 +176,9 @@ class Verdict:
     #: For "missing": the missing feature of a known kind that explains the push
     #: best (corrigible.diagnosis.templates), if any: what to ask the human about.
     suggested: Hypothesis | None = None
+    #: The winner and the different hypotheses within the tie of it, winner
+    #: first: what the robot would ask the human to choose between.
+    near: list = field(default_factory=list)
 
     @property
     def share(self) -> float:
@@ -204,7 +207,7 @@ class Verdict:
 def _pick(explaining: list[Hypothesis], tie: float):
     """(winner, runner-up, ambiguous) among the explaining hypotheses (module doc)."""
     if not explaining:
-        return None, None, False
+        return None, None, False, []
     top = max(h.score.share for h in explaining)
     near = [h for h in explaining if h.score.share >= top - tie]
     # Within the tie, the strongest (the least change of weight needed); as-is
@@ -229,7 +232,7 @@ def _pick(explaining: list[Hypothesis], tie: float):
     ]
     others = [h for h in others if not (h.feature == best.feature and h.kind == "as-is")]
     runner = others[0] if others else None
-    return best, runner, runner is not None
+    return best, runner, runner is not None, [best, *others]
 
 
 def templates(objects_now: dict, table_z: float = 0.0) -> list[tuple[str, Feature]]:
@@ -342,7 +345,7 @@ def _hypotheses(meta, shares, model, weights: dict) -> list:
 
 def _verdict(hyps, model, shares) -> Verdict:
     mine = [h for h in hyps if h.kind != "missing"]
-    best, runner, ambiguous = _pick([h for h in mine if h.explains], model.tie)
+    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model.tie)
     unknown = max(
         (h for h in hyps if h.kind == "missing" and h.explains),
         key=lambda h: h.score.share,
@@ -355,7 +358,7 @@ def _verdict(hyps, model, shares) -> Verdict:
         best is None
         or (best.kind == "as-is" and unknown.score.share > best.score.share + model.tie)
     ):
-        best, runner, ambiguous = None, None, False
+        best, runner, ambiguous, near = None, None, False, []
     if best is None:
         decision = "missing"
     elif best.kind == "as-is":
@@ -369,6 +372,7 @@ def _verdict(hyps, model, shares) -> Verdict:
         ambiguous=ambiguous,
         hypotheses=hyps,
         suggested=unknown if decision == "missing" else None,
+        near=near,
         push_norm=shares.push_norm,
         k=shares.k,
     )

@@ -224,6 +224,41 @@ class ExactTeacher:
         return feature, {**info, "objects": extra} if extra else info
 
 
+@dataclass
+class HumanChoice:
+    """A simulated human answering "which of these is it?": shown each candidate
+    explanation, it names the one that behaves most like the feature its push
+    was about (the largest correlation of values over states near the push:
+    the waypoints of xi_R and xi_H and random configurations around the pushed
+    ones). Each call is one query."""
+
+    human: object  # a SimulatedHuman
+    n_probes: int = 60
+    spread: float = 0.15  # rad, the random configurations' spread
+    seed: int = 0
+    queries: int = 0
+
+    def __call__(self, options, xi_r, xi_h, index):
+        from .human import _trajectory
+
+        hfs = self.human.feature_set
+        taught = Teacher.feature_to_teach(self, xi_r, xi_h)
+        rng = np.random.default_rng([self.seed, self.queries])
+        self.queries += 1
+        around = np.asarray(xi_r)[index : index + 6]
+        picks = around[rng.integers(0, len(around), self.n_probes)]
+        probes = np.vstack([xi_r, xi_h, picks + rng.normal(0, self.spread, picks.shape)])
+        lo, hi = hfs.robot.joint_limits().T
+        probes = _trajectory(np.clip(probes, lo, hi), hfs.robot.dof)
+        truth = hfs.waypoint_values(probes)[:, hfs.names.index(taught)]
+        scores = []
+        for _, fs in options:
+            vals = fs.waypoint_values(probes)[:, 0]
+            ok = np.std(vals) > 0 and np.std(truth) > 0
+            scores.append(float(np.corrcoef(vals, truth)[0, 1]) if ok else -1.0)
+        return int(np.argmax(scores))
+
+
 class Repairer:
     """Algorithm 2 as the `on_low_confidence` hook of :func:`corrigible.loop.algorithm1`.
 
@@ -517,6 +552,12 @@ class Diagnoser:
     templates: let missing features of known kinds (the proximity to each
         object seen, the height) compete with the robot's own
         (corrigible.diagnosis.templates).
+    ask: when the verdict is ambiguous, who chooses between the near-tied
+        explanations (the paper's future work: query the human). Called as
+        ask(options, xi_r, xi_h, index) with options a list of (Hypothesis,
+        FeatureSet holding that explanation's feature alone); returns the index
+        of the chosen one, or None to keep the robot's pick. :class:`HumanChoice`
+        answers for a simulated human. None: never ask.
     """
 
     def __init__(
@@ -528,6 +569,7 @@ class Diagnoser:
         identities_known: bool = True,
         appearance: dict | None = None,
         templates: bool = True,
+        ask=None,
     ):
         from .diagnosis import ShareModel
         from .explain import PUSH_KINDS
@@ -543,6 +585,7 @@ class Diagnoser:
         self.identities_known = identities_known
         self.appearance = dict(appearance or {})
         self.templates = templates
+        self.ask = ask
         self.learned_count = 0
         # Objects whose features are already realigned (or copied), by position.
         self.done: dict[str, np.ndarray] = {}
@@ -581,6 +624,32 @@ class Diagnoser:
                 out.append(Candidate(key, kind, src, o_train - pos, pos))
         return out
 
+    def _asked(self, learner, xi_r, u_h, index, v, cands, out):
+        """The explanation the human chose among the near-tied ones."""
+        from ._core import FeatureSet
+        from .diagnosis import follow
+
+        fs = learner.feature_set
+        options = []
+        for h in v.near:
+            inner = fs.features[fs.names.index(h.feature)]
+            objects = dict(fs.objects)
+            if h.kind == "as-is":
+                f = inner
+            else:
+                c = next(c for c in cands if c.object == h.object and c.source == h.source)
+                f, reads_now = follow(inner, h.feature, c.source, c.alias, c.delta)
+                if reads_now:
+                    objects[c.alias] = np.asarray(c.position, float)
+            options.append((h, FeatureSet(fs.robot, [f], objects)))
+        xi_h = learner.deformation.apply(xi_r, u_h, index)
+        pick = self.ask(options, xi_r, xi_h, index)
+        out.info["asked"] = [h.key for h in v.near]
+        if pick is None or not 0 <= int(pick) < len(options):
+            return v.best
+        out.info["answer"] = options[int(pick)][0].key
+        return options[int(pick)][0]
+
     def _lookalikes(self, name: str, trained: dict) -> list:
         look = self.appearance.get(name)
         same = [s for s in trained if look is not None and self.appearance.get(s) == look]
@@ -609,11 +678,14 @@ class Diagnoser:
         )
         out = Outcome(v.decision, v, fs0, theta0, 0.0, info={"threshold": self.model.threshold})
         best = v.best
-        if v.decision == "aligned":
+        if v.ambiguous and self.ask is not None:
+            best = self._asked(learner, xi_r, u_h, index, v, cands, out)
+            out.decision = "aligned" if best.kind == "as-is" else "misaligned"
+        if out.decision == "aligned":
             out.gamma = self.model.gamma(best.score)
             return out
         fs, theta = fs0, theta0.copy()
-        if v.decision == "misaligned":
+        if out.decision == "misaligned":
             cand = next(c for c in cands if c.object == best.object and c.source == best.source)
             inner = fs.features[fs.names.index(best.feature)]
             if best.kind == "moved":

@@ -12,6 +12,8 @@ human (the same random stream, so the first push is the same push).
   densities (corrigible.repair.Repairer).
 * ``repair``: this project's diagnosis: every hypothesis scored by the
   explained share on every push (corrigible.repair.Diagnoser).
+* ``repair_ask``: the same, asking the human to choose when the verdict is
+  ambiguous (corrigible.repair.HumanChoice; every answer is a query).
 * ``oracle``: a robot with the human's true features at the true positions,
   learning the weights with the plain update; regret is measured against it.
 
@@ -26,9 +28,17 @@ import time
 
 import numpy as np
 
-METHODS = ("plain", "beta_adaptive", "always_learn", "paper_beta", "repair", "oracle")
+METHODS = (
+    "plain",
+    "beta_adaptive",
+    "always_learn",
+    "paper_beta",
+    "repair",
+    "repair_ask",
+    "oracle",
+)
 #: Methods whose verdicts are scored.
-DIAGNOSING = ("always_learn", "paper_beta", "repair")
+DIAGNOSING = ("always_learn", "paper_beta", "repair", "repair_ask")
 
 
 class _Plain:
@@ -75,11 +85,14 @@ def _oracle_learner(scenario, robot, learner):
 def verdict_of(method: str, record) -> dict | None:
     """The first push' verdict as {decision, object, feature}, or None."""
     e = record.extra
-    if method in ("repair", "always_learn"):
+    if method in ("repair", "repair_ask", "always_learn"):
         v = e.get("verdict")
         if v is None:
             return None
         best = v.get("best") or {}
+        if e.get("answer"):  # the human chose among the near-tied explanations
+            best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), best)
+            v = {**v, "decision": "aligned" if best.get("kind") == "as-is" else "misaligned"}
         obj = best.get("object")
         if obj is not None and obj.startswith("unnamed@"):
             obj = best.get("source")
@@ -106,6 +119,10 @@ def verdict_of(method: str, record) -> dict | None:
             "outcome": d,
         }
     return None
+
+
+def _key(h: dict) -> str:
+    return h["feature"] if h["kind"] == "as-is" else f"{h['feature']}@{h['object']}"
 
 
 def is_right(verdict: dict | None, label: dict) -> bool | None:
@@ -163,7 +180,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     from .. import runner
     from .._core import Robot
     from ..loop import algorithm1
-    from ..repair import Diagnoser, Repairer
+    from ..repair import Diagnoser, HumanChoice, Repairer
     from ..scenario import endpoints
 
     sc = spec.scenario()
@@ -177,7 +194,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     elif method == "oracle":
         learner = _oracle_learner(sc, robot, learner)
         kw["diagnoser"] = _Plain()
-    elif method == "repair":
+    elif method in ("repair", "repair_ask"):
         kw["diagnoser"] = Diagnoser(
             sc.positions("test"),
             model=model,
@@ -185,6 +202,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
             teacher=_teacher(teacher, human, robot, sc),
             appearance=runner.appearance(sc),
             identities_known=sc.learner_identities == "known",
+            ask=HumanChoice(human, seed=sc.seed) if method == "repair_ask" else None,
         )
     elif method == "always_learn":
         # Sees no objects elsewhere: its only answers are "aligned" and "learn".
@@ -220,7 +238,10 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     recs = result.corrections
     verdict = verdict_of(method, recs[0]) if recs else None
     sizes = [len(r.theta_after) for r in recs]
-    queries = sum(1 for r in recs if r.extra.get("learned"))
+    # Traces asked for, and answers to "which of these is it?"
+    queries = sum(1 for r in recs if r.extra.get("learned")) + sum(
+        1 for r in recs if r.extra.get("asked")
+    )
     return {
         "verdict": verdict,
         "right": is_right(verdict, spec.label),
