@@ -110,42 +110,27 @@ def test_ray_gives_the_local_results(tiny, tmp_path):
         assert _strip_times(a) == _strip_times(b), p.name
 
 
-def test_the_cli_runs_and_refuses_unknown_names(tmp_path):
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "corrigible",
-            "evaluate",
-            "--out",
-            str(tmp_path / "x"),
-            "--families",
-            "teleported",
-        ],
-        capture_output=True,
-        text=True,
+def _evaluate(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "corrigible", "evaluate", *args], capture_output=True, text=True
     )
+
+
+def test_the_cli_runs_and_refuses_unknown_names(tmp_path):
+    p = _evaluate("--out", str(tmp_path / "x"), "--families", "teleported")
     assert p.returncode == 2 and "teleported" in p.stderr
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "corrigible",
-            "evaluate",
-            "--out",
-            str(tmp_path / "y"),
-            "--families",
-            "moved",
-            "--n",
-            "1",
-            "--methods",
-            "repair",
-            "--workers",
-            "1",
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
+    p = _evaluate(
+        "--out",
+        str(tmp_path / "y"),
+        "--families",
+        "moved",
+        "--n",
+        "1",
+        "--methods",
+        "repair",
+        "--workers",
+        "1",
+        "--quiet",
     )
     assert p.returncode == 0, p.stderr
     assert "repair" in p.stdout and (tmp_path / "y" / "report.md").exists()

@@ -23,15 +23,10 @@ def first_push_verdict(s, effort_scale: float):
     """(verdict, ||u_H||) for the first push of scenario s with the human's
     effort scaled; the robot's features are the frozen analytic ones."""
     s = dataclasses.replace(s, learner_model="frozen", human_effort=s.human_effort * effort_scale)
-    robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
-    start, goal = sc.endpoints(s, robot)
-    learner = runner.make_learner(s, robot)
-    human = runner.make_human(s, robot, np.random.default_rng(s.seed))
-    xi = learner.plan(start, goal, s.waypoints).xi
-    index = human.choose_index(xi, learner.deformation)
-    push = human.correct(xi, learner.deformation, index=index)
+    fp = runner.first_push(s)
+    push = fp.push
     d = Diagnoser(s.positions("test"), push=s.human_push, appearance=runner.appearance(s))
-    out = d(learner, xi, push.u, index)
+    out = d(fp.learner, fp.xi, push.u, fp.index)
     v = out.verdict
     return (v.decision, None if v.best is None else v.best.key), float(np.linalg.norm(push.u))
 
@@ -256,13 +251,8 @@ def test_the_replay_counts_each_stored_push_once_for_the_new_weight_only():
     from corrigible.explain import explained_shares, push_basis
 
     s = dataclasses.replace(sc.load("missing_feature"), learner_model="frozen")
-    robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
-    start, goal = sc.endpoints(s, robot)
-    learner = runner.make_learner(s, robot)
-    human = runner.make_human(s, robot, np.random.default_rng(0))
-    xi = learner.plan(start, goal, s.waypoints).xi
-    index = human.choose_index(xi, learner.deformation)
-    u = human.correct(xi, learner.deformation, index=index).u
+    fp = runner.first_push(s)
+    robot, learner, human, xi, index, u = fp.robot, fp.learner, fp.human, fp.xi, fp.index, fp.push.u
     history = [(xi, u, index), (xi, 0.5 * u, index)]
     d = Diagnoser(s.positions("test"), push=s.human_push, teacher=ExactTeacher(human))
     out = d(learner, xi, u, index, history)
@@ -291,19 +281,13 @@ def test_an_ambiguous_verdict_can_ask_the_human_and_the_answer_is_recorded():
     for seed in range(40):
         spec = generate("multi_object", seed)
         s = spec.scenario()
-        robot = cg.Robot.from_urdf(s.urdf, s.ee_link)
-        start, goal = sc.endpoints(s, robot)
-        learner = runner.make_learner(s, robot)
-        human = runner.make_human(s, robot, np.random.default_rng(s.seed))
-        xi = learner.plan(start, goal, s.waypoints).xi
-        index = human.choose_index(xi, learner.deformation)
-        u = human.correct(xi, learner.deformation, index=index).u
+        fp = runner.first_push(s)
         plain = Diagnoser(s.positions("test"), appearance=runner.appearance(s))
-        if plain(learner, xi, u, index).verdict.ambiguous:
-            found = (s, robot, learner, human, xi, index, u)
+        if plain(fp.learner, fp.xi, fp.push.u, fp.index).verdict.ambiguous:
+            found = fp
             break
     assert found, "no ambiguous first push in 40 multi-object dev scenes"
-    s, robot, learner, human, xi, index, u = found
+    learner, human, xi, index, u = fp.learner, fp.human, fp.xi, fp.index, fp.push.u
     choice = HumanChoice(human)
     d = Diagnoser(s.positions("test"), appearance=runner.appearance(s), ask=choice)
     out = d(learner, xi, u, index)

@@ -3,6 +3,7 @@ PyBullet scene from a :class:`~corrigible.scenario.Scenario`, then Algorithm 1."
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -275,7 +276,7 @@ def run_scenario(
             scenario.corrections,
             execute=execute,
             on_low_confidence=on_low_confidence,
-            diagnoser=recorder.wrap_diagnoser(diagnoser),
+            diagnoser=recorder.wrap(diagnoser),
             progress=say,
         )
     finally:
@@ -322,27 +323,16 @@ class _Recorder:
 
         learner.detect = recording_detect
 
-    def wrap(self, hook: LowConfidenceHook | None) -> LowConfidenceHook | None:
+    def wrap(self, hook):
+        """`hook` (the low-confidence hook or the Diagnoser), with the detections
+        it makes itself kept off the record; None stays None."""
         if hook is None:
-            return None
-
-        def wrapped(learner, detection, context):
-            self._in_hook = True
-            try:
-                return hook(learner, detection, context)
-            finally:
-                self._in_hook = False
-
-        return wrapped
-
-    def wrap_diagnoser(self, diagnoser):
-        if diagnoser is None:
             return None
 
         def wrapped(*args, **kw):
             self._in_hook = True
             try:
-                return diagnoser(*args, **kw)
+                return hook(*args, **kw)
             finally:
                 self._in_hook = False
 
@@ -384,6 +374,31 @@ class _Recorder:
             "xi_after": result.xi_after,
             "corrections": corrections,
         }
+
+
+@dataclass
+class FirstPush:
+    """The robot's first plan on a scenario and the human's push on it."""
+
+    robot: Robot
+    learner: Learner
+    human: object  # SimulatedHuman
+    xi: np.ndarray
+    index: int
+    push: object  # corrigible.human.Push
+
+
+def first_push(scenario: Scenario) -> FirstPush:
+    """Build arm, learner and human as run_scenario does, plan once and let the
+    human push (exactly, no simulation): what one diagnosis looks at."""
+    robot = Robot.from_urdf(scenario.urdf, scenario.ee_link)
+    start, goal = endpoints(scenario, robot)
+    learner = make_learner(scenario, robot)
+    human = make_human(scenario, robot, np.random.default_rng(scenario.seed))
+    xi = learner.plan(start, goal, scenario.waypoints).xi
+    index = human.choose_index(xi, learner.deformation)
+    push = human.correct(xi, learner.deformation, index=index)
+    return FirstPush(robot, learner, human, xi, index, push)
 
 
 def format_report(scenario: Scenario, result: RunResult) -> str:

@@ -29,11 +29,9 @@ def share_samples(n: int = 100, families=None) -> tuple[np.ndarray, np.ndarray]:
     """(positive shares, negative shares) from the first pushes of n dev
     scenes per family (module doc)."""
     from .. import runner
-    from .._core import Robot
     from ..diagnosis import ShareModel, judge
     from ..explain import push_basis
     from ..repair import Diagnoser
-    from ..scenario import endpoints
     from .scenes import FAMILIES, generate
 
     untouched = ShareModel()
@@ -42,25 +40,19 @@ def share_samples(n: int = 100, families=None) -> tuple[np.ndarray, np.ndarray]:
         for seed in range(n):
             spec = generate(fam, seed, "dev")
             sc = spec.scenario()
-            robot = Robot.from_urdf(sc.urdf, sc.ee_link)
-            start, goal = endpoints(sc, robot)
-            learner = runner.make_learner(sc, robot)
-            human = runner.make_human(sc, robot, np.random.default_rng(sc.seed))
-            xi = learner.plan(start, goal, sc.waypoints).xi
-            index = human.choose_index(xi, learner.deformation)
-            push = human.correct(xi, learner.deformation, index=index)
+            fp = runner.first_push(sc)
             d = Diagnoser(
                 sc.positions("test"), push=sc.human_push, appearance=runner.appearance(sc)
             )
             v = judge(
-                learner.feature_set,
-                xi,
-                push.u,
-                learner.deformation,
-                index,
-                d.candidates(learner.feature_set),
+                fp.learner.feature_set,
+                fp.xi,
+                fp.push.u,
+                fp.learner.deformation,
+                fp.index,
+                d.candidates(fp.learner.feature_set),
                 untouched,
-                push_basis(robot, xi[index], sc.human_push),
+                push_basis(fp.robot, fp.xi[fp.index], sc.human_push),
             )
             false = []
             for h in v.hypotheses:
