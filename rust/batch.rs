@@ -23,6 +23,8 @@ use crate::deformation::Deformation;
 use crate::diagnosis::{diagnose, Diagnosis, DiagnosisOptions};
 use crate::error::{Error, Result};
 use crate::features::FeatureSet;
+use crate::interrupt;
+use crate::limits::{at_most, MAX_BATCH_ITEMS, MAX_THREADS};
 use crate::trajectory::Trajectory;
 use nalgebra::Vector3;
 use rayon::prelude::*;
@@ -44,9 +46,10 @@ pub type DiagnosisItem = (Trajectory, Vec<f64>, usize, Vector3<f64>);
 /// `corrigible.loop.Learner.detect` then counts beta-hat as 0).
 pub type Detection = (Correction, Option<Confidence>);
 
-/// At most this many explicit thread counts keep a pool alive; others get a
-/// pool for the one call (so odd sizes cannot pile up idle threads).
-const CACHED_POOLS: usize = 8;
+/// Pools kept alive between calls hold at most this many threads in all;
+/// others get a pool for the one call (so odd sizes cannot pile up idle
+/// threads).
+const CACHED_THREADS: usize = 64;
 
 /// Pools already started, by thread count: starting one costs about 70 us
 /// and 24-40 allocations, which a batch of small solves should not pay.
@@ -79,6 +82,7 @@ fn pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPool>>> {
             problem: "must be at least 1 (or None for all cores)".into(),
         });
     }
+    at_most("threads", threads, MAX_THREADS)?;
     let mut pools = POOLS
         .get_or_init(Default::default)
         .lock()
@@ -87,7 +91,7 @@ fn pool(threads: Option<usize>) -> Result<Option<Arc<rayon::ThreadPool>>> {
         return Ok(Some(Arc::clone(p)));
     }
     let p = Arc::new(build_pool(threads)?);
-    if pools.len() < CACHED_POOLS {
+    if pools.iter().map(|(n, _)| n).sum::<usize>() + threads <= CACHED_THREADS {
         pools.push((threads, Arc::clone(&p)));
     }
     Ok(Some(p))
@@ -100,9 +104,22 @@ where
     T: Send,
     F: Fn(&I) -> Result<T> + Sync,
 {
+    at_most("number of items", items.len(), MAX_BATCH_ITEMS)?;
     // Without a pool of its own the work runs on the global pool (or, when
     // called from inside a rayon pool, on that one).
-    let work = || items.par_iter().map(&f).collect();
+    // Each item runs under the caller's stop flag, whichever worker runs it.
+    let flag = interrupt::current();
+    let work = || {
+        items
+            .par_iter()
+            .map(|item| {
+                interrupt::with_flag(flag.clone(), || {
+                    interrupt::check()?;
+                    f(item)
+                })
+            })
+            .collect()
+    };
     Ok(match pool(threads)? {
         Some(p) => p.install(work),
         None => work(),

@@ -13,7 +13,7 @@
 //! effort (the push is relevant to the features); a small one means most of
 //! the effort went into something the features cannot express.
 
-use crate::error::{check_finite, check_len, Error, Result};
+use crate::error::{check_finite, check_len, Error, Num, Result};
 
 /// Settings for [`confidence`].
 #[derive(Debug, Clone, PartialEq)]
@@ -97,25 +97,26 @@ pub fn confidence(u_h: &[f64], u_star: &[f64], opts: &ConfidenceOptions) -> Resu
         });
     }
     check_len("u_star", u_star, u_h.len())?;
-    check_finite("u_h", u_h)?;
-    check_finite("u_star", u_star)?;
+    // Pushes are Nm; beyond 1e6 their squares overflow beta-hat's formula.
+    crate::limits::check_magnitude("u_h", u_h)?;
+    crate::limits::check_magnitude("u_star", u_star)?;
     if !(opts.lambda.is_finite() && opts.lambda > 0.0) {
         return Err(Error::Value {
             arg: "lambda",
-            problem: format!("must be finite and > 0, got {}", opts.lambda),
+            problem: format!("must be finite and > 0, got {}", Num(opts.lambda)),
         });
     }
     let k = opts.k.unwrap_or(u_h.len() as f64);
     if !(k.is_finite() && k > 0.0) {
         return Err(Error::Value {
             arg: "k",
-            problem: format!("must be finite and > 0, got {k}"),
+            problem: format!("must be finite and > 0, got {}", Num(k)),
         });
     }
     if !(opts.beta_max.is_finite() && opts.beta_max > 0.0) {
         return Err(Error::Value {
             arg: "beta_max",
-            problem: format!("must be finite and > 0, got {}", opts.beta_max),
+            problem: format!("must be finite and > 0, got {}", Num(opts.beta_max)),
         });
     }
 

@@ -20,8 +20,10 @@
 //! every other waypoint are summed once, up front.
 
 use crate::deformation::{Deformation, Shape};
-use crate::error::{check_finite, Error, Result};
+use crate::error::{check_finite, Error, Num, Result};
 use crate::features::{FeatureSet, Workspace};
+use crate::interrupt;
+use crate::limits::{at_most, MAX_ITERATIONS, MAX_MAGNITUDE};
 use crate::trajectory::Trajectory;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -403,7 +405,7 @@ impl<'a> CorrectionProblem<'a> {
         let n = self.dof();
         if let Some(u0) = initial {
             crate::error::check_len("initial", u0, n)?;
-            check_finite("initial", u0)?;
+            crate::limits::check_magnitude("initial", u0)?;
         }
         if target.len() != m {
             return Err(Error::Shape {
@@ -490,7 +492,7 @@ impl<'a> CorrectionProblem<'a> {
                     break met;
                 }
             }
-            if iterations >= opts.max_iterations {
+            if iterations >= opts.max_iterations || interrupt::requested() {
                 break Status::MaxIterations;
             }
             // l1 merit ||u||^2 + rho ||g||_1 with rho above the current
@@ -636,7 +638,7 @@ impl CorrectionProblem<'_> {
             if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
                 break met;
             }
-            if iterations >= opts.max_iterations {
+            if iterations >= opts.max_iterations || interrupt::requested() {
                 break Status::MaxIterations;
             }
             // The radius collapsed: no step of any length improves the merit.
@@ -1171,19 +1173,29 @@ fn csc_from_rows(rows: &[Vec<f64>], n: usize) -> CscMatrix<f64> {
 fn validate_options(opts: &CorrectionOptions) -> Result<()> {
     let bad = |arg, problem: String| Err(Error::Value { arg, problem });
     if !(opts.tolerance.is_finite() && opts.tolerance > 0.0) {
-        return bad("tolerance", format!("must be positive, got {}", opts.tolerance));
+        return bad(
+            "tolerance",
+            format!("must be positive, got {}", Num(opts.tolerance)),
+        );
     }
     if !(opts.gradient_tolerance.is_finite() && opts.gradient_tolerance >= 0.0) {
         return bad(
             "gradient_tolerance",
-            format!("must be non-negative, got {}", opts.gradient_tolerance),
+            format!("must be non-negative, got {}", Num(opts.gradient_tolerance)),
         );
     }
     if let Some(r) = opts.u_norm_max {
         if !(r.is_finite() && r > 0.0) {
-            return bad("u_norm_max", format!("must be positive, got {r}"));
+            return bad("u_norm_max", format!("must be positive, got {}", Num(r)));
+        }
+        if r > MAX_MAGNITUDE {
+            return bad(
+                "u_norm_max",
+                format!("must be at most {MAX_MAGNITUDE:e} Nm (None for no bound), got {r:e}"),
+            );
         }
     }
+    at_most("max_iterations", opts.max_iterations, MAX_ITERATIONS)?;
     Ok(())
 }
 
@@ -1251,7 +1263,7 @@ pub fn explain_push(
     if !feature_tolerance.is_finite() || feature_tolerance < 0.0 {
         return Err(Error::Value {
             arg: "feature_tolerance",
-            problem: format!("must be finite and >= 0, got {feature_tolerance}"),
+            problem: format!("must be finite and >= 0, got {}", Num(feature_tolerance)),
         });
     }
     let xi_h = deformation.apply(xi_r, u_h, index)?;

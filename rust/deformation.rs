@@ -10,12 +10,16 @@
 //!   second-difference matrix, scaled to ||H|| = sqrt(n). Start and goal never
 //!   move, so a window must end before the goal.
 //! * Whole trajectory (the paper's general form): A = K^T K over all T
-//!   waypoints (T x T), h = A^-1 e_index scaled to ||h|| = sqrt(T). A is
-//!   factorised once (Cholesky) at construction and each shape is a solve.
+//!   waypoints (T x T), h = A^-1 e_index scaled to ||h|| = sqrt(T).
+//!
+//! R and A are the same pentadiagonal matrix (1, -4, 6, -4, 1) of their size,
+//! so both are factorised once as a banded Cholesky: O(T) memory and time, and
+//! each shape is an O(T) solve. (A dense T x T factor took 200 MB and 15 s
+//! at T = 5000.)
 
-use crate::error::{check_finite, Error, Result};
+use crate::error::{check_finite, Error, Num, Result};
+use crate::limits::MAX_WAYPOINTS;
 use crate::trajectory::{Trajectory, MAX_JOINT_VALUE};
-use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
 
 /// Which waypoints a correction moves, and by how much per unit of u
 /// (mu already folded in): waypoint `first + k` moves by `weights[k] * u`.
@@ -32,17 +36,76 @@ impl Shape {
     }
 }
 
+/// Cholesky factor L (R = L L^T) of the n x n matrix K^T K, K the (n+2) x n
+/// second-difference matrix: L is lower triangular with three diagonals.
+#[derive(Debug, Clone)]
+struct BandedCholesky {
+    /// L[i][i], L[i][i-1], L[i][i-2] (the last two 0 where they do not exist).
+    diag: Vec<f64>,
+    sub1: Vec<f64>,
+    sub2: Vec<f64>,
+}
+
+impl BandedCholesky {
+    fn acceleration(n: usize) -> Self {
+        // Rows of K^T K: 6 on the diagonal, -4 next to it, 1 two away.
+        let (mut diag, mut sub1, mut sub2) = (vec![0.0f64; n], vec![0.0; n], vec![0.0; n]);
+        for i in 0..n {
+            if i >= 2 {
+                sub2[i] = 1.0 / diag[i - 2];
+            }
+            if i >= 1 {
+                let cross = if i >= 2 { sub2[i] * sub1[i - 1] } else { 0.0 };
+                sub1[i] = (-4.0 - cross) / diag[i - 1];
+            }
+            let d = 6.0 - sub1[i] * sub1[i] - sub2[i] * sub2[i];
+            debug_assert!(d > 0.0, "K^T K is positive definite");
+            diag[i] = d.sqrt();
+        }
+        Self { diag, sub1, sub2 }
+    }
+
+    fn len(&self) -> usize {
+        self.diag.len()
+    }
+
+    /// x with (K^T K) x = e_index.
+    fn solve_unit(&self, index: usize) -> Vec<f64> {
+        let n = self.len();
+        // Forward: L y = e_index (y is zero before index).
+        let mut x = vec![0.0; n];
+        for i in index..n {
+            let mut r = if i == index { 1.0 } else { 0.0 };
+            if i >= 1 {
+                r -= self.sub1[i] * x[i - 1];
+            }
+            if i >= 2 {
+                r -= self.sub2[i] * x[i - 2];
+            }
+            x[i] = r / self.diag[i];
+        }
+        // Backward: L^T x = y.
+        for i in (0..n).rev() {
+            let mut r = x[i];
+            if i + 1 < n {
+                r -= self.sub1[i + 1] * x[i + 1];
+            }
+            if i + 2 < n {
+                r -= self.sub2[i + 2] * x[i + 2];
+            }
+            x[i] = r / self.diag[i];
+        }
+        x
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Form {
     /// Shape of the n-waypoint window, already scaled by mu.
     Window(Vec<f64>),
-    /// Cholesky factor of the T x T matrix A.
-    Whole(Cholesky<f64, Dyn>),
+    /// Banded factor of the T x T matrix A.
+    Whole(BandedCholesky),
 }
-
-/// The whole-trajectory form holds a dense T x T factor; beyond this it is
-/// not what anyone means (use the windowed form).
-pub const MAX_WHOLE_WAYPOINTS: usize = 5000;
 
 #[derive(Debug, Clone)]
 pub struct Deformation {
@@ -51,20 +114,9 @@ pub struct Deformation {
     form: Form,
 }
 
-/// R = K^T K for the (n+2) x n second-difference matrix K (columns 1, -2, 1),
-/// built from K itself so there is no hand-derived stencil to get wrong.
-fn acceleration_matrix(n: usize) -> DMatrix<f64> {
-    let mut k = DMatrix::<f64>::zeros(n + 2, n);
-    for j in 0..n {
-        k[(j, j)] = 1.0;
-        k[(j + 1, j)] = -2.0;
-        k[(j + 2, j)] = 1.0;
-    }
-    k.transpose() * k
-}
-
-fn scaled(h: DVector<f64>, n: usize, mu: f64) -> Vec<f64> {
-    let scale = mu * (n as f64).sqrt() / h.norm();
+fn scaled(h: Vec<f64>, n: usize, mu: f64) -> Vec<f64> {
+    let norm = h.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let scale = mu * (n as f64).sqrt() / norm;
     h.iter().map(|v| v * scale).collect()
 }
 
@@ -73,7 +125,17 @@ fn check_mu(mu: f64) -> Result<()> {
     if mu <= 0.0 {
         return Err(Error::Value {
             arg: "mu",
-            problem: format!("must be positive, got {mu}"),
+            problem: format!("must be positive, got {}", Num(mu)),
+        });
+    }
+    Ok(())
+}
+
+fn check_waypoints(n_waypoints: usize) -> Result<()> {
+    if !(2..=MAX_WAYPOINTS).contains(&n_waypoints) {
+        return Err(Error::Value {
+            arg: "n_waypoints",
+            problem: format!("must be between 2 and {MAX_WAYPOINTS}, got {n_waypoints}"),
         });
     }
     Ok(())
@@ -83,6 +145,7 @@ impl Deformation {
     /// Windowed form: the `window` waypoints after the correction move.
     pub fn windowed(n_waypoints: usize, mu: f64, window: usize) -> Result<Self> {
         check_mu(mu)?;
+        check_waypoints(n_waypoints)?;
         if window == 0 || window > n_waypoints.saturating_sub(2) {
             return Err(Error::Value {
                 arg: "window",
@@ -92,13 +155,7 @@ impl Deformation {
                 ),
             });
         }
-        let r = acceleration_matrix(window);
-        let mut e1 = DVector::zeros(window);
-        e1[0] = 1.0;
-        let h = r
-            .cholesky()
-            .expect("K^T K of a full-column-rank K is positive definite")
-            .solve(&e1);
+        let h = BandedCholesky::acceleration(window).solve_unit(0);
         Ok(Self {
             n_waypoints,
             mu,
@@ -109,22 +166,11 @@ impl Deformation {
     /// Whole-trajectory form: A is T x T, factorised once.
     pub fn whole(n_waypoints: usize, mu: f64) -> Result<Self> {
         check_mu(mu)?;
-        if !(2..=MAX_WHOLE_WAYPOINTS).contains(&n_waypoints) {
-            return Err(Error::Value {
-                arg: "n_waypoints",
-                problem: format!(
-                    "must be between 2 and {MAX_WHOLE_WAYPOINTS} for the whole-trajectory form \
-                     (it factorises a dense T x T matrix), got {n_waypoints}"
-                ),
-            });
-        }
-        let chol = acceleration_matrix(n_waypoints)
-            .cholesky()
-            .expect("K^T K of a full-column-rank K is positive definite");
+        check_waypoints(n_waypoints)?;
         Ok(Self {
             n_waypoints,
             mu,
-            form: Form::Whole(chol),
+            form: Form::Whole(BandedCholesky::acceleration(n_waypoints)),
         })
     }
 
@@ -175,14 +221,10 @@ impl Deformation {
                 first: index + 1,
                 weights: h.clone(),
             },
-            Form::Whole(chol) => {
-                let mut e = DVector::zeros(self.n_waypoints);
-                e[index] = 1.0;
-                Shape {
-                    first: 0,
-                    weights: scaled(chol.solve(&e), self.n_waypoints, self.mu),
-                }
-            }
+            Form::Whole(chol) => Shape {
+                first: 0,
+                weights: scaled(chol.solve_unit(index), self.n_waypoints, self.mu),
+            },
         })
     }
 
@@ -245,6 +287,70 @@ fn add_weights(xi: &mut Trajectory, first: usize, weights: &[f64], u: &[f64]) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{DMatrix, DVector};
+
+    /// R = K^T K for the (n+2) x n second-difference matrix K (columns 1, -2,
+    /// 1), built densely from K itself: the independent truth for the banded
+    /// factor.
+    fn acceleration_matrix(n: usize) -> DMatrix<f64> {
+        let mut k = DMatrix::<f64>::zeros(n + 2, n);
+        for j in 0..n {
+            k[(j, j)] = 1.0;
+            k[(j + 1, j)] = -2.0;
+            k[(j + 2, j)] = 1.0;
+        }
+        k.transpose() * k
+    }
+
+    #[test]
+    fn the_banded_solve_matches_the_dense_one() {
+        for n in [1, 2, 3, 7, 40] {
+            let dense = acceleration_matrix(n).cholesky().unwrap();
+            let banded = BandedCholesky::acceleration(n);
+            for index in [0, n / 2, n - 1] {
+                let mut e = DVector::zeros(n);
+                e[index] = 1.0;
+                let want = dense.solve(&e);
+                let got = banded.solve_unit(index);
+                for (a, b) in want.iter().zip(&got) {
+                    assert!(
+                        (a - b).abs() <= 1e-9 * want.amax(),
+                        "n {n} index {index}: {a} vs {b}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_largest_deformation_is_cheap_and_solves_its_system() {
+        let n = MAX_WAYPOINTS;
+        let d = Deformation::whole(n, 0.05).unwrap();
+        let h = d.shape(n / 3).unwrap().weights;
+        assert!(h.iter().all(|v| v.is_finite()));
+        // Backward stability: every row of A h is e_index up to rounding of
+        // the row's terms (|A| |h| <= 16 max |h|); A is too ill-conditioned at
+        // this size (cond ~ T^4) for a tighter forward check.
+        let a_h = |i: usize| {
+            let at = |j: isize| {
+                if j < 0 || j >= n as isize {
+                    0.0
+                } else {
+                    h[j as usize]
+                }
+            };
+            let i = i as isize;
+            at(i - 2) - 4.0 * at(i - 1) + 6.0 * at(i) - 4.0 * at(i + 1) + at(i + 2)
+        };
+        let scale = 16.0 * h.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(a_h(n / 3) > 1e3 * f64::EPSILON * scale, "the peak row stands out");
+        for i in (0..n).filter(|i| *i != n / 3) {
+            assert!(a_h(i).abs() < 1e3 * f64::EPSILON * scale, "row {i}: {}", a_h(i));
+        }
+        assert!(Deformation::whole(n + 1, 0.05).is_err());
+        assert!(Deformation::windowed(usize::MAX, 0.05, usize::MAX - 2).is_err());
+        assert!(Deformation::windowed(n, 0.05, n - 2).is_ok());
+    }
 
     #[test]
     fn window_shape_solves_the_acceleration_system_and_has_norm_sqrt_n() {

@@ -24,8 +24,9 @@
 use crate::confidence::{confidence, ConfidenceKind, ConfidenceOptions};
 use crate::correction::{optimal_correction, Correction, CorrectionOptions, Status};
 use crate::deformation::Deformation;
-use crate::error::{check_finite, Error, Result};
+use crate::error::{check_finite, Error, Num, Result};
 use crate::features::{Feature, FeatureSet};
+use crate::interrupt;
 use crate::kinematics::{Frames, Goal, IkOptions, IkWorkspace, Robot};
 use crate::trajectory::Trajectory;
 use nalgebra::{Isometry3, Matrix6, Matrix6xX, Vector3, Vector6};
@@ -283,6 +284,9 @@ fn best_effort(
     let (mut err, mut cost) = pose_error(frames.ee(), target, w);
     let mut lambda = opts.damping.max(1e-6);
     for _ in 0..opts.max_iterations {
+        if interrupt::requested() {
+            break;
+        }
         frames.jacobian_into(robot, &mut jac);
         for c in 0..n {
             for r in 3..6 {
@@ -439,7 +443,7 @@ pub fn diagnose(
     if !(opts.feature_tolerance.is_finite() && opts.feature_tolerance >= 0.0) {
         return Err(Error::Value {
             arg: "feature_tolerance",
-            problem: format!("must be finite and >= 0, got {}", opts.feature_tolerance),
+            problem: format!("must be finite and >= 0, got {}", Num(opts.feature_tolerance)),
         });
     }
     let xi_h = deformation.apply(xi_r, u_h, index)?;

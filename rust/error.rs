@@ -31,9 +31,28 @@ pub enum Error {
     /// Inverse kinematics did not reach the target within tolerance.
     #[error("IK: target unreachable ({0})")]
     Unreachable(String),
+    /// The caller asked the computation to stop (see `crate::interrupt`).
+    #[error("interrupted")]
+    Interrupted,
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// A number as error messages show it: plain when it reads well, in
+/// scientific notation when huge or tiny (Rust prints 1e300 with 300 digits).
+#[derive(Debug, Clone, Copy)]
+pub struct Num(pub f64);
+
+impl std::fmt::Display for Num {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a.is_finite() && (a >= 1e6 || (a > 0.0 && a < 1e-4)) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
+}
 
 /// Fail with `Error::NonFinite` if any value is NaN or infinite.
 pub fn check_finite(arg: &'static str, values: &[f64]) -> Result<()> {
@@ -51,7 +70,7 @@ pub fn check_positive(arg: &'static str, v: f64) -> Result<()> {
     } else {
         Err(Error::Value {
             arg,
-            problem: format!("must be positive and finite, got {v}"),
+            problem: format!("must be positive and finite, got {}", Num(v)),
         })
     }
 }

@@ -11,7 +11,7 @@
 //! another (the paper's eq. 14) by `Shifted`: the same feature evaluated with
 //! the end effector displaced by Delta.
 
-use crate::error::{check_finite, Error, Result};
+use crate::error::{check_finite, Error, Num, Result};
 use crate::kinematics::{Frames, JointKind, Robot};
 use crate::mlp::{Mlp, MlpWorkspace};
 use crate::trajectory::Trajectory;
@@ -140,7 +140,11 @@ impl Feature {
             } else {
                 Err(Error::Value {
                     arg,
-                    problem: format!("feature '{}': must be between 1e-6 and 1e6, got {v}", self.name),
+                    problem: format!(
+                        "feature '{}': must be between 1e-6 and 1e6, got {}",
+                        self.name,
+                        Num(v)
+                    ),
                 })
             }
         };
@@ -252,6 +256,8 @@ impl Workspace {
 
 impl FeatureSet {
     pub fn new(robot: Robot, features: Vec<Feature>, objects: Vec<(String, [f64; 3])>) -> Result<Self> {
+        crate::limits::at_most("features (count)", features.len(), crate::limits::MAX_FEATURES)?;
+        crate::limits::at_most("objects (count)", objects.len(), crate::limits::MAX_OBJECTS)?;
         let mut object_names = Vec::with_capacity(objects.len());
         let mut positions = Vec::with_capacity(objects.len());
         for (name, p) in objects {

@@ -16,8 +16,10 @@
 
 use crate::correction::CorrectionProblem;
 use crate::deformation::Deformation;
-use crate::error::{check_finite, Error, Result};
+use crate::error::{check_finite, Error, Num, Result};
 use crate::features::FeatureSet;
+use crate::interrupt;
+use crate::limits::check_magnitude;
 use crate::trajectory::Trajectory;
 use nalgebra::{DMatrix, DVector};
 
@@ -199,17 +201,23 @@ fn validate(
             got: format!("{}", theta.len()),
         });
     }
-    check_finite("theta", theta)?;
+    check_magnitude("theta", theta)?;
+    crate::limits::at_most(
+        "max_iterations",
+        opts.max_iterations,
+        crate::limits::MAX_ITERATIONS,
+    )?;
     if !(opts.effort.is_finite() && opts.effort > 0.0) {
         return Err(Error::Value {
             arg: "effort",
-            problem: format!("must be positive, got {}", opts.effort),
+            problem: format!("must be positive, got {}", Num(opts.effort)),
         });
     }
+    check_magnitude("effort", &[opts.effort])?;
     if !(opts.tolerance.is_finite() && opts.tolerance > 0.0) {
         return Err(Error::Value {
             arg: "tolerance",
-            problem: format!("must be positive, got {}", opts.tolerance),
+            problem: format!("must be positive, got {}", Num(opts.tolerance)),
         });
     }
     let Some(b) = basis else {
@@ -282,7 +290,7 @@ pub fn human_correction(
         if grad.norm() <= opts.tolerance {
             break HumanStatus::Converged;
         }
-        if iterations >= opts.max_iterations {
+        if iterations >= opts.max_iterations || interrupt::requested() {
             break HumanStatus::MaxIterations;
         }
         iterations += 1;
@@ -322,6 +330,7 @@ pub fn human_correction(
     };
     let hessian = obj.hessian_central(&z);
     let u = &obj.basis * &z;
+    interrupt::check()?;
     Ok(HumanCorrection {
         u: u.iter().copied().collect(),
         z: z.iter().copied().collect(),

@@ -22,7 +22,10 @@ use nalgebra::{
     Isometry3, Matrix6, Matrix6xX, Rotation3, Translation3, Unit, UnitQuaternion, Vector3, Vector6,
 };
 
-use crate::error::{check_finite, check_len, check_positive, Error, Result};
+use crate::error::{check_finite, check_len, check_positive, Error, Num, Result};
+use crate::interrupt;
+use crate::limits::{MAX_JOINTS, MAX_URDF_BYTES, MAX_URDF_DEPTH};
+use crate::trajectory::MAX_JOINT_VALUE;
 
 /// The kind of a movable joint in the chain. Continuous joints are
 /// `Revolute` with limits `(-inf, inf)`.
@@ -222,21 +225,31 @@ const STALL_RELATIVE_GAIN: f64 = 1e-4;
 impl Robot {
     /// Load the chain from the root link of the URDF file at `path` to `ee_link`.
     pub fn from_urdf_file(path: &Path, ee_link: &str) -> Result<Robot> {
-        let xml = std::fs::read_to_string(path)
-            .map_err(|e| Error::Urdf(format!("cannot read URDF file '{}': {e}", path.display())))?;
-        let model = urdf_rs::read_from_string(&xml)
-            .map_err(|e| Error::Urdf(format!("cannot parse URDF file '{}': {e}", path.display())))?;
+        let cannot_read =
+            |e: std::io::Error| Error::Urdf(format!("cannot read URDF file '{}': {e}", path.display()));
+        let file = std::fs::File::open(path).map_err(cannot_read)?;
+        // Read at most one byte past the bound, so a huge file is refused
+        // without reading it whole.
+        let mut xml = String::new();
+        std::io::Read::read_to_string(
+            &mut std::io::Read::take(file, MAX_URDF_BYTES as u64 + 1),
+            &mut xml,
+        )
+        .map_err(cannot_read)?;
+        let model =
+            parse_urdf(&xml).map_err(|e| Error::Urdf(format!("URDF file '{}': {e}", path.display())))?;
         Robot::from_model(&model, ee_link)
     }
 
     /// Load the chain from the root link of the URDF in `xml` to `ee_link`.
     pub fn from_urdf_str(xml: &str, ee_link: &str) -> Result<Robot> {
-        let model =
-            urdf_rs::read_from_string(xml).map_err(|e| Error::Urdf(format!("cannot parse URDF: {e}")))?;
+        let model = parse_urdf(xml).map_err(Error::Urdf)?;
         Robot::from_model(&model, ee_link)
     }
 
     fn from_model(model: &urdf_rs::Robot, ee_link: &str) -> Result<Robot> {
+        check_unique("link", model.links.iter().map(|l| l.name.as_str()))?;
+        check_unique("joint", model.joints.iter().map(|j| j.name.as_str()))?;
         if !model.links.iter().any(|l| l.name == ee_link) {
             return Err(Error::UnknownName {
                 kind: "link",
@@ -338,6 +351,18 @@ impl Robot {
                 motion,
             });
             robot.link_names.push(joint.child.link.clone());
+        }
+        if robot.joint_names.is_empty() {
+            return Err(Error::Urdf(format!(
+                "the chain from '{}' to '{ee_link}' has no movable joint: there is nothing to correct",
+                robot.link_names[0]
+            )));
+        }
+        if robot.joint_names.len() > MAX_JOINTS {
+            return Err(Error::Urdf(format!(
+                "the chain to '{ee_link}' has {} movable joints; at most {MAX_JOINTS} are supported",
+                robot.joint_names.len()
+            )));
         }
         Ok(robot)
     }
@@ -629,7 +654,7 @@ impl Robot {
         let mut slow_steps = 0;
         let mut iterations = 0;
 
-        while iterations < budget {
+        while iterations < budget && !interrupt::requested() {
             if err.converged(opts) {
                 break;
             }
@@ -847,6 +872,87 @@ fn link_hint(model: &urdf_rs::Robot) -> String {
     format!(" (available links: {}{more})", names.join(", "))
 }
 
+/// Parse a URDF document after checking its size and nesting depth, which
+/// the XML parser would otherwise follow into a stack overflow.
+fn parse_urdf(xml: &str) -> std::result::Result<urdf_rs::Robot, String> {
+    if xml.len() > MAX_URDF_BYTES {
+        return Err(format!("larger than {MAX_URDF_BYTES} bytes"));
+    }
+    let depth = xml_depth(xml.as_bytes());
+    if depth > MAX_URDF_DEPTH {
+        return Err(format!("elements nest more than {MAX_URDF_DEPTH} deep"));
+    }
+    urdf_rs::read_from_string(xml).map_err(|e| format!("cannot parse: {e}"))
+}
+
+/// The deepest element nesting of an XML document, from a scan that skips
+/// comments, CDATA, processing instructions, declarations and quoted
+/// attribute values. It stops counting once the depth passes the bound.
+fn xml_depth(xml: &[u8]) -> usize {
+    let find = |from: usize, pat: &[u8]| {
+        xml[from.min(xml.len())..]
+            .windows(pat.len())
+            .position(|w| w == pat)
+            .map_or(xml.len(), |p| from + p + pat.len())
+    };
+    let (mut i, mut depth, mut deepest) = (0, 0usize, 0usize);
+    while i < xml.len() && deepest <= MAX_URDF_DEPTH {
+        if xml[i] != b'<' {
+            i += 1;
+            continue;
+        }
+        let rest = &xml[i..];
+        if rest.starts_with(b"<!--") {
+            i = find(i + 4, b"-->");
+        } else if rest.starts_with(b"<![CDATA[") {
+            i = find(i + 9, b"]]>");
+        } else if rest.starts_with(b"<?") {
+            i = find(i + 2, b"?>");
+        } else if rest.starts_with(b"<!") {
+            i = find(i + 2, b">");
+        } else if rest.starts_with(b"</") {
+            depth = depth.saturating_sub(1);
+            i = find(i + 2, b">");
+        } else {
+            // An opening tag: find its end outside quotes; `/>` closes it.
+            let mut j = i + 1;
+            let mut quote = None;
+            while j < xml.len() {
+                match (quote, xml[j]) {
+                    (None, b'"' | b'\'') => quote = Some(xml[j]),
+                    (Some(q), c) if c == q => quote = None,
+                    (None, b'>') => break,
+                    _ => {}
+                }
+                j += 1;
+            }
+            if j >= xml.len() || xml[j - 1] != b'/' {
+                depth += 1;
+                deepest = deepest.max(depth);
+            }
+            i = j + 1;
+        }
+    }
+    deepest
+}
+
+/// Fail if two links (or two joints) share a name: the chain would be ambiguous.
+fn check_unique<'a>(kind: &str, names: impl Iterator<Item = &'a str>) -> Result<()> {
+    let mut seen = std::collections::HashSet::new();
+    for name in names {
+        if !seen.insert(name) {
+            return Err(Error::Urdf(format!(
+                "two {kind}s are named '{name}'; {kind} names must be unique"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// No arm has a link this long; a larger origin is a typo or an attack, and
+/// its products would overflow in the kinematics.
+const MAX_LINK_OFFSET: f64 = 100.0;
+
 fn origin_of(joint: &urdf_rs::Joint) -> Result<Isometry3<f64>> {
     let [x, y, z] = joint.origin.xyz.0;
     let [roll, pitch, yaw] = joint.origin.rpy.0;
@@ -854,6 +960,13 @@ fn origin_of(joint: &urdf_rs::Joint) -> Result<Isometry3<f64>> {
         return Err(Error::Urdf(format!(
             "joint '{}' has a non-finite origin",
             joint.name
+        )));
+    }
+    if [x, y, z].iter().any(|v| v.abs() > MAX_LINK_OFFSET) {
+        return Err(Error::Urdf(format!(
+            "joint '{}' has an origin offset of {} m from its parent link; at most {MAX_LINK_OFFSET} m is accepted",
+            joint.name,
+            Num(x.abs().max(y.abs()).max(z.abs()))
         )));
     }
     Ok(Isometry3::from_parts(
@@ -876,10 +989,18 @@ fn axis_of(joint: &urdf_rs::Joint) -> Result<Unit<Vector3<f64>>> {
 
 fn limits_of(joint: &urdf_rs::Joint) -> Result<(f64, f64)> {
     let (lo, hi) = (joint.limit.lower, joint.limit.upper);
-    if lo.is_nan() || hi.is_nan() || lo > hi {
+    if !(lo.is_finite() && hi.is_finite()) || lo > hi || lo.abs().max(hi.abs()) > MAX_JOINT_VALUE {
         return Err(Error::Urdf(format!(
-            "joint '{}' has invalid limits [{lo}, {hi}]",
+            "joint '{}' has invalid limits [{lo:e}, {hi:e}] (finite, lower <= upper, within +-{MAX_JOINT_VALUE:e})",
             joint.name
+        )));
+    }
+    // urdf-rs reads a missing <limit> as [0, 0]: a joint that cannot move.
+    if lo == hi {
+        return Err(Error::Urdf(format!(
+            "joint '{}' ({:?}) has no range: lower = upper = {lo} (is its <limit> missing? \
+             use type=\"continuous\" for a revolute joint without limits)",
+            joint.name, joint.joint_type
         )));
     }
     Ok((lo, hi))
@@ -889,10 +1010,15 @@ pub(crate) fn validate_options(opts: &IkOptions) -> Result<()> {
     check_positive("position_tolerance", opts.position_tolerance)?;
     check_positive("orientation_tolerance", opts.orientation_tolerance)?;
     check_positive("orientation_weight", opts.orientation_weight)?;
+    crate::limits::at_most(
+        "max_iterations",
+        opts.max_iterations,
+        crate::limits::MAX_ITERATIONS,
+    )?;
     if !(opts.damping.is_finite() && opts.damping >= 0.0) {
         return Err(Error::Value {
             arg: "damping",
-            problem: format!("must be non-negative and finite, got {}", opts.damping),
+            problem: format!("must be non-negative and finite, got {}", Num(opts.damping)),
         });
     }
     Ok(())
@@ -1490,10 +1616,11 @@ mod tests {
                 Err(Error::Urdf(msg)) => assert!(msg.contains("free"), "{msg}"),
                 other => panic!("expected Urdf error for {kind}, got {other:?}"),
             }
-            // Not on the chain: fine.
-            let robot = Robot::from_urdf_str(&xml, "a").unwrap();
-            assert_eq!(robot.dof(), 0);
-            assert_eq!(robot.jacobian(&[]).unwrap().ncols(), 0);
+            // Not on the chain, but then the chain to 'a' has no joint at all.
+            match Robot::from_urdf_str(&xml, "a") {
+                Err(Error::Urdf(msg)) => assert!(msg.contains("no movable joint"), "{msg}"),
+                other => panic!("expected Urdf error for a 0-joint chain, got {other:?}"),
+            }
         }
     }
 
@@ -1663,5 +1790,84 @@ mod tests {
               <axis xyz="0 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
             </robot>"#;
         assert!(matches!(Robot::from_urdf_str(xml, "b"), Err(Error::Urdf(_))));
+    }
+
+    fn urdf_error(xml: &str, ee: &str) -> String {
+        match Robot::from_urdf_str(xml, ee) {
+            Err(Error::Urdf(msg)) => msg,
+            other => panic!("expected a URDF error, got {other:?}"),
+        }
+    }
+
+    fn one_joint(joint: &str) -> String {
+        format!(r#"<robot name="r"><link name="a"/><link name="b"/>{joint}</robot>"#)
+    }
+
+    #[test]
+    fn the_depth_scan_skips_comments_quotes_and_empty_elements() {
+        assert_eq!(xml_depth(b"<a><b/><c x='>' y=\"/>\"><d></d></c></a>"), 3);
+        assert_eq!(
+            xml_depth(b"<?xml version='1.0'?><!-- <x><y><z> --><a><![CDATA[<q><r>]]></a>"),
+            1
+        );
+        assert_eq!(xml_depth(b"<!DOCTYPE robot><robot/>"), 0);
+        // An unterminated tag still counts and never reads past the end.
+        assert_eq!(xml_depth(b"<a><b"), 2);
+        let deep = "<a>".repeat(20_000);
+        assert_eq!(
+            xml_depth(deep.as_bytes()),
+            MAX_URDF_DEPTH + 1,
+            "the scan stops past the bound"
+        );
+    }
+
+    #[test]
+    fn hostile_urdfs_are_refused_with_a_reason() {
+        let deep = format!(
+            "<robot name='r'><link name='a'><visual>{}{}</visual></link></robot>",
+            "<g>".repeat(20_000),
+            "</g>".repeat(20_000)
+        );
+        assert!(urdf_error(&deep, "a").contains("nest"), "deeply nested elements");
+        let huge = format!("<robot name='r'><!--{}--></robot>", " ".repeat(MAX_URDF_BYTES));
+        assert!(urdf_error(&huge, "a").contains("bytes"));
+
+        let limit = r#"<limit lower="-1" upper="1" effort="1" velocity="1"/>"#;
+        let dup_joints = format!(
+            r#"<robot name="r"><link name="a"/><link name="b"/><link name="c"/>
+            <joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/>{limit}</joint>
+            <joint name="j" type="revolute"><parent link="b"/><child link="c"/><axis xyz="0 0 1"/>{limit}</joint>
+            </robot>"#
+        );
+        assert!(urdf_error(&dup_joints, "c").contains("two joints are named 'j'"));
+        let dup_links = format!(
+            r#"<robot name="r"><link name="a"/><link name="b"/><link name="b"/>
+            <joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/>{limit}</joint>
+            </robot>"#
+        );
+        assert!(urdf_error(&dup_links, "b").contains("two links are named 'b'"));
+
+        let no_limit = one_joint(
+            r#"<joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>"#,
+        );
+        assert!(urdf_error(&no_limit, "b").contains("continuous"));
+        let far = one_joint(&format!(
+            r#"<joint name="j" type="revolute"><origin xyz="1e308 0 0"/><parent link="a"/><child link="b"/>
+            <axis xyz="0 0 1"/>{limit}</joint>"#
+        ));
+        assert!(urdf_error(&far, "b").contains("origin"));
+        let wide = one_joint(
+            r#"<joint name="j" type="prismatic"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/>
+            <limit lower="-1e300" upper="1" effort="1" velocity="1"/></joint>"#,
+        );
+        assert!(urdf_error(&wide, "b").contains("limits"));
+        let fixed = one_joint(r#"<joint name="j" type="fixed"><parent link="a"/><child link="b"/></joint>"#);
+        assert!(urdf_error(&fixed, "b").contains("no movable joint"));
+        // A continuous joint needs no limits and stays unlimited.
+        let continuous = one_joint(
+            r#"<joint name="j" type="continuous"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>"#,
+        );
+        let robot = Robot::from_urdf_str(&continuous, "b").unwrap();
+        assert_eq!(robot.joint_limits(), &[(f64::NEG_INFINITY, f64::INFINITY)]);
     }
 }

@@ -6,7 +6,9 @@ pub mod diagnosis;
 pub mod error;
 pub mod features;
 pub mod human;
+pub mod interrupt;
 pub mod kinematics;
+pub mod limits;
 pub mod mlp;
 pub mod planner;
 #[cfg(feature = "python")]

@@ -7,7 +7,8 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::error::{check_finite, Error, Result};
+use crate::error::{check_finite, Error, Num, Result};
+use crate::limits::check_magnitude;
 
 #[derive(Debug, Clone, PartialEq)]
 struct Layer {
@@ -97,7 +98,7 @@ impl Mlp {
         if !leaky_slope.is_finite() {
             return Err(Error::Value {
                 arg: "leaky_slope",
-                problem: format!("must be finite, got {leaky_slope}"),
+                problem: format!("must be finite, got {}", Num(leaky_slope)),
             });
         }
         let n = weights.len();
@@ -129,8 +130,8 @@ impl Mlp {
                     format!("{}", w.nrows()),
                 ));
             }
-            check_finite("weights", w.as_slice())?;
-            check_finite("weights", b.as_slice())?;
+            check_magnitude("weights", w.as_slice())?;
+            check_magnitude("weights", b.as_slice())?;
             prev_out = Some(w.nrows());
         }
         Ok(Mlp {
@@ -209,7 +210,7 @@ impl Mlp {
         if hi <= lo || !(hi - lo).is_finite() {
             return Err(Error::Value {
                 arg: "hi",
-                problem: format!("must exceed lo ({lo}) by a finite amount, got {hi}"),
+                problem: format!("must exceed lo ({}) by a finite amount, got {}", Num(lo), Num(hi)),
             });
         }
         self.out_lo = lo;

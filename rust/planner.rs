@@ -45,8 +45,10 @@
 //! * `MaxIterations` (iteration limit) and `Failed` (the QP solver failed)
 //!   return the best trajectory found, which is never worse than the seed.
 
-use crate::error::{check_finite, check_len, check_positive, Error, Result};
+use crate::error::{check_finite, check_len, check_positive, Error, Num, Result};
 use crate::features::{FeatureSet, Workspace};
+use crate::interrupt;
+use crate::limits::{at_most, check_magnitude, MAX_ITERATIONS};
 use crate::trajectory::Trajectory;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -144,10 +146,11 @@ pub fn trajectory_cost(
 ) -> Result<(f64, f64, f64)> {
     check_theta(fs, theta)?;
     fs.check_trajectory(xi)?;
+    check_magnitude("smoothness", &[smoothness])?;
     if !(smoothness.is_finite() && smoothness >= 0.0) {
         return Err(Error::Value {
             arg: "smoothness",
-            problem: format!("must be non-negative and finite, got {smoothness}"),
+            problem: format!("must be non-negative and finite, got {}", Num(smoothness)),
         });
     }
     let phi = fs.phi(xi)?;
@@ -211,12 +214,14 @@ pub fn plan(
     xi.waypoint_mut(0).copy_from_slice(start);
     xi.waypoint_mut(n_waypoints - 1).copy_from_slice(goal);
     let mut problem = Problem::new(fs, theta, n_waypoints, opts);
-    problem.run(xi, opts)
+    let plan = problem.run(xi, opts)?;
+    interrupt::check()?;
+    Ok(plan)
 }
 
 fn check_theta(fs: &FeatureSet, theta: &[f64]) -> Result<()> {
     check_len("theta", theta, fs.len())?;
-    check_finite("theta", theta)
+    check_magnitude("theta", theta)
 }
 
 fn check_seed(s: &Trajectory, start: &[f64], goal: &[f64], n_waypoints: usize, dof: usize) -> Result<()> {
@@ -244,6 +249,8 @@ fn check_seed(s: &Trajectory, start: &[f64], goal: &[f64], n_waypoints: usize, d
 
 fn validate_options(opts: &PlannerOptions) -> Result<()> {
     check_positive("smoothness", opts.smoothness)?;
+    check_magnitude("smoothness", &[opts.smoothness])?;
+    at_most("max_iterations", opts.max_iterations, MAX_ITERATIONS)?;
     check_positive("trust_radius", opts.trust_radius)?;
     check_positive("min_trust_radius", opts.min_trust_radius)?;
     check_positive("tolerance", opts.tolerance)?;
@@ -829,7 +836,9 @@ impl<'a> Problem<'a> {
         let mut delta = opts.trust_radius;
         let mut iterations = 0;
         let status = loop {
-            if iterations >= opts.max_iterations {
+            // An interrupted plan stops like one out of iterations; `run` then
+            // reports the interruption instead.
+            if iterations >= opts.max_iterations || interrupt::requested() {
                 break PlanStatus::MaxIterations;
             }
             let x = &cur.xi.as_slice()[interior.clone()];

@@ -113,3 +113,68 @@ fn a_singular_configuration_is_handled() {
     let beyond = top + Vector3::new(0.0, 0.0, 1.0);
     assert!(robot.ik(&beyond, None, &straight, &IkOptions::default()).is_err());
 }
+
+/// A size near or past its bound, or far past it (the wrapping products of
+/// issue 15 came from values near 2^63).
+fn size_near(bound: usize) -> impl Strategy<Value = usize> {
+    prop_oneof![
+        (bound.saturating_sub(2)..=bound.saturating_add(2)),
+        Just(usize::MAX),
+        Just(usize::MAX / 2),
+        Just(1usize << 62),
+        0usize..4,
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Every constructor that takes a size from outside refuses what is past
+    /// its bound with an error, before allocating, and builds what is within.
+    #[test]
+    fn sizes_near_their_bounds_are_built_or_refused(
+        n in size_near(crate::limits::MAX_WAYPOINTS),
+        window in size_near(crate::limits::MAX_WAYPOINTS),
+        dof in size_near(crate::limits::MAX_JOINTS),
+        width in size_near(crate::limits::MAX_HIDDEN_WIDTH),
+        epochs in size_near(crate::limits::MAX_EPOCHS),
+        threads in size_near(crate::limits::MAX_THREADS),
+    ) {
+        use crate::limits::*;
+        let whole = Deformation::whole(n, 0.05);
+        prop_assert_eq!(whole.is_ok(), (2..=MAX_WAYPOINTS).contains(&n));
+        let windowed = Deformation::windowed(n, 0.05, window);
+        prop_assert_eq!(windowed.is_ok(), whole.is_ok() && window >= 1 && window <= n - 2);
+        if let Ok(d) = windowed {
+            prop_assert!(d.shape(0).unwrap().weights.iter().all(|v| v.is_finite()));
+        }
+        // A trajectory of n x dof zeros: only within the bounds, and the data
+        // length must match the shape (never a wrapped product).
+        if n <= MAX_WAYPOINTS && dof <= MAX_JOINTS {
+            let t = Trajectory::new(n, dof, vec![0.0; n * dof]);
+            prop_assert_eq!(t.is_ok(), n >= 2 && dof >= 1);
+        } else {
+            prop_assert!(Trajectory::new(n, dof, vec![0.0; 4]).is_err());
+        }
+        // Training options are refused before any network is allocated.
+        let opts = crate::training::TrainOptions {
+            hidden: vec![width],
+            epochs,
+            ..Default::default()
+        };
+        let traces = vec![vec![vec![0.0, 1.0], vec![1.0, 0.0], vec![0.5, 0.2]]];
+        let ok = (1..=MAX_HIDDEN_WIDTH).contains(&width) && (1..=MAX_EPOCHS).contains(&epochs);
+        if !ok {
+            prop_assert!(crate::training::train_feature(&traces, &opts, None).is_err());
+        }
+        // The thread bound is checked before any pool starts.
+        let fs = scene();
+        let xi = Trajectory::straight_line(&PANDA_HOME, &PANDA_HOME, 12).unwrap();
+        let d = Deformation::windowed(12, 0.05, 4).unwrap();
+        let items = vec![(xi, vec![0.0], 3)];
+        let batch = crate::batch::optimal_corrections(
+            &fs, &items, &d, &[0], &CorrectionOptions::default(), Some(threads),
+        );
+        prop_assert_eq!(batch.is_ok(), (1..=MAX_THREADS).contains(&threads));
+    }
+}

@@ -41,9 +41,14 @@
 //! states ([`Mlp::set_normalization`]): the highest training state gets 1, the
 //! lowest 0, so, like every feature of the crate, larger means "more of it".
 
-use crate::error::{check_finite, check_len, Error, Result};
+use crate::error::{check_finite, check_len, Error, Num, Result};
 use crate::features::raw_state_dim;
+use crate::interrupt;
 use crate::kinematics::Robot;
+use crate::limits::{
+    at_most, product_at_most, MAX_ARRAY_VALUES, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH,
+    MAX_NETWORK_WEIGHTS, MAX_TRAINING_BATCH, MAX_TRAINING_PAIRS,
+};
 use crate::mlp::Mlp;
 use nalgebra::{DMatrix, DVector};
 
@@ -177,6 +182,7 @@ pub fn train_feature_until(
 ) -> Result<(Mlp, TrainReport)> {
     validate_options(opts)?;
     let (dim, offsets) = validate_traces(traces)?;
+    check_problem_size(dim, &opts.hidden, &offsets, opts.equal_ends)?;
     let states: Vec<&[f64]> = traces.iter().flatten().map(Vec::as_slice).collect();
     let (mean, scale, mut constant) = standardisation(&states, dim);
     if constant.iter().all(|&c| c) {
@@ -233,6 +239,7 @@ pub fn train_feature_until(
         rng.shuffle(&mut order);
         let mut total = 0.0;
         for chunk in order.chunks(opts.batch_size) {
+            interrupt::check()?;
             batch.clear();
             batch.extend(chunk.iter().map(|&k| pairs[k]));
             let loss = batch_loss_and_grad(&params, &x, &batch, &mut grad, &mut scratch);
@@ -331,16 +338,25 @@ fn validate_options(opts: &TrainOptions) -> Result<()> {
     if opts.batch_size == 0 {
         return value("batch_size", "must be >= 1, got 0".into());
     }
+    at_most("hidden (number of layers)", opts.hidden.len(), MAX_HIDDEN_LAYERS)?;
+    if let Some(w) = opts.hidden.iter().find(|w| **w > MAX_HIDDEN_WIDTH) {
+        return value(
+            "hidden",
+            format!("layer widths must be at most {MAX_HIDDEN_WIDTH}, got {w}"),
+        );
+    }
+    at_most("epochs", opts.epochs, MAX_EPOCHS)?;
+    at_most("batch_size", opts.batch_size, MAX_TRAINING_BATCH)?;
     if !(opts.learning_rate.is_finite() && opts.learning_rate > 0.0) {
         return value(
             "learning_rate",
-            format!("must be positive and finite, got {}", opts.learning_rate),
+            format!("must be positive and finite, got {}", Num(opts.learning_rate)),
         );
     }
     if !(opts.weight_decay.is_finite() && opts.weight_decay >= 0.0) {
         return value(
             "weight_decay",
-            format!("must be >= 0 and finite, got {}", opts.weight_decay),
+            format!("must be >= 0 and finite, got {}", Num(opts.weight_decay)),
         );
     }
     Ok(())
@@ -384,7 +400,36 @@ fn validate_traces(traces: &[Vec<Vec<f64>>]) -> Result<(usize, Vec<std::ops::Ran
             problem: "need at least one trace with 2 or more states".into(),
         });
     }
+    product_at_most("traces", &[start, dim], MAX_ARRAY_VALUES)?;
     Ok((dim, offsets))
+}
+
+/// Fail unless the network [dim, hidden.., 1] and the training pairs of
+/// `offsets` stay within the documented bounds (checked before allocating).
+fn check_problem_size(
+    dim: usize,
+    hidden: &[usize],
+    offsets: &[std::ops::Range<usize>],
+    equal_ends: bool,
+) -> Result<()> {
+    let mut widths = vec![dim];
+    widths.extend_from_slice(hidden);
+    widths.push(1);
+    let mut weights = 0usize;
+    for pair in widths.windows(2) {
+        let layer = product_at_most("hidden", &[pair[0] + 1, pair[1]], MAX_NETWORK_WEIGHTS)?;
+        weights = weights.saturating_add(layer);
+    }
+    at_most("hidden (network weights)", weights, MAX_NETWORK_WEIGHTS)?;
+    // Every ordered pair of states within a trace, and the ends across traces.
+    let mut pairs = 0usize;
+    for r in offsets {
+        pairs = pairs.saturating_add(r.len().saturating_mul(r.len().saturating_sub(1)) / 2);
+    }
+    if equal_ends {
+        pairs = pairs.saturating_add(offsets.len().saturating_mul(offsets.len().saturating_sub(1)));
+    }
+    at_most("traces (training pairs)", pairs, MAX_TRAINING_PAIRS)
 }
 
 /// Per-coordinate mean and scale (standard deviation, 1 where it is

@@ -2,10 +2,18 @@
 //! waypoint) so a waypoint is a contiguous slice, matching a numpy (T, n) array.
 
 use crate::error::{check_finite, Error, Result};
+use crate::limits::{at_most, MAX_JOINTS, MAX_WAYPOINTS};
 
 /// Joint values beyond this are not angles or lengths of any arm; refusing
 /// them keeps every later sum and square far from overflow.
 pub const MAX_JOINT_VALUE: f64 = 1e6;
+
+/// Fail unless (n_waypoints, dof) is within the documented bounds, so the
+/// product is small and never wraps.
+fn check_size(n_waypoints: usize, dof: usize) -> Result<()> {
+    at_most("n_waypoints", n_waypoints, MAX_WAYPOINTS)?;
+    at_most("dof", dof, MAX_JOINTS)
+}
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trajectory {
@@ -23,6 +31,7 @@ impl Trajectory {
                 got: format!("({n_waypoints}, {dof})"),
             });
         }
+        check_size(n_waypoints, dof)?;
         if data.len() != n_waypoints * dof {
             return Err(Error::Shape {
                 arg: "xi",
@@ -50,6 +59,7 @@ impl Trajectory {
             });
         }
         let dof = start.len();
+        check_size(n_waypoints, dof)?;
         let mut data = Vec::with_capacity(n_waypoints * dof);
         for t in 0..n_waypoints {
             let s = t as f64 / (n_waypoints.max(2) - 1) as f64;

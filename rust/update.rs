@@ -8,7 +8,8 @@
 //! evidence is the confidence `beta_hat` (see [`crate::confidence`]) modelled
 //! by one chi-square density per hypothesis ([`RelevanceModel`]).
 
-use crate::error::{check_finite, check_len, Error, Result};
+use crate::error::{check_finite, check_len, Error, Num, Result};
+use crate::limits::check_magnitude;
 
 /// `ln(2 pi) / 2`.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
@@ -355,33 +356,33 @@ fn validate(theta: &[f64], phi_h: &[f64], phi_r: &[f64], opts: &UpdateOptions) -
             got: format!("{}", opts.gains.len()),
         });
     }
-    check_finite("theta", theta)?;
+    check_magnitude("theta", theta)?;
     check_finite("phi_h", phi_h)?;
     check_finite("phi_r", phi_r)?;
-    check_finite("gains", &opts.gains)?;
+    check_magnitude("gains", &opts.gains)?;
     if let Some(g) = opts.gains.iter().find(|g| **g < 0.0) {
         return Err(Error::Value {
             arg: "gains",
-            problem: format!("must be >= 0, got {g}"),
+            problem: format!("must be >= 0, got {}", Num(*g)),
         });
     }
     let (lo, hi) = (opts.theta_min, opts.theta_max);
     if lo.is_nan() || lo == f64::INFINITY {
         return Err(Error::Value {
             arg: "theta_min",
-            problem: format!("must be a number below +inf, got {lo}"),
+            problem: format!("must be a number below +inf, got {}", Num(lo)),
         });
     }
     if hi.is_nan() || hi == f64::NEG_INFINITY {
         return Err(Error::Value {
             arg: "theta_max",
-            problem: format!("must be a number above -inf, got {hi}"),
+            problem: format!("must be a number above -inf, got {}", Num(hi)),
         });
     }
     if lo > hi {
         return Err(Error::Value {
             arg: "theta_min",
-            problem: format!("must not exceed theta_max ({hi}), got {lo}"),
+            problem: format!("must not exceed theta_max ({}), got {}", Num(hi), Num(lo)),
         });
     }
     Ok(())
@@ -470,14 +471,14 @@ pub fn confidence_weighted_update(
     if beta < 0.0 {
         return Err(Error::Value {
             arg: "beta",
-            problem: format!("must be >= 0, got {beta}"),
+            problem: format!("must be >= 0, got {}", Num(beta)),
         });
     }
     let ratio = likelihood_ratio.unwrap_or(1.0);
     if ratio.is_nan() || ratio < 0.0 {
         return Err(Error::Value {
             arg: "likelihood_ratio",
-            problem: format!("must be >= 0, got {ratio}"),
+            problem: format!("must be >= 0, got {}", Num(ratio)),
         });
     }
     let t = model.log_odds_relevant(beta) + ratio.ln();
