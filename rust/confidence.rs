@@ -13,7 +13,7 @@
 //! effort (the push is relevant to the features); a small one means most of
 //! the effort went into something the features cannot express.
 
-use crate::error::{check_finite, check_len, Error, Num, Result};
+use crate::error::{check_len, Error, Num, Result};
 
 /// Settings for [`confidence`].
 #[derive(Debug, Clone, PartialEq)]

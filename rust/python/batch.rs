@@ -6,7 +6,7 @@
 //! raise) with "batch item <i>: " in front, for the first failing item in
 //! order; no partial results are returned.
 
-use super::convert::{array, error_class, raise, OrRaise};
+use super::convert::{array, error_class, interruptible, raise};
 use super::core::{PyCorrection, PyDeformation, PyFeatureSet};
 use super::diagnosis::PyDiagnosis;
 use crate::batch;
@@ -119,7 +119,7 @@ fn batch_optimal_correction(
     max_iterations: usize,
     tolerance: f64,
 ) -> PyResult<Vec<PyCorrection>> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let xis = trajectories(xi_bases, "xi_bases", fs.robot().dof())?;
     let n = xis.len();
     let subset = feature_set.subset(py, features)?;
@@ -136,9 +136,9 @@ fn batch_optimal_correction(
         tolerance,
         ..CorrectionOptions::default()
     };
-    let results = py
-        .detach(|| batch::optimal_corrections(fs, &problems, &deformation.inner, &subset, &opts, threads))
-        .or_raise(py)?;
+    let results = interruptible(py, || {
+        batch::optimal_corrections(fs, &problems, &deformation.inner, &subset, &opts, threads)
+    })?;
     Ok(all_or_first_error(py, results)?
         .into_iter()
         .map(|inner| PyCorrection { inner })
@@ -173,7 +173,7 @@ fn batch_detect<'py>(
     feature_tolerance: f64,
     threads: Option<usize>,
 ) -> PyResult<Detections<'py>> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let dof = fs.robot().dof();
     let xis = trajectories(xi_r, "xi_r", dof)?;
     let n = xis.len();
@@ -191,19 +191,17 @@ fn batch_detect<'py>(
         ..ConfidenceOptions::default()
     };
     let corr = CorrectionOptions::default();
-    let results = py
-        .detach(|| {
-            batch::detections(
-                fs,
-                &items,
-                &deformation.inner,
-                &conf,
-                &corr,
-                feature_tolerance,
-                threads,
-            )
-        })
-        .or_raise(py)?;
+    let results = interruptible(py, || {
+        batch::detections(
+            fs,
+            &items,
+            &deformation.inner,
+            &conf,
+            &corr,
+            feature_tolerance,
+            threads,
+        )
+    })?;
     let detections = all_or_first_error(py, results)?;
     let betas = detections
         .iter()
@@ -238,7 +236,7 @@ fn batch_diagnose(
     threads: Option<usize>,
     feature_tolerance: f64,
 ) -> PyResult<Vec<PyDiagnosis>> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let dof = fs.robot().dof();
     let xis = trajectories(xi_r, "xi_r", dof)?;
     let n = xis.len();
@@ -261,9 +259,9 @@ fn batch_diagnose(
         feature_tolerance,
         ..DiagnosisOptions::default()
     };
-    let results = py
-        .detach(|| batch::diagnoses(fs, &items, &deformation.inner, &opts, threads))
-        .or_raise(py)?;
+    let results = interruptible(py, || {
+        batch::diagnoses(fs, &items, &deformation.inner, &opts, threads)
+    })?;
     Ok(all_or_first_error(py, results)?
         .into_iter()
         .map(|inner| PyDiagnosis { inner })

@@ -2,15 +2,21 @@
 //! of crate errors to `corrigible.errors` exceptions. Shared by every binding.
 
 use crate::error::Error;
+use crate::interrupt;
+use crate::limits;
 use crate::trajectory::Trajectory;
 use nalgebra::DMatrix;
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::PyTypeError;
+use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
 
 /// Raise the `corrigible.errors` class that matches a crate error.
 pub(crate) fn raise(py: Python<'_>, err: Error) -> PyErr {
     let class = match &err {
+        Error::Interrupted => return PyKeyboardInterrupt::new_err("interrupted"),
         Error::Urdf(_) => "UrdfError",
         Error::UnknownName { .. } => "UnknownNameError",
         Error::Shape { .. } => "ShapeError",
@@ -48,6 +54,69 @@ pub(crate) fn checked<T: pyo3::PyClass>(
     ))
 }
 
+/// How often a waiting call looks for Ctrl-C.
+const SIGNAL_POLL: Duration = Duration::from_millis(20);
+
+/// Run `work` without the GIL on a helper thread while this thread watches
+/// for signals: on Ctrl-C (or any signal handler that raises) the work is
+/// asked to stop through `crate::interrupt`, and the handler's exception
+/// (KeyboardInterrupt) is raised as soon as the work has stopped, which
+/// every loop does at its next iteration. Costs a thread start (~20 us), so
+/// it wraps the calls that can run long, not the microsecond ones.
+pub(crate) fn interruptible<T: Send>(
+    py: Python<'_>,
+    work: impl FnOnce() -> crate::error::Result<T> + Send,
+) -> PyResult<T> {
+    let flag = interrupt::StopFlag::default();
+    std::thread::scope(|scope| {
+        let watcher = std::thread::current();
+        let worker = {
+            let flag = Arc::clone(&flag);
+            scope.spawn(move || {
+                let out = interrupt::with_flag(Some(flag), work);
+                watcher.unpark();
+                out
+            })
+        };
+        loop {
+            py.detach(|| std::thread::park_timeout(SIGNAL_POLL));
+            if worker.is_finished() {
+                break;
+            }
+            if let Err(signal) = py.check_signals() {
+                flag.store(true, Ordering::Relaxed);
+                // The work stops at its next check; its result is discarded.
+                let _ = py.detach(|| worker.join());
+                return Err(signal);
+            }
+        }
+        match py.detach(|| worker.join()) {
+            Ok(result) => result.or_raise(py),
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+    })
+}
+
+/// Iteration budgets above this make a call long enough to be worth
+/// watching for Ctrl-C (the defaults are 50-200).
+pub(crate) const LONG_ITERATIONS: usize = 10_000;
+/// Trajectories longer than this make a per-waypoint IK call long enough.
+pub(crate) const LONG_TRAJECTORY: usize = 200;
+
+/// `work` without the GIL: watched for Ctrl-C through [`interruptible`] when
+/// `long`, else on this thread (no thread start for a microsecond solve).
+pub(crate) fn native<T: Send>(
+    py: Python<'_>,
+    long: bool,
+    work: impl FnOnce() -> crate::error::Result<T> + Send,
+) -> PyResult<T> {
+    if long {
+        interruptible(py, work)
+    } else {
+        py.detach(work).or_raise(py)
+    }
+}
+
 pub(crate) trait OrRaise<T> {
     fn or_raise(self, py: Python<'_>) -> PyResult<T>;
 }
@@ -58,8 +127,10 @@ impl<T> OrRaise<T> for crate::error::Result<T> {
     }
 }
 
-/// Any array-like of numbers as a float64 array with `ndim` dimensions
-/// (row-major values and shape).
+/// Any array-like of real numbers as a float64 array with `ndim` dimensions
+/// (row-major values and shape). Complex values are refused (numpy would drop
+/// their imaginary part), and so is an array of more than
+/// `limits::MAX_ARRAY_VALUES` values, before anything is copied.
 pub(crate) fn array(
     obj: &Bound<'_, PyAny>,
     arg: &'static str,
@@ -70,10 +141,27 @@ pub(crate) fn array(
         Ok(a) => a,
         Err(_) => {
             let np = py.import("numpy")?;
-            let converted = np
-                .call_method1("asarray", (obj, "float64"))
-                .map_err(|e| PyTypeError::new_err(format!("{arg}: not an array of numbers ({e})")))?;
-            converted.extract()?
+            // Only a conversion failure is "not numbers"; anything else (Ctrl-C
+            // during a long conversion, MemoryError) propagates as it is.
+            let not_numbers = |e: PyErr| {
+                if e.is_instance_of::<PyTypeError>(py) || e.is_instance_of::<PyValueError>(py) {
+                    PyTypeError::new_err(format!("{arg}: not an array of numbers ({e})"))
+                } else {
+                    e
+                }
+            };
+            let raw = np.call_method1("asarray", (obj,)).map_err(not_numbers)?;
+            let kind: String = raw.getattr("dtype")?.getattr("kind")?.extract()?;
+            if kind == "c" {
+                return Err(PyTypeError::new_err(format!(
+                    "{arg}: expected real numbers, got complex ones"
+                )));
+            }
+            check_array_size(py, arg, &raw.getattr("shape")?.extract::<Vec<usize>>()?)?;
+            // As numpy converts: numeric strings, ints, bools; None gives NaN.
+            np.call_method1("asarray", (raw, "float64"))
+                .map_err(not_numbers)?
+                .extract()?
         }
     };
     if arr.ndim() != ndim {
@@ -88,11 +176,18 @@ pub(crate) fn array(
         ));
     }
     let shape = arr.shape().to_vec();
+    check_array_size(py, arg, &shape)?;
     let values: Vec<f64> = arr.as_array().iter().copied().collect();
     if values.iter().any(|v| !v.is_finite()) {
         return Err(raise(py, Error::NonFinite { arg }));
     }
     Ok((values, shape))
+}
+
+fn check_array_size(py: Python<'_>, arg: &'static str, shape: &[usize]) -> PyResult<()> {
+    limits::product_at_most(arg, shape, limits::MAX_ARRAY_VALUES)
+        .map(|_| ())
+        .or_raise(py)
 }
 
 pub(crate) fn vector(obj: &Bound<'_, PyAny>, arg: &'static str, len: Option<usize>) -> PyResult<Vec<f64>> {

@@ -1,12 +1,13 @@
 //! Bindings of the core: Robot, Deformation, features, u*, confidence, updates.
 
 use super::convert::{
-    array, checked, error_class, matrix_to_array2, raise, to_array2, trajectory, vector, OrRaise,
+    array, checked, error_class, matrix_to_array2, native, raise, to_array2, trajectory, vector, OrRaise,
+    LONG_ITERATIONS,
 };
 use crate::confidence::{self, ConfidenceKind, ConfidenceOptions};
 use crate::correction::{self, CorrectionOptions};
 use crate::deformation;
-use crate::error::Error;
+use crate::error::{Error, Num};
 use crate::features::{self, FeatureKind};
 use crate::kinematics::{self, IkOptions};
 use crate::mlp::Mlp;
@@ -17,6 +18,7 @@ use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
+use std::sync::{Arc, Mutex};
 
 // ---------------------------------------------------------------- Robot
 
@@ -170,9 +172,8 @@ impl PyRobot {
             opts.position_tolerance = t;
         }
         let target = Vector3::new(p[0], p[1], p[2]);
-        let sol = py
-            .detach(|| self.inner.ik(&target, rot.as_ref(), &seed, &opts))
-            .or_raise(py)?;
+        let long = opts.max_iterations > LONG_ITERATIONS;
+        let sol = native(py, long, || self.inner.ik(&target, rot.as_ref(), &seed, &opts))?;
         Ok(PyArray1::from_vec(py, sol.q))
     }
 
@@ -444,9 +445,11 @@ fn feature_dict<'py>(py: Python<'py>, f: &features::Feature) -> PyResult<Bound<'
 }
 
 /// A robot, its features and the object positions they refer to.
-#[pyclass(module = "corrigible", name = "FeatureSet")]
+#[pyclass(module = "corrigible", name = "FeatureSet", frozen)]
 pub struct PyFeatureSet {
-    pub inner: features::FeatureSet,
+    // Shared and copied on write: every call works on its own snapshot, so a
+    // `set_object` from another thread never races a running batch.
+    inner: Mutex<Arc<features::FeatureSet>>,
 }
 
 fn objects_from_dict(objects: &Bound<'_, PyDict>) -> PyResult<Vec<(String, [f64; 3])>> {
@@ -476,20 +479,20 @@ impl PyFeatureSet {
             None => Vec::new(),
         };
         let feats = features.iter().map(|f| f.inner.clone()).collect();
-        Ok(Self {
-            inner: features::FeatureSet::new(robot.inner.clone(), feats, objects).or_raise(py)?,
-        })
+        Ok(Self::wrap(
+            features::FeatureSet::new(robot.inner.clone(), feats, objects).or_raise(py)?,
+        ))
     }
 
     #[getter]
     fn names(&self) -> Vec<String> {
-        self.inner.names()
+        self.get().names()
     }
 
     #[getter]
     fn robot(&self) -> PyRobot {
         PyRobot {
-            inner: self.inner.robot().clone(),
+            inner: self.get().robot().clone(),
         }
     }
 
@@ -497,7 +500,8 @@ impl PyFeatureSet {
     #[getter]
     fn objects<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for (n, p) in self.inner.object_names().iter().zip(self.inner.objects()) {
+        let fs = self.get();
+        for (n, p) in fs.object_names().iter().zip(fs.objects()) {
             d.set_item(n, PyArray1::from_slice(py, p.as_slice()))?;
         }
         Ok(d)
@@ -506,7 +510,7 @@ impl PyFeatureSet {
     /// The features, in order.
     #[getter]
     fn features(&self) -> Vec<PyFeature> {
-        self.inner
+        self.get()
             .features()
             .iter()
             .map(|f| PyFeature { inner: f.clone() })
@@ -515,33 +519,37 @@ impl PyFeatureSet {
 
     /// A new FeatureSet: these features plus `feature`, same robot and objects.
     fn with_feature(&self, py: Python<'_>, feature: &PyFeature) -> PyResult<Self> {
-        let mut feats = self.inner.features().to_vec();
+        let fs = self.get();
+        let mut feats = fs.features().to_vec();
         feats.push(feature.inner.clone());
-        let objects = self
-            .inner
+        let objects = fs
             .object_names()
             .iter()
-            .zip(self.inner.objects())
+            .zip(fs.objects())
             .map(|(n, p)| (n.clone(), [p.x, p.y, p.z]))
             .collect();
-        Ok(Self {
-            inner: features::FeatureSet::new(self.inner.robot().clone(), feats, objects).or_raise(py)?,
-        })
+        Ok(Self::wrap(
+            features::FeatureSet::new(fs.robot().clone(), feats, objects).or_raise(py)?,
+        ))
     }
 
-    fn set_object(&mut self, py: Python<'_>, name: &str, position: &Bound<'_, PyAny>) -> PyResult<()> {
+    fn set_object(&self, py: Python<'_>, name: &str, position: &Bound<'_, PyAny>) -> PyResult<()> {
         let p = vector(position, "position", Some(3))?;
-        self.inner.set_object(name, [p[0], p[1], p[2]]).or_raise(py)
+        let mut fs = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        Arc::make_mut(&mut fs)
+            .set_object(name, [p[0], p[1], p[2]])
+            .or_raise(py)
     }
 
     fn __len__(&self) -> usize {
-        self.inner.len()
+        self.get().len()
     }
 
     /// Phi(xi) (M,): each feature summed over the waypoints of xi (T, dof).
     fn phi<'py>(&self, py: Python<'py>, xi: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let xi = trajectory(xi, "xi", self.inner.robot().dof())?;
-        Ok(PyArray1::from_vec(py, self.inner.phi(&xi).or_raise(py)?))
+        let fs = self.get();
+        let xi = trajectory(xi, "xi", fs.robot().dof())?;
+        Ok(PyArray1::from_vec(py, fs.phi(&xi).or_raise(py)?))
     }
 
     /// (T, M) per-waypoint feature values; rows sum to phi(xi). Efficiency
@@ -551,32 +559,44 @@ impl PyFeatureSet {
         py: Python<'py>,
         xi: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let xi = trajectory(xi, "xi", self.inner.robot().dof())?;
-        let v = self.inner.waypoint_values(&xi).or_raise(py)?;
-        Ok(to_array2(py, xi.n_waypoints(), self.inner.len(), v))
+        let fs = self.get();
+        let xi = trajectory(xi, "xi", fs.robot().dof())?;
+        let v = fs.waypoint_values(&xi).or_raise(py)?;
+        Ok(to_array2(py, xi.n_waypoints(), fs.len(), v))
     }
 
     /// d Phi / d xi (M, T*dof), xi flattened row-major (waypoint after waypoint).
     fn jacobian<'py>(&self, py: Python<'py>, xi: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let xi = trajectory(xi, "xi", self.inner.robot().dof())?;
-        let (_, j) = self.inner.phi_and_jacobian(&xi).or_raise(py)?;
+        let fs = self.get();
+        let xi = trajectory(xi, "xi", fs.robot().dof())?;
+        let (_, j) = fs.phi_and_jacobian(&xi).or_raise(py)?;
         Ok(matrix_to_array2(py, &j))
     }
 
     fn __repr__(&self) -> String {
-        format!(
-            "FeatureSet({:?}, objects={:?})",
-            self.inner.names(),
-            self.inner.object_names()
-        )
+        let fs = self.get();
+        format!("FeatureSet({:?}, objects={:?})", fs.names(), fs.object_names())
     }
 }
 
 impl PyFeatureSet {
+    pub(crate) fn wrap(fs: features::FeatureSet) -> Self {
+        Self {
+            inner: Mutex::new(Arc::new(fs)),
+        }
+    }
+
+    /// The current feature set (a snapshot: later `set_object` calls do not
+    /// change it).
+    pub(crate) fn get(&self) -> Arc<features::FeatureSet> {
+        Arc::clone(&self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner()))
+    }
+
     pub(crate) fn subset(&self, py: Python<'_>, names: Option<Vec<String>>) -> PyResult<Vec<usize>> {
+        let fs = self.get();
         match names {
-            None => Ok((0..self.inner.len()).collect()),
-            Some(ns) => ns.iter().map(|n| self.inner.index_of(n).or_raise(py)).collect(),
+            None => Ok((0..fs.len()).collect()),
+            Some(ns) => ns.iter().map(|n| fs.index_of(n).or_raise(py)).collect(),
         }
     }
 }
@@ -663,7 +683,7 @@ fn optimal_correction(
     joint_limits: bool,
     initial: Option<&Bound<'_, PyAny>>,
 ) -> PyResult<PyCorrection> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let xi = trajectory(xi_base, "xi_base", fs.robot().dof())?;
     let subset = feature_set.subset(py, features)?;
     let target = vector(target, "target", Some(subset.len()))?;
@@ -678,20 +698,18 @@ fn optimal_correction(
         Some(u0) => Some(vector(u0, "initial", Some(fs.robot().dof()))?),
         None => None,
     };
-    let inner = py
-        .detach(|| {
-            correction::optimal_correction_from(
-                fs,
-                &xi,
-                &target,
-                &deformation.inner,
-                index,
-                &subset,
-                &opts,
-                initial.as_deref(),
-            )
-        })
-        .or_raise(py)?;
+    let inner = native(py, max_iterations > LONG_ITERATIONS, || {
+        correction::optimal_correction_from(
+            fs,
+            &xi,
+            &target,
+            &deformation.inner,
+            index,
+            &subset,
+            &opts,
+            initial.as_deref(),
+        )
+    })?;
     Ok(PyCorrection { inner })
 }
 
@@ -720,7 +738,7 @@ fn explain_push<'py>(
     index: usize,
     feature_tolerance: f64,
 ) -> PyResult<Explanation<'py>> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let dof = fs.robot().dof();
     let xi = trajectory(xi_r, "xi_r", dof)?;
     let u = vector(u_h, "u_h", Some(dof))?;
@@ -813,7 +831,7 @@ impl PyRelevanceModel {
                     py,
                     Error::Value {
                         arg: "prior_relevant",
-                        problem: format!("must be in (0, 1), got {p}"),
+                        problem: format!("must be in (0, 1), got {}", Num(p)),
                     },
                 ));
             }
@@ -838,8 +856,19 @@ impl PyRelevanceModel {
     }
 
     /// P(E = 1 | beta): the probability that a correction with this beta is relevant.
-    fn p_relevant(&self, beta: f64) -> f64 {
-        self.inner.p_relevant(beta)
+    fn p_relevant(&self, py: Python<'_>, beta: f64) -> PyResult<f64> {
+        // beta is a rationality: NaN or a negative value is a bug upstream,
+        // and the formula would answer it with an indifferent 0.5.
+        if beta.is_nan() || beta < 0.0 {
+            return Err(raise(
+                py,
+                Error::Value {
+                    arg: "beta",
+                    problem: format!("must be a number >= 0, got {}", Num(beta)),
+                },
+            ));
+        }
+        Ok(self.inner.p_relevant(beta))
     }
 
     fn __repr__(&self) -> String {
@@ -926,5 +955,34 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(confidence_detail, m)?)?;
     m.add_function(wrap_pyfunction!(update_weights, m)?)?;
     m.add_function(wrap_pyfunction!(chi2_pdf, m)?)?;
+    m.add("LIMITS", limits_dict(m.py())?)?;
     Ok(())
+}
+
+/// The documented bounds of `rust/limits.rs`, so Python checks the same ones.
+fn limits_dict(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    use crate::limits::*;
+    let d = PyDict::new(py);
+    for (name, value) in [
+        ("waypoints", MAX_WAYPOINTS),
+        ("joints", MAX_JOINTS),
+        ("features", MAX_FEATURES),
+        ("objects", MAX_OBJECTS),
+        ("batch_items", MAX_BATCH_ITEMS),
+        ("threads", MAX_THREADS),
+        ("iterations", MAX_ITERATIONS),
+        ("hidden_width", MAX_HIDDEN_WIDTH),
+        ("hidden_layers", MAX_HIDDEN_LAYERS),
+        ("network_weights", MAX_NETWORK_WEIGHTS),
+        ("epochs", MAX_EPOCHS),
+        ("training_batch", MAX_TRAINING_BATCH),
+        ("training_pairs", MAX_TRAINING_PAIRS),
+        ("urdf_bytes", MAX_URDF_BYTES),
+        ("urdf_depth", MAX_URDF_DEPTH),
+        ("array_values", MAX_ARRAY_VALUES),
+    ] {
+        d.set_item(name, value)?;
+    }
+    d.set_item("magnitude", MAX_MAGNITUDE)?;
+    Ok(d)
 }

@@ -2,7 +2,7 @@
 //! trajectory by an object's displacement, the per-feature beta_Delta, and
 //! realignment of proximity features.
 
-use super::convert::{to_array2, trajectory, vector, OrRaise};
+use super::convert::{native, to_array2, trajectory, vector, OrRaise, LONG_TRAJECTORY};
 use super::core::{PyCorrection, PyDeformation, PyFeatureSet, PyRobot};
 use crate::confidence::{ConfidenceKind, ConfidenceOptions};
 use crate::diagnosis::{self, DiagnosisOptions};
@@ -45,9 +45,10 @@ fn shift_trajectory<'py>(
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Vec<usize>)> {
     let xi = trajectory(xi, "xi", robot.inner.dof())?;
     let delta = delta_of(delta)?;
-    let s = py
-        .detach(|| diagnosis::shift_trajectory(&robot.inner, &xi, &delta, &IkOptions::default()))
-        .or_raise(py)?;
+    let long = xi.n_waypoints() > LONG_TRAJECTORY;
+    let s = native(py, long, || {
+        diagnosis::shift_trajectory(&robot.inner, &xi, &delta, &IkOptions::default())
+    })?;
     Ok((array_of(py, &s.xi), s.unreachable))
 }
 
@@ -217,7 +218,7 @@ fn diagnose(
     k: Option<f64>,
     feature_tolerance: f64,
 ) -> PyResult<PyDiagnosis> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let dof = fs.robot().dof();
     let xi = trajectory(xi_r, "xi_r", dof)?;
     let u_h = vector(u_h, "u_h", Some(dof))?;
@@ -231,9 +232,10 @@ fn diagnose(
         feature_tolerance,
         ..DiagnosisOptions::default()
     };
-    let inner = py
-        .detach(|| diagnosis::diagnose(fs, &xi, &u_h, &deformation.inner, index, &delta, &opts))
-        .or_raise(py)?;
+    let long = xi.n_waypoints() > LONG_TRAJECTORY;
+    let inner = native(py, long, || {
+        diagnosis::diagnose(fs, &xi, &u_h, &deformation.inner, index, &delta, &opts)
+    })?;
     Ok(PyDiagnosis { inner })
 }
 
@@ -249,14 +251,14 @@ fn realign(
     object: &str,
     new_position: &Bound<'_, PyAny>,
 ) -> PyResult<PyFeatureSet> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let subset = features
         .iter()
         .map(|n| fs.index_of(n).or_raise(py))
         .collect::<PyResult<Vec<usize>>>()?;
     let p = vector(new_position, "new_position", Some(3))?;
     let inner = diagnosis::realign(fs, &subset, object, [p[0], p[1], p[2]]).or_raise(py)?;
-    Ok(PyFeatureSet { inner })
+    Ok(PyFeatureSet::wrap(inner))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -1,6 +1,8 @@
 //! Bindings of the simulated human's optimal correction (crate::human).
 
-use super::convert::{array, checked, error_class, matrix_to_array2, trajectory, vector, OrRaise};
+use super::convert::{
+    array, checked, error_class, matrix_to_array2, native, trajectory, vector, LONG_ITERATIONS,
+};
 use super::core::{PyDeformation, PyFeatureSet};
 use crate::human::{self, HumanOptions};
 use nalgebra::DMatrix;
@@ -95,7 +97,7 @@ fn human_correction(
     max_iterations: usize,
     tolerance: f64,
 ) -> PyResult<PyHumanCorrection> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let dof = fs.robot().dof();
     let theta = vector(theta, "theta", Some(fs.len()))?;
     let xi = trajectory(xi, "xi", dof)?;
@@ -118,9 +120,10 @@ fn human_correction(
         max_iterations,
         tolerance,
     };
-    let inner = py
-        .detach(|| human::human_correction(fs, &theta, &xi, &deformation.inner, index, basis.as_ref(), &opts))
-        .or_raise(py)?;
+    let long = max_iterations > LONG_ITERATIONS;
+    let inner = native(py, long, || {
+        human::human_correction(fs, &theta, &xi, &deformation.inner, index, basis.as_ref(), &opts)
+    })?;
     Ok(PyHumanCorrection { inner })
 }
 

@@ -1,6 +1,6 @@
 //! Bindings of the trajectory optimiser: `plan` and `trajectory_cost`.
 
-use super::convert::{checked, raise, to_array2, trajectory, vector, OrRaise};
+use super::convert::{checked, interruptible, raise, to_array2, trajectory, vector, OrRaise};
 use super::core::PyFeatureSet;
 use crate::error::Error;
 use crate::planner::{self, PlannerOptions};
@@ -99,7 +99,7 @@ fn plan(
     min_trust_radius: f64,
     tolerance: f64,
 ) -> PyResult<PyPlan> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let dof = fs.robot().dof();
     let theta = vector(theta, "theta", Some(fs.len()))?;
     let start = vector(start, "start", Some(dof))?;
@@ -122,9 +122,9 @@ fn plan(
         tolerance,
         ..Default::default()
     };
-    let inner = py
-        .detach(|| planner::plan(fs, &theta, &start, &goal, n_waypoints, seed.as_ref(), &opts))
-        .or_raise(py)?;
+    let inner = interruptible(py, || {
+        planner::plan(fs, &theta, &start, &goal, n_waypoints, seed.as_ref(), &opts)
+    })?;
     Ok(PyPlan { inner })
 }
 
@@ -139,7 +139,7 @@ fn trajectory_cost(
     xi: &Bound<'_, PyAny>,
     smoothness: f64,
 ) -> PyResult<(f64, f64, f64)> {
-    let fs = &feature_set.inner;
+    let fs = &feature_set.get();
     let theta = vector(theta, "theta", Some(fs.len()))?;
     let xi = trajectory(xi, "xi", fs.robot().dof())?;
     planner::trajectory_cost(fs, &theta, &xi, smoothness).or_raise(py)

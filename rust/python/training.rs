@@ -1,7 +1,7 @@
 //! Bindings of learned-feature training (crate::training): `train_feature`
 //! and `raw_states`.
 
-use super::convert::{array, error_class, to_array2, vector, OrRaise};
+use super::convert::{array, error_class, interruptible, to_array2, vector, OrRaise};
 use super::core::{PyFeature, PyRobot};
 use crate::features::{self, raw_state_dim};
 use crate::training::{self, StateParts, TrainOptions};
@@ -89,19 +89,18 @@ fn train_feature<'py>(
         inputs: parts,
     };
     let mut failure: Option<PyErr> = None;
-    let result = py.detach(|| {
+    // Ctrl-C is watched by `interruptible` and stops training at the next
+    // minibatch; `progress` runs on the training thread with the GIL taken.
+    let result = interruptible(py, || {
         let mut per_epoch = |epoch: usize, loss: f64| -> bool {
-            Python::attach(|py| {
-                let outcome = py.check_signals().and_then(|_| match &progress {
-                    Some(p) => p.call1(py, (epoch, loss)).map(|_| ()),
-                    None => Ok(()),
-                });
-                match outcome {
-                    Ok(()) => true,
-                    Err(e) => {
-                        failure = Some(e);
-                        false
-                    }
+            let Some(p) = &progress else {
+                return true;
+            };
+            Python::attach(|py| match p.call1(py, (epoch, loss)).map(|_| ()) {
+                Ok(()) => true,
+                Err(e) => {
+                    failure = Some(e);
+                    false
                 }
             })
         };
@@ -110,7 +109,7 @@ fn train_feature<'py>(
     if let Some(e) = failure {
         return Err(e);
     }
-    let (mlp, report) = result.or_raise(py)?;
+    let (mlp, report) = result?;
     let info = PyDict::new(py);
     info.set_item("losses", PyArray1::from_vec(py, report.losses))?;
     info.set_item("pairs", report.pairs)?;
