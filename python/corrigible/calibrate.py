@@ -54,11 +54,14 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 from ._core import RelevanceModel, Robot
+from ._files import read_text, write_atomic
 from .errors import ConvergenceError, Error, ParameterError
 
 #: Version of the calibration JSON written by :meth:`Calibration.save`.
 FORMAT = "corrigible-calibration"
 VERSION = 1
+#: Larger calibration files are refused unread.
+MAX_FILE_BYTES = 64 * 1024 * 1024
 
 #: The human's Boltzmann rationality beta_H when the scenario sets none. With
 #: the bundled scenarios' human effort (0.002) the RMS torque of the noise is
@@ -543,7 +546,17 @@ class Calibration:
         }
 
     def save(self, path: Union[str, Path]) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        """Write the calibration JSON to `path` atomically (a new temporary file
+        in the same folder, fsynced, renamed onto it): a failed write leaves the
+        previous file whole. ParameterError when `path` cannot be written or
+        exists and is not a regular file."""
+        try:
+            text = json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n"
+        except ValueError:
+            raise ParameterError("calibration: a value is NaN or infinite") from None
+        # Read back before writing: save refuses what load would refuse.
+        self.from_json(json.loads(text), "calibration")
+        write_atomic(path, text, "calibration file")
 
     @classmethod
     def from_json(cls, data, source: str = "<calibration>") -> Calibration:
@@ -625,12 +638,7 @@ class Calibration:
         """Read a file written by :meth:`save`; ParameterError naming the problem for a
         missing, malformed, truncated or wrong-version file."""
         p = Path(path)
-        try:
-            text = p.read_text()
-        except OSError as e:
-            raise ParameterError(f"cannot read calibration file '{p}': {e.strerror}") from None
-        except UnicodeDecodeError:
-            raise ParameterError(f"{p}: not a text (UTF-8) file") from None
+        text = read_text(p, "calibration file", MAX_FILE_BYTES)
         if not text.strip():
             raise ParameterError(f"{p}: the file is empty")
         try:
@@ -640,6 +648,8 @@ class Calibration:
             raise ParameterError(
                 f"{p}: not valid JSON{hint}: {e.msg} at line {e.lineno} column {e.colno}"
             ) from None
+        except RecursionError:
+            raise ParameterError(f"{p}: the JSON is nested too deeply") from None
         return cls.from_json(data, str(p))
 
 

@@ -1,4 +1,10 @@
-"""The `corrigible` command."""
+"""The `corrigible` command.
+
+Bad input (a malformed scenario or calibration file, a count out of range) and
+an output path that cannot be written end the command with one line on stderr,
+``corrigible: error: ...``, and exit code 2, never a traceback. Output paths
+are checked before the work starts. Anything else (a bug) keeps its traceback.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,34 @@ import argparse
 import dataclasses
 import json
 import sys
+
+#: Most scenes per family `corrigible evaluate --n` accepts.
+MAX_SCENES = 100_000
+#: Most local worker processes `corrigible evaluate --workers` starts.
+MAX_WORKERS = 256
+
+
+def _count(value, flag: str, lo: int, hi: int) -> int:
+    """`value` of option `flag` if lo <= value <= hi, else ParameterError."""
+    from .errors import ParameterError
+
+    if not lo <= value <= hi:
+        raise ParameterError(f"{flag}: must be between {lo} and {hi}, got {value}")
+    return value
+
+
+def _writable_file(path: str) -> None:
+    """Check an output file before the work whose result it will hold."""
+    from ._files import check_writable_file
+
+    check_writable_file(path, "--out")
+
+
+def _writable_folder(path: str) -> None:
+    """Check an output folder (it may not exist yet) before the work."""
+    from ._files import check_writable_folder
+
+    check_writable_folder(path, "--out")
 
 
 def _progress(quiet: bool):
@@ -75,6 +109,8 @@ def _demo(args: argparse.Namespace) -> int:
     from .runner import run_scenario
     from .scenario import load
 
+    _writable_folder(args.out)
+    relevance = _relevance(args)  # read once, before the first scenario runs
     say = _progress(args.json)
     results = {}
     for name in DEMO_SCENARIOS:
@@ -90,7 +126,7 @@ def _demo(args: argparse.Namespace) -> int:
                 simulate=not args.no_sim,
                 repair=True,
                 progress=say,
-                relevance=_relevance(args),
+                relevance=relevance,
                 # The paper's procedure and its table (beta_Delta per feature);
                 # `corrigible run` decides by the explained share instead.
                 diagnosis="beta",
@@ -168,14 +204,24 @@ def _share_model(args: argparse.Namespace):
     """The ShareModel of `--share-model FILE`, or None (the built-in one)."""
     if getattr(args, "share_model", None) is None:
         return None
+    from .errors import ParameterError
     from .evaluate.calibrate import load_model
 
-    return load_model(args.share_model)
+    try:
+        return load_model(args.share_model)
+    except RecursionError:
+        raise ParameterError(f"share model '{args.share_model}': nested too deeply") from None
 
 
 def _calibrate(args: argparse.Namespace) -> int:
     from .calibrate import DEFAULT_SCENARIOS, calibrate, format_report
+    from .errors import ParameterError
+    from .scenario import MAX_CORRECTIONS
 
+    _count(args.n, "--n", 1, MAX_CORRECTIONS)
+    if args.seed < 0:
+        raise ParameterError(f"--seed: must be a non-negative integer, got {args.seed}")
+    _writable_file(args.out)
     if args.share:
         from .evaluate.calibrate import calibrate_share, save
 
@@ -210,6 +256,11 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import run_sweep
 
+    if args.n is not None:
+        _count(args.n, "--n", 1, MAX_SCENES)
+    if args.workers is not None:
+        _count(args.workers, "--workers", 1, MAX_WORKERS)
+    _writable_folder(args.out)
     model = None
     if args.threshold is not None or args.min_activity is not None or args.share_model:
         from .diagnosis import ShareModel
@@ -325,7 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     cal.add_argument(
         "scenarios", nargs="*", metavar="SCENARIO", help="bundled names or paths (default: 3)"
     )
-    cal.add_argument("--n", type=int, default=50, help="corrections per class and scenario")
+    cal.add_argument(
+        "--n", type=int, default=50, help="corrections per class and scenario (at most 10000)"
+    )
     cal.add_argument("--seed", type=int, default=0, help="random seed")
     cal.add_argument(
         "--out", default="calibration.json", metavar="FILE", help="where to write the JSON"
@@ -397,6 +450,13 @@ def main(argv: list[str] | None = None) -> int:
     except Error as e:
         print(f"corrigible: error: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a file the command reads or writes, not a bug of ours
+        where = f" '{e.filename}'" if e.filename else ""
+        print(f"corrigible: error: {type(e).__name__}:{where} {e.strerror or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("corrigible: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -34,6 +34,18 @@ ORIENTATIONS = {
 }
 
 
+#: Most corrections one run may ask for (`[human] corrections`, and the CLI's
+#: counts of corrections): each is kept in the run's record (a few KB).
+MAX_CORRECTIONS = 10_000
+#: Waypoints of a scenario's plans. The core takes up to 10,000, but a run
+#: plans, replans and simulates every waypoint many times over, so scenarios
+#: stop at 1,000 (the bundled ones use 20).
+MAX_WAYPOINTS = 1_000
+
+#: Scenario files larger than this are refused unread.
+MAX_FILE_BYTES = 1024 * 1024
+
+
 #: The parts of the task state a learned feature can read (`[learner] inputs`,
 #: corrigible.train_feature(inputs=...)).
 STATE_PARTS = ("position", "rotation", "objects")
@@ -239,10 +251,19 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{source}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ScenarioError(
+            f"{source}: not valid TOML: arrays or tables nested too deeply"
+        ) from None
     top = _Table(data, "", source)
     name = top.get("name", str)
     description = top.get("description", str, "")
-    seed = top.get("seed", int, 0)
+    seed = top.get(
+        "seed",
+        int,
+        0,
+        check=lambda v: None if v >= 0 else f"must be a non-negative integer, got {v}",
+    )
 
     robot = top.table("robot")
     urdf = robot.get("urdf", str, "franka_panda/panda.urdf")
@@ -266,13 +287,27 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         ),
     )
     waypoints = robot.get(
-        "waypoints", int, 20, check=lambda v: None if v >= 8 else f"must be at least 8, got {v}"
+        "waypoints",
+        int,
+        20,
+        check=lambda v: (
+            None if 8 <= v <= MAX_WAYPOINTS else f"must be between 8 and {MAX_WAYPOINTS}, got {v}"
+        ),
     )
     robot.done()
 
     deform = top.table("deformation", default={})
     mu = deform.get("mu", float, 0.05, check=_positive)
-    window = deform.get("window", int, 5, check=lambda v: None if v >= 1 else "must be >= 1")
+    window = deform.get(
+        "window",
+        int,
+        5,
+        check=lambda v: (
+            None
+            if 1 <= v <= waypoints - 2
+            else f"must be between 1 and waypoints - 2 = {waypoints - 2}, got {v}"
+        ),
+    )
     if (
         deform.get(
             "form",
@@ -432,7 +467,14 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         check=_one_of("force", "torque"),
     )
     corrections = human.get(
-        "corrections", int, 1, check=lambda v: None if v >= 0 else "must be >= 0"
+        "corrections",
+        int,
+        1,
+        check=lambda v: (
+            None
+            if 0 <= v <= MAX_CORRECTIONS
+            else f"must be between 0 and {MAX_CORRECTIONS}, got {v}"
+        ),
     )
     one_at_a_time = human.get("one_feature_at_a_time", bool, False)
     human.done()
@@ -515,10 +557,12 @@ def load(name_or_path: str | Path) -> Scenario:
     """A scenario from a file path, or a bundled one by name (see `bundled()`)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
+        from ._files import read_text
+
         try:
-            text = p.read_text()
-        except OSError as e:
-            raise ScenarioError(f"cannot read scenario file '{p}': {e.strerror}") from None
+            text = read_text(p, "scenario file", MAX_FILE_BYTES)
+        except Error as e:  # unreadable, not a regular file, too large or not UTF-8
+            raise ScenarioError(str(e)) from None
         return parse(text, str(p))
     shipped = bundled()
     if str(name_or_path) in shipped:

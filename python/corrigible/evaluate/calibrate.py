@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -134,19 +133,25 @@ def calibrate_share(n: int = 100, families=None) -> dict:
 
 
 def save(doc: dict, path) -> None:
-    Path(path).write_text(json.dumps(doc, indent=1, sort_keys=True))
+    """Write `doc` atomically (the previous file survives a failed write)."""
+    from .._files import write_atomic
+
+    write_atomic(path, json.dumps(doc, indent=1, sort_keys=True), "share model")
 
 
 def load_model(path):
     """The ShareModel in a file written by :func:`save`; ScenarioError-free,
     refuses foreign or broken files with ParameterError naming the problem."""
+    from .._files import read_text
     from ..diagnosis import ShareModel
     from ..errors import ParameterError
 
     try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
-        raise ParameterError(f"share model '{path}': cannot read it: {e}") from None
+        doc = json.loads(read_text(path, "share model", 1 << 20))
+    except ValueError as e:
+        raise ParameterError(f"share model '{path}': not valid JSON: {e}") from None
+    except RecursionError:
+        raise ParameterError(f"share model '{path}': nested too deeply") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ParameterError(f"share model '{path}': not a {FORMAT} file")
     m = doc.get("model")
