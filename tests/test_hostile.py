@@ -298,3 +298,57 @@ def test_ctrl_c_stops_a_long_native_call_within_half_a_second(call):
     assert words and words[0] == "STOPPED", f"{out} {err[-800:]}"
     latency = float(words[1]) - sent
     assert latency < 0.5, f"{call}: KeyboardInterrupt {latency:.3f} s after Ctrl-C"
+
+
+def test_fuzzed_arguments_never_crash_the_interpreter():
+    """Hypothesis draws shapes, sizes and values (NaN, inf, huge, tiny,
+    negative, wrapping integers) for the core's entry points; each call must
+    answer or raise corrigible's own error or TypeError, never crash or let a
+    PanicException through. Runs in its own interpreter."""
+    probe = SETUP + textwrap.dedent("""
+        from hypothesis import given, settings, HealthCheck, strategies as st
+        from corrigible.errors import Error
+
+        values = st.one_of(
+            st.floats(allow_nan=True, allow_infinity=True), st.just(1e300), st.just(-1e-300),
+            st.floats(-4, 4),
+        )
+        sizes = st.one_of(
+            st.integers(-3, 40), st.integers(9_990, 10_010), st.just(2**62), st.just(2**63 - 1),
+        )
+        arrays = st.builds(
+            lambda shape, fill: np.full(shape, fill),
+            st.lists(st.integers(0, 25), min_size=0, max_size=3).map(tuple), values,
+        )
+
+        def call(f, *args, **kw):
+            try:
+                f(*args, **kw)
+            except (Error, TypeError, OverflowError):
+                pass  # OverflowError: a Python int too large for the argument's type
+
+        @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
+        @given(n=sizes, window=st.one_of(st.none(), sizes), mu=values, q=arrays, xi=arrays,
+               t=sizes, width=sizes, threads=st.one_of(st.none(), sizes))
+        def fuzz(n, window, mu, q, xi, t, width, threads):
+            call(corrigible.Deformation, n, mu, window=window)
+            call(R.fk, q)
+            call(R.jacobian, q)
+            call(FS.phi, xi)
+            call(FS.jacobian, xi)
+            call(corrigible.trajectory_cost, FS, [1.0, 1.0], xi)
+            index = t % 40 if t > 0 else t
+            call(corrigible.optimal_correction, FS, XI, FS.phi(XI) + 0.01, D, index)
+            # Large plans are slow, not dangerous (test_ctrl_c covers them).
+            call(corrigible.plan, FS, [1.0, 1.0], HOME, GOAL, t if t < 60 or t > 10_000 else 60,
+                 max_iterations=3)
+            call(corrigible.train_feature, "f", [TRACE], hidden=[width], epochs=1)
+            call(corrigible.batch_detect, FS, XI[None], np.ones((1, 7)), [3], D, threads=threads)
+
+        fuzz()
+        print("OK")
+    """)
+    p = run_python(probe, timeout=300)
+    assert p.returncode == 0 and p.stdout.strip().endswith("OK"), (
+        f"rc {p.returncode}: {p.stdout[-400:]} {p.stderr[-1500:]}"
+    )

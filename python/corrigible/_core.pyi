@@ -11,6 +11,11 @@ from typing_extensions import TypeAlias
 ArrayLike = npt.ArrayLike
 F64: TypeAlias = npt.NDArray[np.float64]
 
+
+#: The core's documented bounds (rust/limits.rs): sizes by name, and
+#: "magnitude" for weights, cost scales and pushes.
+LIMITS: dict[str, int | float]
+
 class Robot:
     """A serial arm loaded from a URDF: kinematics, Jacobian, inverse kinematics."""
 
@@ -172,7 +177,9 @@ class RelevanceModel:
     def irrelevant(self) -> tuple[float, float, float]: ...
     @property
     def prior_relevant(self) -> float: ...
-    def p_relevant(self, beta: float) -> float: ...
+    def p_relevant(self, beta: float) -> float:
+        """P(E = 1 | beta); ParameterError for NaN or a negative beta."""
+        ...
 
 def optimal_correction(
     feature_set: FeatureSet,
