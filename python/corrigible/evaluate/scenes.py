@@ -356,8 +356,14 @@ def _check(spec_doc: dict, label: dict, noisy: bool, rng) -> dict:
     if min(robot.fk(q)[2] for q in xi_h) < 0.02:
         raise Rejected("the push takes the cup into the table")
     fs = human.feature_set
-    change = np.abs(human.theta * (fs.phi(xi_h) - fs.phi(plan.xi)))
-    about = fs.names[int(np.argmax(change))]
+    if human.one_feature_at_a_time:
+        # Assumption 1: the human pushes for one feature only, and that one is
+        # what the push is about (its weighted change may still be smaller
+        # than another feature's that the push moves along the way).
+        about = human.feature_at(plan.xi, learner.deformation, push.index)
+    else:
+        change = np.abs(human.theta * (fs.phi(xi_h) - fs.phi(plan.xi)))
+        about = fs.names[int(np.argmax(change))]
     # A new object's push is about the human's feature of the copy.
     want = f"{label['feature']}_copy" if label["object"] == "copy" else label["feature"]
     if about != want:
