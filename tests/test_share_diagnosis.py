@@ -202,7 +202,13 @@ def test_exact_teacher_learns_the_true_feature_and_it_explains_the_push():
 
 
 def test_share_model_refuses_bad_constants():
-    for bad in ({"threshold": 1.5}, {"width": 0.0}, {"min_activity": -1}, {"tie": float("nan")}):
+    for bad in (
+        {"threshold": 1.5},
+        {"width": 0.0},
+        {"min_activity": -1},
+        {"tie_ratio": float("nan")},
+        {"tie_ratio": 0.5},
+    ):
         with pytest.raises(cg.errors.ParameterError):
             ShareModel(**bad)
     m = ShareModel()

@@ -19,7 +19,8 @@ A hypothesis *explains* the push when its feature is touched by the push
 (activity >= ``min_activity``) and the push lies along its descent direction
 (share >= the :class:`ShareModel` threshold). The explaining hypothesis with
 the largest share wins (a rational push about the feature has share 1). Shares
-within ``tie`` of each other are told apart by strength, the robot's weight
+whose unexplained parts (1 - share) are within ``tie_ratio`` of each other are
+told apart by strength, the robot's weight
 times the sensitivity: a rational push has size theta_i * sensitivity /
 (2 lambda), lambda is common to all hypotheses of one push, so the strongest
 explanation needs the smallest change of weight (for one feature, as-is or
@@ -30,8 +31,8 @@ moved, the weight is the same and the steeper explanation wins). Then:
   gain weight from a push its realigned copy explains);
 * with unknown identities, a position that pairs with a training object no
   longer where it was is that object, moved, before a copy of one still there;
-* a missing feature of a known kind wins only over as-is explanations, by more
-  than the tie (perception backs a realigned feature).
+* a missing feature of a known kind wins only over as-is explanations, beyond
+  the tie (perception backs a realigned feature).
 
 When another hypothesis is within the tie, the verdict says ``ambiguous``: the
 robot acts on the winner and reports that it could ask.
@@ -52,6 +53,10 @@ from ._core import Deformation, Feature, FeatureSet
 from .errors import ParameterError
 from .explain import FeatureShare, explained_shares
 
+#: Residuals (1 - share) below this are all "exact": cosines of analytic
+#: gradients agree to about 1e-8, and 1e-6 is an angle of 0.06 degrees.
+RESIDUAL_FLOOR = 1e-6
+
 
 @dataclass
 class ShareModel:
@@ -71,12 +76,16 @@ class ShareModel:
     #: A feature whose largest value on the moved waypoints is below this is
     #: untouched by the push (features are in [0, 1]); dev: 0, 1e-3, 3e-3, 1e-2 tried.
     min_activity: float = 1e-3
-    #: Explanations whose shares are within `tie` of the best are told apart by
-    #: strength, and the verdict is ambiguous when they are different hypotheses.
-    tie: float = 0.01
+    #: Explanations whose unexplained part (1 - share) is within this factor of
+    #: the best's are told apart by strength, and the verdict is ambiguous when
+    #: they are different hypotheses. A ratio, not a difference: a rational
+    #: push leaves its own feature ~0 unexplained, so a feature 0.999 along it is
+    #: still told apart, while a noisy push leaves every hypothesis a similar
+    #: residue and the noise decides nothing.
+    tie_ratio: float = 2.0
 
     def __post_init__(self):
-        for name in ("threshold", "width", "min_activity", "tie"):
+        for name in ("threshold", "width", "min_activity", "tie_ratio"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ParameterError(f"{name}: must be a finite number, got {v!r}")
@@ -86,8 +95,17 @@ class ShareModel:
             raise ParameterError(f"width: must be > 0, got {self.width}")
         if not 0.0 <= self.min_activity < 1.0:
             raise ParameterError(f"min_activity: must be in [0, 1), got {self.min_activity}")
-        if not 0.0 <= self.tie < 1.0:
-            raise ParameterError(f"tie: must be in [0, 1), got {self.tie}")
+        if self.tie_ratio < 1.0:
+            raise ParameterError(f"tie_ratio: must be >= 1, got {self.tie_ratio}")
+
+    def residual(self, share: float) -> float:
+        """The unexplained part of a push, 1 - share, floored at what the
+        gradients' rounding can tell apart."""
+        return max(1.0 - share, RESIDUAL_FLOOR)
+
+    def tied(self, share: float, best: float) -> bool:
+        """True when `share` is as good an explanation as `best` (>= share)."""
+        return self.residual(share) <= self.tie_ratio * self.residual(best)
 
     def p_explained(self, share: float) -> float:
         z = (share - self.threshold) / self.width
@@ -204,12 +222,12 @@ class Verdict:
         }
 
 
-def _pick(explaining: list[Hypothesis], tie: float):
+def _pick(explaining: list[Hypothesis], model: ShareModel):
     """(winner, runner-up, ambiguous) among the explaining hypotheses (module doc)."""
     if not explaining:
         return None, None, False, []
     top = max(h.score.share for h in explaining)
-    near = [h for h in explaining if h.score.share >= top - tie]
+    near = [h for h in explaining if model.tied(h.score.share, top)]
     # Within the tie, the strongest (the least change of weight needed); as-is
     # first on exact ties.
     near.sort(key=lambda h: (-h.strength, h.kind != "as-is"))
@@ -345,18 +363,18 @@ def _hypotheses(meta, shares, model, weights: dict) -> list:
 
 def _verdict(hyps, model, shares) -> Verdict:
     mine = [h for h in hyps if h.kind != "missing"]
-    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model.tie)
+    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model)
     unknown = max(
         (h for h in hyps if h.kind == "missing" and h.explains),
         key=lambda h: h.score.share,
         default=None,
     )
     # A missing feature of a known kind wins over a feature as the robot has it
-    # when it explains the push better by more than the tie; not over a feature
-    # that follows an object the robot saw move (perception backs that one).
+    # when it explains the push better, beyond the tie; not over a feature that
+    # follows an object the robot saw move (perception backs that one).
     if unknown is not None and (
         best is None
-        or (best.kind == "as-is" and unknown.score.share > best.score.share + model.tie)
+        or (best.kind == "as-is" and not model.tied(best.score.share, unknown.score.share))
     ):
         best, runner, ambiguous, near = None, None, False, []
     if best is None:

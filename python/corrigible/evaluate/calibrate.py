@@ -139,6 +139,10 @@ def save(doc: dict, path) -> None:
     write_atomic(path, json.dumps(doc, indent=1, sort_keys=True), "share model")
 
 
+#: The ShareModel fields a model file holds.
+MODEL_FIELDS = ("threshold", "width", "min_activity", "tie_ratio")
+
+
 def load_model(path):
     """The ShareModel in a file written by :func:`save`; ScenarioError-free,
     refuses foreign or broken files with ParameterError naming the problem."""
@@ -156,8 +160,10 @@ def load_model(path):
         raise ParameterError(f"share model '{path}': not a {FORMAT} file")
     m = doc.get("model")
     if not isinstance(m, dict) or not all(
-        isinstance(m.get(k), (int, float)) and math.isfinite(m[k])
-        for k in ("threshold", "width", "min_activity", "tie")
+        isinstance(m.get(k), (int, float)) and math.isfinite(m[k]) for k in MODEL_FIELDS
     ):
-        raise ParameterError(f"share model '{path}': its model fields are missing or not numbers")
-    return ShareModel(**{k: float(m[k]) for k in ("threshold", "width", "min_activity", "tie")})
+        raise ParameterError(
+            f"share model '{path}': its model fields ({', '.join(MODEL_FIELDS)}) are missing "
+            "or not numbers (files from before tie_ratio replaced tie must be fitted again)"
+        )
+    return ShareModel(**{k: float(m[k]) for k in MODEL_FIELDS})
