@@ -14,17 +14,20 @@ from scipy import stats
 # ------------------------------------------------------------- confidence
 
 
-@pytest.mark.parametrize("u_h, u_star, lam, k, expected", [
-    # gap = 25 - 9 = 16, k = dim = 2: 2 / (2 * 0.5 * 16)
-    ([3.0, 4.0], [0.0, 3.0], 0.5, None, 0.125),
-    ([3.0, 4.0], [0.0, 3.0], 1.0, None, 2.0 / 32.0),
-    ([3.0, 4.0], [0.0, 3.0], 1.0, 3.0, 3.0 / 32.0),
-    # u* = 0: the features explain nothing, gap = ||u_h||^2 = 14, k = 3
-    ([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], 0.1, None, 3.0 / (2 * 0.1 * 14.0)),
-    ([2.0], [1.0], 2.0, None, 1.0 / (2 * 2.0 * 3.0)),
-    # seven joints, ||u_h||^2 = 7, ||u*||^2 = 1
-    ([1.0] * 7, [1.0] + [0.0] * 6, 1.0, None, 7.0 / 12.0),
-])
+@pytest.mark.parametrize(
+    "u_h, u_star, lam, k, expected",
+    [
+        # gap = 25 - 9 = 16, k = dim = 2: 2 / (2 * 0.5 * 16)
+        ([3.0, 4.0], [0.0, 3.0], 0.5, None, 0.125),
+        ([3.0, 4.0], [0.0, 3.0], 1.0, None, 2.0 / 32.0),
+        ([3.0, 4.0], [0.0, 3.0], 1.0, 3.0, 3.0 / 32.0),
+        # u* = 0: the features explain nothing, gap = ||u_h||^2 = 14, k = 3
+        ([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], 0.1, None, 3.0 / (2 * 0.1 * 14.0)),
+        ([2.0], [1.0], 2.0, None, 1.0 / (2 * 2.0 * 3.0)),
+        # seven joints, ||u_h||^2 = 7, ||u*||^2 = 1
+        ([1.0] * 7, [1.0] + [0.0] * 6, 1.0, None, 7.0 / 12.0),
+    ],
+)
 def test_confidence_hand_computed(u_h, u_star, lam, k, expected):
     beta, kind = confidence_detail(u_h, u_star, lam, k)
     assert kind == "finite"
@@ -43,8 +46,9 @@ def test_confidence_falls_as_the_gap_grows():
     assert all(a > b for a, b in zip(betas, betas[1:]))
 
 
-@pytest.mark.parametrize("u_star", [[3.0, 4.0], [4.0, 3.0], [0.0, 5.0], [-3.0, -4.0],
-                                    [3.0, 4.0 - 1e-10]])
+@pytest.mark.parametrize(
+    "u_star", [[3.0, 4.0], [4.0, 3.0], [0.0, 5.0], [-3.0, -4.0], [3.0, 4.0 - 1e-10]]
+)
 def test_confidence_capped_when_u_star_explains_u_h_exactly(u_star):
     # Equal norms (to within 1e-9 of ||u_h||^2): infinite confidence, capped.
     beta, kind = confidence_detail([3.0, 4.0], u_star, 0.5)
@@ -82,8 +86,9 @@ def test_finite_and_excess_are_still_capped_at_beta_max():
 
 
 @pytest.mark.parametrize("df", [0.5, 1.0, 1.837, 2.0, 2.8, 5.0, 30.0])
-@pytest.mark.parametrize("loc, scale", [(0.0, 1.0), (0.0, 0.4213), (0.0, 0.1506), (0.3, 2.5),
-                                        (-1.0, 0.7)])
+@pytest.mark.parametrize(
+    "loc, scale", [(0.0, 1.0), (0.0, 0.4213), (0.0, 0.1506), (0.3, 2.5), (-1.0, 0.7)]
+)
 def test_chi2_pdf_matches_scipy(df, loc, scale):
     xs = loc + scale * np.array([1e-6, 1e-3, 0.05, 0.3, 1.0, 1.7, 2.0, 4.0, 10.0, 40.0, 200.0])
     xs = np.concatenate([xs, [loc - 0.5, loc - 1e-9, -5.0]])
@@ -227,20 +232,19 @@ def test_confidence_weighted_update_scales_the_step_by_p_relevant(beta):
         return
     # And against scipy directly.
     m = RelevanceModel()
-    assert gamma == pytest.approx(bayes(beta, m.relevant, m.irrelevant, 0.5), rel=1e-9,
-                                  abs=1e-15)
+    assert gamma == pytest.approx(bayes(beta, m.relevant, m.irrelevant, 0.5), rel=1e-9, abs=1e-15)
 
 
 def test_confidence_weighted_update_per_feature_alpha_and_custom_model():
-    model = RelevanceModel(relevant=(3.0, 0.0, 0.5), irrelevant=(1.5, 0.0, 0.1),
-                           prior_relevant=0.3)
+    model = RelevanceModel(relevant=(3.0, 0.0, 0.5), irrelevant=(1.5, 0.0, 0.1), prior_relevant=0.3)
     alpha = np.array([0.2, 0.4, 1.0])
     beta = 0.5
     theta, gamma = update_weights(THETA, PHI_H, PHI_R, alpha=alpha, beta=beta, model=model)
     g = model.p_relevant(beta)
     assert gamma == pytest.approx(g, rel=1e-14)
-    np.testing.assert_allclose(theta, np.clip(THETA - alpha * g * (PHI_H - PHI_R), 0, None),
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        theta, np.clip(THETA - alpha * g * (PHI_H - PHI_R), 0, None), rtol=1e-12
+    )
 
 
 def test_confidence_weighted_update_with_zero_beta_does_not_move():
@@ -254,8 +258,9 @@ def test_confidence_weighted_update_with_likelihood_ratio(ratio):
     beta = 0.3
     p1 = RelevanceModel().p_relevant(beta)
     expected = 1.0 if ratio == np.inf else p1 * ratio / (p1 * ratio + (1 - p1))
-    theta, gamma = update_weights(THETA, PHI_H, PHI_R, alpha=0.5, beta=beta,
-                                  likelihood_ratio=ratio, theta_min=-np.inf)
+    theta, gamma = update_weights(
+        THETA, PHI_H, PHI_R, alpha=0.5, beta=beta, likelihood_ratio=ratio, theta_min=-np.inf
+    )
     assert gamma == pytest.approx(expected, rel=1e-12, abs=1e-300)
     np.testing.assert_allclose(theta, THETA - 0.5 * expected * (PHI_H - PHI_R), rtol=1e-12)
     if ratio == 1.0:
@@ -274,13 +279,13 @@ def test_confidence_weighted_update_clips():
 def test_the_weighted_step_never_exceeds_the_plain_one():
     plain, _ = update_weights(THETA, PHI_H, PHI_R, alpha=0.5, theta_min=-np.inf)
     for beta in (0.01, 0.3, 2.0):
-        weighted, gamma = update_weights(THETA, PHI_H, PHI_R, alpha=0.5, beta=beta,
-                                         theta_min=-np.inf)
+        weighted, gamma = update_weights(
+            THETA, PHI_H, PHI_R, alpha=0.5, beta=beta, theta_min=-np.inf
+        )
         assert 0.0 <= gamma <= 1.0
         assert np.all(np.abs(weighted - THETA) <= np.abs(plain - THETA) + 1e-15)
 
 
 def test_public_names_are_exported():
-    for name in ("confidence", "confidence_detail", "update_weights", "chi2_pdf",
-                 "RelevanceModel"):
+    for name in ("confidence", "confidence_detail", "update_weights", "chi2_pdf", "RelevanceModel"):
         assert hasattr(corrigible, name)

@@ -27,7 +27,7 @@ def du_jacobian(fs, deform, xi, u, index, rows=None):
     """d Phi_S / d u at u: sum_t shape[t] * dPhi/dq_t of the deformed trajectory."""
     jac = fs.jacobian(deform.apply(xi, u, index))
     shape = deform.shape(index)
-    out = sum(shape[t] * jac[:, t * DOF:(t + 1) * DOF] for t in range(len(xi)))
+    out = sum(shape[t] * jac[:, t * DOF : (t + 1) * DOF] for t in range(len(xi)))
     return out if rows is None else out[rows]
 
 
@@ -60,8 +60,11 @@ def far_set(panda, objects):
     objs["far"] = [5.0, 5.0, 5.0]
     return corrigible.FeatureSet(
         panda,
-        [F.Proximity("laptop", "laptop", 0.15), F.Proximity("vase", "vase", 0.15),
-         F.Proximity("far", "far", 0.15)],
+        [
+            F.Proximity("laptop", "laptop", 0.15),
+            F.Proximity("vase", "vase", 0.15),
+            F.Proximity("far", "far", 0.15),
+        ],
         objs,
     )
 
@@ -101,8 +104,10 @@ def test_du_jacobian_helper_matches_finite_differences(feature_set, xi, deform, 
     for k in range(DOF):
         e = np.zeros(DOF)
         e[k] = h
-        fd[:, k] = (feature_set.phi(deform.apply(xi, 0.3 * u_h + e, INDEX))
-                    - feature_set.phi(deform.apply(xi, 0.3 * u_h - e, INDEX))) / (2 * h)
+        fd[:, k] = (
+            feature_set.phi(deform.apply(xi, 0.3 * u_h + e, INDEX))
+            - feature_set.phi(deform.apply(xi, 0.3 * u_h - e, INDEX))
+        ) / (2 * h)
     np.testing.assert_allclose(j, fd, atol=1e-6)
 
 
@@ -110,8 +115,9 @@ def test_single_feature_needs_no_more_effort_than_the_whole_set(feature_set, xi,
     # Dropping a constraint can only shorten the minimal correction.
     target = feature_set.phi(deform.apply(xi, u_h, INDEX))
     both = corrigible.optimal_correction(feature_set, xi, target, deform, INDEX).check()
-    vase = corrigible.optimal_correction(feature_set, xi, target[[1]], deform, INDEX,
-                                         features=["vase"]).check()
+    vase = corrigible.optimal_correction(
+        feature_set, xi, target[[1]], deform, INDEX, features=["vase"]
+    ).check()
     assert vase.norm <= both.norm + 1e-9
 
 
@@ -131,9 +137,14 @@ def test_agrees_with_scipy_slsqp(feature_set, xi, u_h):
     def constraint(u):
         return feature_set.phi(deform.apply(xi, u, INDEX)) - target
 
-    res = minimize(lambda u: u @ u, np.zeros(DOF), jac=lambda u: 2 * u, method="SLSQP",
-                   constraints=[{"type": "eq", "fun": constraint}],
-                   options={"ftol": 1e-14, "maxiter": 500})
+    res = minimize(
+        lambda u: u @ u,
+        np.zeros(DOF),
+        jac=lambda u: 2 * u,
+        method="SLSQP",
+        constraints=[{"type": "eq", "fun": constraint}],
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
     assert res.success, res.message
     assert np.max(np.abs(constraint(res.x))) < 1e-8
     assert np.linalg.norm(res.x) == pytest.approx(c.norm, rel=1e-4)
@@ -150,8 +161,9 @@ def test_target_already_met_gives_zero(feature_set, xi, deform):
     assert c.status == "converged"
     np.testing.assert_array_equal(c.u, np.zeros(DOF))
     assert c.norm == 0.0 and c.residual == 0.0 and c.iterations == 0
-    c = corrigible.optimal_correction(feature_set, xi, feature_set.phi(xi)[[1]], deform, INDEX,
-                                      features=["vase"])
+    c = corrigible.optimal_correction(
+        feature_set, xi, feature_set.phi(xi)[[1]], deform, INDEX, features=["vase"]
+    )
     assert c.converged and c.norm == 0.0
 
 
@@ -168,8 +180,7 @@ def test_far_object_with_its_target_met_is_zero_and_converged(far_set, xi, defor
 
 def test_far_object_with_an_unmet_target_is_degenerate(far_set, xi, deform):
     phi = far_set.phi(xi)
-    c = corrigible.optimal_correction(far_set, xi, phi[[2]] + 0.5, deform, INDEX,
-                                      features=["far"])
+    c = corrigible.optimal_correction(far_set, xi, phi[[2]] + 0.5, deform, INDEX, features=["far"])
     assert c.status == "degenerate"
     assert not c.converged
     assert np.all(np.isfinite(c.u))
@@ -181,10 +192,12 @@ def test_far_object_with_an_unmet_target_is_degenerate(far_set, xi, deform):
 def test_a_flat_met_feature_does_not_disturb_the_others(far_set, feature_set, xi, deform, u_h):
     target = far_set.phi(deform.apply(xi, u_h, INDEX))
     assert target[2] == 0.0
-    with_far = corrigible.optimal_correction(far_set, xi, target[[1, 2]], deform, INDEX,
-                                             features=["vase", "far"]).check()
-    alone = corrigible.optimal_correction(feature_set, xi, target[[1]], deform, INDEX,
-                                          features=["vase"]).check()
+    with_far = corrigible.optimal_correction(
+        far_set, xi, target[[1, 2]], deform, INDEX, features=["vase", "far"]
+    ).check()
+    alone = corrigible.optimal_correction(
+        feature_set, xi, target[[1]], deform, INDEX, features=["vase"]
+    ).check()
     np.testing.assert_allclose(with_far.u, alone.u, atol=1e-9)
 
 
@@ -213,8 +226,9 @@ def test_unreachable_target_is_flagged(feature_set, xi):
     deform = corrigible.Deformation(20, 0.05, window=5)
     phi = feature_set.phi(xi)
     # Five waypoints move and each adds at most 1 to a proximity feature.
-    c = corrigible.optimal_correction(feature_set, xi, [phi[0] + 10.0], deform, INDEX,
-                                      features=["laptop"])
+    c = corrigible.optimal_correction(
+        feature_set, xi, [phi[0] + 10.0], deform, INDEX, features=["laptop"]
+    )
     assert c.status in ("infeasible", "max_iterations")
     assert not c.converged
     assert np.all(np.isfinite(c.u)) and np.isfinite(c.residual)
@@ -244,8 +258,9 @@ def test_max_iterations_is_reported(feature_set, xi, u_h):
 def test_a_loose_norm_bound_changes_nothing(feature_set, xi, deform, u_h):
     target = feature_set.phi(deform.apply(xi, u_h, INDEX))
     free = corrigible.optimal_correction(feature_set, xi, target, deform, INDEX).check()
-    bounded = corrigible.optimal_correction(feature_set, xi, target, deform, INDEX,
-                                            u_norm_max=2.0 * free.norm)
+    bounded = corrigible.optimal_correction(
+        feature_set, xi, target, deform, INDEX, u_norm_max=2.0 * free.norm
+    )
     assert bounded.status == "converged"
     np.testing.assert_allclose(bounded.u, free.u, atol=1e-6)
 
@@ -286,8 +301,9 @@ def test_joint_limits_are_enforced_when_the_free_solution_breaks_them(panda, xi)
     base = xi.copy()
     base[:, 3] = -0.12
     ee = np.array([panda.fk(q) for q in base])
-    fs = corrigible.FeatureSet(panda, [F.Proximity("laptop", "laptop", 0.15)],
-                               {"laptop": list(ee[8] - [0.1, 0.0, 0.0])})
+    fs = corrigible.FeatureSet(
+        panda, [F.Proximity("laptop", "laptop", 0.15)], {"laptop": list(ee[8] - [0.1, 0.0, 0.0])}
+    )
     deform = corrigible.Deformation(20, 0.2, window=5)
     target = fs.phi(base) + 1.0
     free = corrigible.optimal_correction(fs, base, target, deform, INDEX).check()
@@ -311,8 +327,9 @@ def test_joint_limits_hold_even_when_the_solve_does_not_converge(panda, xi):
         {"laptop": list(ee[8] - off), "vase": list(ee[5] + off)},
     )
     deform = corrigible.Deformation(20, 0.05, window=5)
-    c = corrigible.optimal_correction(fs, base, fs.phi(base) + 0.5, deform, INDEX,
-                                      joint_limits=True)
+    c = corrigible.optimal_correction(
+        fs, base, fs.phi(base) + 0.5, deform, INDEX, joint_limits=True
+    )
     assert violation(panda, deform.apply(base, c.u, INDEX)) <= 1e-7, c
 
 
@@ -327,7 +344,12 @@ def test_an_infeasible_bounded_solve_returns_the_best_fit_in_the_ball(feature_se
         r = feature_set.phi(deform.apply(xi, u, INDEX)) - target
         return r @ r
 
-    ball = {"type": "ineq", "fun": lambda u: radius ** 2 - u @ u}
-    fit = minimize(misfit, free.u * 0.5, method="SLSQP", constraints=[ball],
-                   options={"ftol": 1e-14, "maxiter": 500})
+    ball = {"type": "ineq", "fun": lambda u: radius**2 - u @ u}
+    fit = minimize(
+        misfit,
+        free.u * 0.5,
+        method="SLSQP",
+        constraints=[ball],
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
     assert misfit(c.u) <= 1.01 * fit.fun + 1e-12, (c, misfit(c.u), fit.fun)

@@ -27,14 +27,15 @@ def whole_a(t: int) -> np.ndarray:
 # ------------------------------------------------------------- windowed form
 
 
-@pytest.mark.parametrize("t, mu, window, index", [(20, 0.05, 5, 6), (20, 1.0, 5, 0),
-                                                  (12, 0.3, 3, 7), (30, 0.1, 10, 2),
-                                                  (8, 2.0, 1, 3)])
+@pytest.mark.parametrize(
+    "t, mu, window, index",
+    [(20, 0.05, 5, 6), (20, 1.0, 5, 0), (12, 0.3, 3, 7), (30, 0.1, 10, 2), (8, 2.0, 1, 3)],
+)
 def test_window_shape_solves_r_h_equal_c_e1(t, mu, window, index):
     d = corrigible.Deformation(t, mu, window=window)
     s = d.shape(index)
     assert s.shape == (t,)
-    h = s[index + 1:index + 1 + window]
+    h = s[index + 1 : index + 1 + window]
     # Nothing outside the window.
     outside = np.delete(s, np.arange(index + 1, index + 1 + window))
     assert np.all(outside == 0.0)
@@ -54,7 +55,7 @@ def test_window_shape_is_the_same_for_every_index_only_shifted():
     d = corrigible.Deformation(20, 0.05, window=5)
     ref = d.shape(0)[1:6]
     for i in range(d.last_index + 1):
-        np.testing.assert_array_equal(d.shape(i)[i + 1:i + 6], ref)
+        np.testing.assert_array_equal(d.shape(i)[i + 1 : i + 6], ref)
 
 
 def test_window_shape_scales_linearly_with_mu():
@@ -85,7 +86,7 @@ def test_windowed_apply_moves_only_the_window_and_never_start_or_goal(xi):
         assert out.shape == xi.shape
         moved = np.any(out != xi, axis=1)
         expected = np.zeros(20, bool)
-        expected[index + 1:index + 6] = True
+        expected[index + 1 : index + 6] = True
         np.testing.assert_array_equal(moved, expected)
         np.testing.assert_array_equal(out[0], xi[0])
         np.testing.assert_array_equal(out[-1], xi[-1])
@@ -96,8 +97,7 @@ def test_windowed_apply_moves_only_the_window_and_never_start_or_goal(xi):
 def test_windowed_apply_equals_xi_plus_outer_shape_u(xi):
     d = corrigible.Deformation(20, 0.05, window=5)
     u = np.array([1.0, -2.0, 0.5, 3.0, 0.0, -1.0, 0.25])
-    np.testing.assert_allclose(d.apply(xi, u, 6), xi + np.outer(d.shape(6), u),
-                               rtol=0, atol=1e-14)
+    np.testing.assert_allclose(d.apply(xi, u, 6), xi + np.outer(d.shape(6), u), rtol=0, atol=1e-14)
 
 
 def test_apply_is_linear_in_u_and_separable_per_joint(xi):
@@ -109,8 +109,9 @@ def test_apply_is_linear_in_u_and_separable_per_joint(xi):
     def delta(w):
         return d.apply(xi, w, 4) - xi
 
-    np.testing.assert_allclose(delta(a * u + b * v), a * delta(u) + b * delta(v),
-                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(
+        delta(a * u + b * v), a * delta(u) + b * delta(v), rtol=0, atol=1e-13
+    )
     np.testing.assert_allclose(delta(np.zeros(7)), 0.0, atol=0)
     # Joint j of the deformation depends on u_j only.
     e3 = np.zeros(7)

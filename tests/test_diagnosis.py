@@ -110,7 +110,12 @@ def test_the_laptop_feature_explains_the_push_once_shifted(laptop_case, trajecto
     push = human.correct(xi_r, learner.deformation, features=["laptop"])
     delta = laptop.train - laptop.test
     d = corrigible.diagnose(
-        learner.feature_set, xi_r, push.u, learner.deformation, push.index, delta,
+        learner.feature_set,
+        xi_r,
+        push.u,
+        learner.deformation,
+        push.index,
+        delta,
         lam=learner.effort,
     )
     assert isinstance(d, corrigible.Diagnosis)
@@ -186,8 +191,11 @@ def test_realign_makes_the_old_feature_explain_the_push(laptop_case):
 def test_realign_only_moves_the_named_features(panda, xi):
     fs = corrigible.FeatureSet(
         panda,
-        [F.Proximity("laptop", "laptop", 0.15), F.Proximity("laptop_wide", "laptop", 0.3, True),
-         F.Height("height", 0.0, 0.5)],
+        [
+            F.Proximity("laptop", "laptop", 0.15),
+            F.Proximity("laptop_wide", "laptop", 0.3, True),
+            F.Height("height", 0.0, 0.5),
+        ],
         {"laptop": [0.5, 0.0, 0.2]},
     )
     new = corrigible.realign(fs, ["laptop"], "laptop", [0.4, 0.3, 0.2])

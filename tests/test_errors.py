@@ -82,8 +82,12 @@ def xi(q0) -> np.ndarray:
 def fset(robot) -> corrigible.FeatureSet:
     return corrigible.FeatureSet(
         robot,
-        [F.Proximity("vase", "vase", 0.15), F.Height("height", 0.0, 1.0), F.Upright("upright"),
-         F.Efficiency("efficiency", 1.0)],
+        [
+            F.Proximity("vase", "vase", 0.15),
+            F.Height("height", 0.0, 1.0),
+            F.Upright("upright"),
+            F.Efficiency("efficiency", 1.0),
+        ],
         OBJECTS,
     )
 
@@ -105,8 +109,15 @@ def assert_named(err: pytest.ExceptionInfo, *words: str) -> None:
 def test_error_hierarchy():
     errors = corrigible.errors
     assert corrigible.Error is errors.Error
-    for cls in (ShapeError, NonFiniteError, ParameterError, UnknownNameError, UrdfError,
-                UnreachableError, ConvergenceError):
+    for cls in (
+        ShapeError,
+        NonFiniteError,
+        ParameterError,
+        UnknownNameError,
+        UrdfError,
+        UnreachableError,
+        ConvergenceError,
+    ):
         assert issubclass(cls, corrigible.Error)
         assert issubclass(cls, Exception)
     for cls in (ShapeError, NonFiniteError, ParameterError, UrdfError):
@@ -160,9 +171,12 @@ def test_xi_of_wrong_shape(fset, deform, xi):
 
 def test_one_dimensional_xi(fset, deform, xi):
     flat = xi.ravel()
-    for call in (lambda: fset.phi(flat), lambda: fset.jacobian(flat),
-                 lambda: deform.apply(flat, np.zeros(7), 2),
-                 lambda: corrigible.optimal_correction(fset, flat, [1.0] * 4, deform, 2)):
+    for call in (
+        lambda: fset.phi(flat),
+        lambda: fset.jacobian(flat),
+        lambda: deform.apply(flat, np.zeros(7), 2),
+        lambda: corrigible.optimal_correction(fset, flat, [1.0] * 4, deform, 2),
+    ):
         with pytest.raises(ShapeError) as err:
             call()
         assert_named(err, "2-D", "1-D")
@@ -336,14 +350,17 @@ def test_unparsable_urdf_file(tmp_path):
     assert_named(err, str(path))
 
 
-@pytest.mark.parametrize("xml", [
-    "",
-    "not xml at all",
-    "<robot name='r'><link name='a'>",
-    "<robot name='r'><link name='a'/><link name='b'/><joint name='j' type='revolute'>"
-    "<parent link='a'/><child link='b'/>"
-    "<limit lower='1' upper='-1' effort='1' velocity='1'/></joint></robot>",
-])
+@pytest.mark.parametrize(
+    "xml",
+    [
+        "",
+        "not xml at all",
+        "<robot name='r'><link name='a'>",
+        "<robot name='r'><link name='a'/><link name='b'/><joint name='j' type='revolute'>"
+        "<parent link='a'/><child link='b'/>"
+        "<limit lower='1' upper='-1' effort='1' velocity='1'/></joint></robot>",
+    ],
+)
 def test_malformed_urdf_string(xml):
     with pytest.raises(UrdfError):
         corrigible.Robot.from_urdf_string(xml, "b")
@@ -559,13 +576,17 @@ def float_arrays(draw, *good_shapes, max_abs: float = np.inf):
         shape = draw(st.sampled_from(good_shapes))
     huge = min(max_abs, 1e300)
     finite = [v for v in SPECIAL if np.isfinite(v) and abs(v) <= huge]
-    elements = draw(st.sampled_from([
-        st.floats(-3.0, 3.0),
-        st.floats(-3.0, 3.0),
-        st.floats(-3.0, 3.0),
-        st.floats(-max_abs, max_abs) | st.sampled_from(finite + [huge, -huge]),
-        st.floats(-max_abs, max_abs) | st.sampled_from(SPECIAL),
-    ]))
+    elements = draw(
+        st.sampled_from(
+            [
+                st.floats(-3.0, 3.0),
+                st.floats(-3.0, 3.0),
+                st.floats(-3.0, 3.0),
+                st.floats(-max_abs, max_abs) | st.sampled_from(finite + [huge, -huge]),
+                st.floats(-max_abs, max_abs) | st.sampled_from(SPECIAL),
+            ]
+        )
+    )
     return draw(hnp.arrays(np.float64, shape, elements=elements))
 
 
@@ -622,21 +643,26 @@ def rotations(draw):
     if np.linalg.norm(quat) < 1e-3:
         quat = np.array([1.0, 0.0, 0.0, 0.0])
     w, x, y, z = quat / np.linalg.norm(quat)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 WORKSPACE = st.tuples(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(0.05, 0.9))
 
 
 @FUZZ
-@given(position=fuzz_input((3,)) | WORKSPACE.map(lambda p: (np.array(p), True)),
-       seed=fuzz_input((7,)),
-       orientation=st.sampled_from([0, 0, 1, 1, 2]).flatmap(
-           lambda k: [st.none(), rotations(), float_arrays((3, 3))][k]))
+@given(
+    position=fuzz_input((3,)) | WORKSPACE.map(lambda p: (np.array(p), True)),
+    seed=fuzz_input((7,)),
+    orientation=st.sampled_from([0, 0, 1, 1, 2]).flatmap(
+        lambda k: [st.none(), rotations(), float_arrays((3, 3))][k]
+    ),
+)
 def test_fuzz_ik(robot, position, seed, orientation):
     (pos, pos_numeric), (q, q_numeric) = position, seed
     out = attempt(robot.ik, pos, q, orientation=orientation, numeric=pos_numeric and q_numeric)
@@ -665,9 +691,12 @@ def test_fuzz_phi_and_feature_jacobian(fset, xi):
 # Values up to 1e300 keep xi + mu A^-1 u clear of float overflow (see
 # test_apply_overflow_is_not_reported below for what happens beyond).
 @FUZZ
-@given(xi=fuzz_input((T, 7), (T, 3), max_abs=1e300),
-       u=fuzz_input((7,), (3,), max_abs=1e300),
-       index=st.integers(0, T + 2), whole=st.booleans())
+@given(
+    xi=fuzz_input((T, 7), (T, 3), max_abs=1e300),
+    u=fuzz_input((7,), (3,), max_abs=1e300),
+    index=st.integers(0, T + 2),
+    whole=st.booleans(),
+)
 def test_fuzz_deformation_apply(deform, xi, u, index, whole):
     d = corrigible.Deformation(T, 0.1) if whole else deform
     (xv, x_numeric), (uv, u_numeric) = xi, u
@@ -677,14 +706,27 @@ def test_fuzz_deformation_apply(deform, xi, u, index, whole):
 
 
 @FUZZ
-@given(xi=fuzz_input((T, 7)), index=st.integers(0, T), subset=st.none() | st.just(["vase"]),
-       data=st.data())
+@given(
+    xi=fuzz_input((T, 7)),
+    index=st.integers(0, T),
+    subset=st.none() | st.just(["vase"]),
+    data=st.data(),
+)
 def test_fuzz_optimal_correction(fset, deform, xi, index, subset, data):
     n_target = len(fset) if subset is None else len(subset)
     target = data.draw(fuzz_input((n_target,), (3,)), label="target")
     (xv, x_numeric), (tv, t_numeric) = xi, target
-    c = attempt(corrigible.optimal_correction, fset, xv, tv, deform, index, features=subset,
-                max_iterations=20, numeric=x_numeric and t_numeric)
+    c = attempt(
+        corrigible.optimal_correction,
+        fset,
+        xv,
+        tv,
+        deform,
+        index,
+        features=subset,
+        max_iterations=20,
+        numeric=x_numeric and t_numeric,
+    )
     if c is not None:
         assert_finite(c.u, (7,))
         assert np.isfinite(c.residual) and np.isfinite(c.norm)
@@ -733,8 +775,14 @@ def test_huge_whole_deformation_is_refused_before_allocating():
         "    print('raised', e)\n"
     )
     env = {**os.environ, "RUST_BACKTRACE": "0"}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60, env=env, cwd=os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        cwd=os.path.dirname(os.path.abspath(__file__)),
+    )
     assert proc.returncode == 0, proc.stderr[-500:]
     assert "raised" in proc.stdout and "n_waypoints" in proc.stdout
 

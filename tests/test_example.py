@@ -48,7 +48,7 @@ def test_a_push_about_a_known_feature_is_more_confident(results):
 def test_reported_numbers_are_consistent(results):
     model = corrigible.RelevanceModel()
     for r in results:
-        gap = r.u_h_norm ** 2 - r.u_star_norm ** 2
+        gap = r.u_h_norm**2 - r.u_star_norm**2
         assert r.beta == pytest.approx(7 / (2 * example.LAMBDA * gap), rel=1e-9)
         assert r.gamma == pytest.approx(model.p_relevant(r.beta), rel=1e-12)
         for n in ("laptop", "vase"):
@@ -73,8 +73,14 @@ def test_format_report_names_both_cases(results):
 
 
 def test_cli_example_json(results):
-    proc = subprocess.run([sys.executable, "-m", "corrigible", "example", "--json"], cwd="/tmp",
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "corrigible", "example", "--json"],
+        cwd="/tmp",
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     data = json.loads(proc.stdout)
     assert isinstance(data, list) and len(data) == 2
@@ -89,7 +95,13 @@ def test_cli_example_json(results):
 
 
 def test_cli_example_text():
-    proc = subprocess.run([sys.executable, "-m", "corrigible", "example"], cwd="/tmp",
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "corrigible", "example"],
+        cwd="/tmp",
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "beta-hat" in proc.stdout

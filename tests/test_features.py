@@ -31,8 +31,10 @@ def raw_state(robot, q, objects: dict):
 
 
 def random_layers(rng, sizes, scale=1.0):
-    return [(scale * rng.normal(size=(o, i)) / np.sqrt(i), 0.1 * rng.normal(size=o))
-            for i, o in zip(sizes[:-1], sizes[1:])]
+    return [
+        (scale * rng.normal(size=(o, i)) / np.sqrt(i), 0.1 * rng.normal(size=o))
+        for i, o in zip(sizes[:-1], sizes[1:])
+    ]
 
 
 def learned_phi(robot, xi, objects, layers, slope, lo, hi):
@@ -74,7 +76,7 @@ def test_proximity_matches_closed_form_from_fk(panda, xi, feature_set, objects):
     expected = []
     for name in ("laptop", "vase"):
         d2 = np.sum((ee - np.array(objects[name])) ** 2, axis=1)
-        expected.append(np.sum(np.exp(-d2 / (2 * 0.15 ** 2))))
+        expected.append(np.sum(np.exp(-d2 / (2 * 0.15**2))))
     np.testing.assert_allclose(feature_set.phi(xi), expected, rtol=1e-12)
     # The fixture objects sit next to the trajectory: each feature is well above zero.
     assert np.all(feature_set.phi(xi) > 1.0)
@@ -84,8 +86,10 @@ def test_proximity_matches_closed_form_from_fk(panda, xi, feature_set, objects):
 def test_planar_proximity_ignores_height(panda, xi, objects, sigma):
     fs = corrigible.FeatureSet(
         panda,
-        [F.Proximity("flat", "vase", sigma, planar=True),
-         F.Proximity("full", "vase", sigma, planar=False)],
+        [
+            F.Proximity("flat", "vase", sigma, planar=True),
+            F.Proximity("full", "vase", sigma, planar=False),
+        ],
         objects,
     )
     ee = np.array([panda.fk(q) for q in xi])
@@ -93,8 +97,8 @@ def test_planar_proximity_ignores_height(panda, xi, objects, sigma):
     d2_xy = np.sum((ee[:, :2] - o[:2]) ** 2, axis=1)
     d2 = np.sum((ee - o) ** 2, axis=1)
     phi = fs.phi(xi)
-    assert phi[0] == pytest.approx(np.sum(np.exp(-d2_xy / (2 * sigma ** 2))), rel=1e-12)
-    assert phi[1] == pytest.approx(np.sum(np.exp(-d2 / (2 * sigma ** 2))), rel=1e-12)
+    assert phi[0] == pytest.approx(np.sum(np.exp(-d2_xy / (2 * sigma**2))), rel=1e-12)
+    assert phi[1] == pytest.approx(np.sum(np.exp(-d2 / (2 * sigma**2))), rel=1e-12)
     # Lifting the object straight up changes only the 3-D feature.
     fs.set_object("vase", o + [0.0, 0.0, 0.4])
     lifted = fs.phi(xi)
@@ -107,7 +111,7 @@ def test_set_object_moves_the_feature(panda, xi, feature_set):
     feature_set.set_object("laptop", new)
     np.testing.assert_array_equal(feature_set.objects["laptop"], new)
     ee = np.array([panda.fk(q) for q in xi])
-    expected = np.sum(np.exp(-np.sum((ee - new) ** 2, axis=1) / (2 * 0.15 ** 2)))
+    expected = np.sum(np.exp(-np.sum((ee - new) ** 2, axis=1) / (2 * 0.15**2)))
     assert feature_set.phi(xi)[0] == pytest.approx(expected, rel=1e-12)
 
 
@@ -119,8 +123,9 @@ def test_height_closed_form(panda, xi, table_z, rng_):
     assert fs.phi(xi)[0] == pytest.approx(expected, rel=1e-12, abs=1e-15)
 
 
-@pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.3, -0.2, 2.0),
-                                  (0.0, 5.0, 0.0)])
+@pytest.mark.parametrize(
+    "axis", [(0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.3, -0.2, 2.0), (0.0, 5.0, 0.0)]
+)
 def test_upright_closed_form_from_ee_pose(panda, xi, axis):
     fs = corrigible.FeatureSet(panda, [F.Upright("u", axis=axis)])
     a = np.asarray(axis) / np.linalg.norm(axis)
@@ -211,8 +216,7 @@ def test_learned_feature_reads_the_object_positions(panda, xi, objects):
     rng = np.random.default_rng(6)
     n_in = F.raw_state_dim(len(objects))
     layers = random_layers(rng, [n_in, 5, 1])
-    fs = corrigible.FeatureSet(panda, [F.Learned("net", layers, output_range=(-50, 50))],
-                               objects)
+    fs = corrigible.FeatureSet(panda, [F.Learned("net", layers, output_range=(-50, 50))], objects)
     moved = dict(objects)
     moved["vase"] = [0.1, -0.4, 0.9]
     fs.set_object("vase", moved["vase"])

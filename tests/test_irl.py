@@ -37,12 +37,16 @@ def test_the_answer_is_a_stationary_point_of_the_likelihood():
     def loglik(theta):
         logits = -pool @ theta
         m = logits.max()
-        return (-theta @ demos.sum(0) - len(demos) * (m + np.log(np.exp(logits - m).sum()))
-                - l2 * theta @ theta)
+        return (
+            -theta @ demos.sum(0)
+            - len(demos) * (m + np.log(np.exp(logits - m).sum()))
+            - l2 * theta @ theta
+        )
 
     h = 1e-6
-    grad = np.array([(loglik(r.theta + h * e) - loglik(r.theta - h * e)) / (2 * h)
-                     for e in np.eye(4)])
+    grad = np.array(
+        [(loglik(r.theta + h * e) - loglik(r.theta - h * e)) / (2 * h) for e in np.eye(4)]
+    )
     assert np.abs(grad).max() < 1e-5
     assert loglik(r.theta) >= max(loglik(r.theta + 0.01 * rng.normal(size=4)) for _ in range(20))
     assert abs(r.log_likelihood - loglik(r.theta)) < 1e-9

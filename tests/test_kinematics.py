@@ -54,8 +54,9 @@ class Arm:
 
     def frame(self, link: int):
         """World position and rotation matrix of the URDF frame of `link`."""
-        s = p.getLinkState(self.body, link, computeForwardKinematics=True,
-                           physicsClientId=self.client)
+        s = p.getLinkState(
+            self.body, link, computeForwardKinematics=True, physicsClientId=self.client
+        )
         return np.array(s[4]), quat_to_matrix(s[5])
 
     def random_q(self, rng, n: int) -> np.ndarray:
@@ -107,8 +108,18 @@ def arm(request, bullet) -> Arm:
         p.resetJointState(body, i, 0.0, physicsClientId=bullet)
     limits = np.asarray(robot.joint_limits())
     rng = np.random.default_rng(SEED + len(request.param))
-    arm = Arm(request.param, robot, bullet, body, link_index[ee_link], joint_index, link_index,
-              movable, limits, configs=np.empty((0, len(limits))))
+    arm = Arm(
+        request.param,
+        robot,
+        bullet,
+        body,
+        link_index[ee_link],
+        joint_index,
+        link_index,
+        movable,
+        limits,
+        configs=np.empty((0, len(limits))),
+    )
     arm.configs = arm.random_q(rng, N_FK)
     return arm
 
@@ -207,8 +218,9 @@ def pybullet_jacobian(arm: Arm, q, link: int | None = None) -> np.ndarray:
     # calculateJacobian wants every movable joint (the Panda's fingers too).
     all_q = [p.getJointState(arm.body, j, physicsClientId=arm.client)[0] for j in arm.movable]
     zeros = [0.0] * len(arm.movable)
-    lin, ang = p.calculateJacobian(arm.body, link, [0.0, 0.0, 0.0], all_q, zeros, zeros,
-                                   physicsClientId=arm.client)
+    lin, ang = p.calculateJacobian(
+        arm.body, link, [0.0, 0.0, 0.0], all_q, zeros, zeros, physicsClientId=arm.client
+    )
     full = np.vstack([np.array(lin), np.array(ang)])
     assert full.shape == (6, len(arm.movable))
     return full
@@ -232,8 +244,9 @@ def test_pybullet_jacobian_convention(arm: Arm):
             fd = np.zeros_like(jac)
             for col, j in enumerate(arm.movable):
                 for sign in (1.0, -1.0):
-                    p.resetJointState(arm.body, j, full_q[col] + sign * h,
-                                      physicsClientId=arm.client)
+                    p.resetJointState(
+                        arm.body, j, full_q[col] + sign * h, physicsClientId=arm.client
+                    )
                     fd[:, col] += sign * frame_double(arm, link)[0] / (2 * h)
                 p.resetJointState(arm.body, j, full_q[col], physicsClientId=arm.client)
             np.testing.assert_allclose(jac, fd, atol=1e-8)

@@ -39,8 +39,12 @@ def test_a_saved_learner_loads_back_the_same(learner_and_path, tmp_path):
     save(learner, path, urdf=URDF, ee_link=EE)
     back = load(path)
     assert back.names == learner.names
-    assert [f.kind for f in back.feature_set.features] == ["shifted", "proximity", "learned",
-                                                           "between"]
+    assert [f.kind for f in back.feature_set.features] == [
+        "shifted",
+        "proximity",
+        "learned",
+        "between",
+    ]
     np.testing.assert_array_equal(back.theta, learner.theta)
     np.testing.assert_array_equal(back.feature_set.phi(xi), learner.feature_set.phi(xi))
     np.testing.assert_array_equal(back.feature_set.jacobian(xi), learner.feature_set.jacobian(xi))

@@ -1,21 +1,58 @@
 """Type stubs for the native module corrigible._core (Rust, PyO3)."""
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from os import PathLike
-from typing import Any
+from typing import Any, Literal, final
 
 import numpy as np
 import numpy.typing as npt
 from typing_extensions import TypeAlias
 
-ArrayLike = npt.ArrayLike
-F64: TypeAlias = npt.NDArray[np.float64]
+# Stub-only aliases (private: they do not exist at runtime).
+_ArrayLike: TypeAlias = npt.ArrayLike
+_F64: TypeAlias = npt.NDArray[np.float64]
+# The fixed strings the core returns or accepts.
+_CorrectionStatus: TypeAlias = Literal["converged", "infeasible", "max_iterations", "degenerate"]
+_HumanStatus: TypeAlias = Literal["converged", "max_iterations", "failed"]
+_PlanStatus: TypeAlias = Literal["converged", "max_iterations", "stalled", "failed"]
+_ConfidenceKind: TypeAlias = Literal["finite", "capped", "excess"]
+_StatePart: TypeAlias = Literal["position", "rotation", "objects"]
 
+__all__ = [
+    "Robot",
+    "Deformation",
+    "Feature",
+    "FeatureSet",
+    "Correction",
+    "RelevanceModel",
+    "optimal_correction",
+    "explain_push",
+    "confidence_detail",
+    "update_weights",
+    "chi2_pdf",
+    "LIMITS",
+    "Plan",
+    "plan",
+    "trajectory_cost",
+    "HumanCorrection",
+    "human_correction",
+    "train_feature",
+    "raw_states",
+    "FeatureDiagnosis",
+    "Diagnosis",
+    "shift_trajectory",
+    "diagnose",
+    "realign",
+    "batch_optimal_correction",
+    "batch_detect",
+    "batch_diagnose",
+]
 
 #: The core's documented bounds (rust/limits.rs): sizes by name, and
 #: "magnitude" for weights, cost scales and pushes.
 LIMITS: dict[str, int | float]
 
+@final
 class Robot:
     """A serial arm loaded from a URDF: kinematics, Jacobian, inverse kinematics."""
 
@@ -29,30 +66,31 @@ class Robot:
     def joint_names(self) -> list[str]: ...
     @property
     def link_names(self) -> list[str]: ...
-    def joint_limits(self) -> F64:
+    def joint_limits(self) -> _F64:
         """(dof, 2) array of [lower, upper]."""
-    def fk(self, q: ArrayLike) -> F64:
+    def fk(self, q: _ArrayLike) -> _F64:
         """End-effector position (3,)."""
-    def ee_pose(self, q: ArrayLike) -> tuple[F64, F64]:
+    def ee_pose(self, q: _ArrayLike) -> tuple[_F64, _F64]:
         """End-effector (position (3,), rotation (3, 3))."""
-    def link_positions(self, q: ArrayLike) -> F64:
+    def link_positions(self, q: _ArrayLike) -> _F64:
         """(n_links, 3) world positions of the chain's links, root first."""
-    def jacobian(self, q: ArrayLike) -> F64:
+    def jacobian(self, q: _ArrayLike) -> _F64:
         """(6, dof) geometric Jacobian: linear rows, then angular."""
     def ik(
         self,
-        position: ArrayLike,
-        seed: ArrayLike,
-        orientation: ArrayLike | None = None,
+        position: _ArrayLike,
+        seed: _ArrayLike,
+        orientation: _ArrayLike | None = None,
         max_iterations: int | None = None,
         tolerance: float | None = None,
-    ) -> F64:
+    ) -> _F64:
         """Joint configuration reaching the target; raises UnreachableError."""
 
+@final
 class Deformation:
     """xi_H = xi_R + mu A^-1 U_H (window=None: whole trajectory, A is T x T)."""
 
-    def __init__(self, n_waypoints: int, mu: float, window: int | None = None) -> None: ...
+    def __new__(cls, n_waypoints: int, mu: float, window: int | None = None) -> Deformation: ...
     @property
     def n_waypoints(self) -> int: ...
     @property
@@ -61,31 +99,34 @@ class Deformation:
     def window(self) -> int | None: ...
     @property
     def last_index(self) -> int: ...
-    def shape(self, index: int) -> F64:
+    def shape(self, index: int) -> _F64:
         """(T,) per-waypoint weight of a unit correction at `index` (mu included)."""
-    def apply(self, xi: ArrayLike, u: ArrayLike, index: int) -> F64:
+    def apply(self, xi: _ArrayLike, u: _ArrayLike, index: int) -> _F64:
         """(T, dof) deformed trajectory."""
 
+@final
 class Feature:
     @staticmethod
     def proximity(name: str, object: str, sigma: float, planar: bool = False) -> Feature: ...
     @staticmethod
     def height(name: str, table_z: float = 0.0, range: float = 1.0) -> Feature: ...
     @staticmethod
-    def upright(name: str, axis: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> Feature: ...
+    def upright(name: str, axis: tuple[float, float, float] = ...) -> Feature:
+        """Tilt of the end effector's `axis` from vertical; axis defaults to (0, 0, 1)."""
     @staticmethod
     def efficiency(name: str, scale: float = 1.0) -> Feature: ...
     @staticmethod
     def between(name: str, a: str, b: str, sigma: float) -> Feature: ...
     @staticmethod
-    def shifted(name: str, inner: Feature, delta: ArrayLike) -> Feature: ...
+    def shifted(name: str, inner: Feature, delta: _ArrayLike) -> Feature: ...
     @staticmethod
     def learned(
         name: str,
-        layers: Sequence[tuple[ArrayLike, ArrayLike]],
+        layers: Sequence[tuple[_ArrayLike, _ArrayLike]],
         leaky_slope: float = 0.01,
-        output_range: tuple[float, float] = (0.0, 1.0),
-    ) -> Feature: ...
+        output_range: tuple[float, float] = ...,
+    ) -> Feature:
+        """An MLP on the task state; output_range defaults to (0, 1)."""
     @property
     def name(self) -> str: ...
     @property
@@ -94,37 +135,45 @@ class Feature:
     def objects(self) -> list[str]:
         """Names of the objects the feature refers to."""
     @property
-    def shift(self) -> F64 | None:
+    def shift(self) -> _F64 | None:
         """Delta of a realigned ('shifted') feature, else None."""
+    def to_dict(self) -> dict[str, Any]:
+        """Everything that defines the feature, as plain Python values (for saving;
+        `corrigible.features.from_dict` rebuilds it)."""
 
+@final
 class FeatureSet:
-    def __init__(
-        self, robot: Robot, features: Sequence[Feature], objects: dict[str, ArrayLike] | None = None
-    ) -> None: ...
+    def __new__(
+        cls,
+        robot: Robot,
+        features: Sequence[Feature],
+        objects: Mapping[str, _ArrayLike] | None = None,
+    ) -> FeatureSet: ...
     @property
     def names(self) -> list[str]: ...
     @property
     def robot(self) -> Robot: ...
     @property
-    def objects(self) -> dict[str, F64]: ...
+    def objects(self) -> dict[str, _F64]: ...
     @property
     def features(self) -> list[Feature]: ...
     def with_feature(self, feature: Feature) -> FeatureSet:
         """A new set: these features plus `feature` (same robot and objects)."""
-    def set_object(self, name: str, position: ArrayLike) -> None: ...
+    def set_object(self, name: str, position: _ArrayLike) -> None: ...
     def __len__(self) -> int: ...
-    def phi(self, xi: ArrayLike) -> F64:
+    def phi(self, xi: _ArrayLike) -> _F64:
         """(M,) features summed over the waypoints of xi (T, dof)."""
-    def waypoint_values(self, xi: ArrayLike) -> F64:
+    def waypoint_values(self, xi: _ArrayLike) -> _F64:
         """(T, M) per-waypoint values; rows sum to phi(xi)."""
-    def jacobian(self, xi: ArrayLike) -> F64:
+    def jacobian(self, xi: _ArrayLike) -> _F64:
         """(M, T*dof) d Phi / d xi, xi flattened row-major."""
 
+@final
 class Correction:
     @property
-    def u(self) -> F64: ...
+    def u(self) -> _F64: ...
     @property
-    def status(self) -> str:
+    def status(self) -> _CorrectionStatus:
         """'converged', 'infeasible', 'max_iterations' or 'degenerate'."""
     @property
     def converged(self) -> bool: ...
@@ -137,23 +186,24 @@ class Correction:
     def check(self) -> Correction:
         """Self if converged; raises ConvergenceError otherwise."""
 
+@final
 class HumanCorrection:
     """The simulated human's optimal push u = B z (see human_correction)."""
 
     @property
-    def u(self) -> F64:
+    def u(self) -> _F64:
         """(dof,) joint torque u = B z."""
     @property
-    def z(self) -> F64:
+    def z(self) -> _F64:
         """(k,) coordinates in the basis; equal to u without one."""
     @property
     def cost(self) -> float:
         """theta^T Phi(xi + deform(u)) + effort ||u||^2."""
     @property
-    def hessian(self) -> F64:
+    def hessian(self) -> _F64:
         """(k, k) Hessian of the cost in z at z."""
     @property
-    def status(self) -> str:
+    def status(self) -> _HumanStatus:
         """'converged', 'max_iterations' or 'failed'."""
     @property
     def converged(self) -> bool: ...
@@ -164,13 +214,14 @@ class HumanCorrection:
     def check(self) -> HumanCorrection:
         """Self if converged; raises ConvergenceError otherwise."""
 
+@final
 class RelevanceModel:
-    def __init__(
-        self,
+    def __new__(
+        cls,
         relevant: tuple[float, float, float] | None = None,
         irrelevant: tuple[float, float, float] | None = None,
         prior_relevant: float | None = None,
-    ) -> None: ...
+    ) -> RelevanceModel: ...
     @property
     def relevant(self) -> tuple[float, float, float]: ...
     @property
@@ -183,8 +234,8 @@ class RelevanceModel:
 
 def optimal_correction(
     feature_set: FeatureSet,
-    xi_base: ArrayLike,
-    target: ArrayLike,
+    xi_base: _ArrayLike,
+    target: _ArrayLike,
     deformation: Deformation,
     index: int,
     features: Sequence[str] | None = None,
@@ -194,17 +245,17 @@ def optimal_correction(
     gradient_tolerance: float = 1e-12,
     u_norm_max: float | None = None,
     joint_limits: bool = False,
-    initial: ArrayLike | None = None,
+    initial: _ArrayLike | None = None,
 ) -> Correction: ...
 def explain_push(
     feature_set: FeatureSet,
-    xi_r: ArrayLike,
-    u_h: ArrayLike,
+    xi_r: _ArrayLike,
+    u_h: _ArrayLike,
     deformation: Deformation,
     index: int,
     *,
     feature_tolerance: float = 1e-3,
-) -> tuple[Correction, list[str], F64, F64]:
+) -> tuple[Correction, list[str], _F64, _F64]:
     """u_H* as Algorithm 1 detects it: the features the push changed by more than
     feature_tolerance are the constraints; a solve from 0 that fails or ends longer than
     ||u_h|| is repeated from u_h. Returns (Correction, names of the features solved for --
@@ -212,47 +263,48 @@ def explain_push(
 
 def human_correction(
     feature_set: FeatureSet,
-    theta: ArrayLike,
-    xi: ArrayLike,
+    theta: _ArrayLike,
+    xi: _ArrayLike,
     deformation: Deformation,
     index: int,
     *,
     effort: float = 1.0,
-    basis: ArrayLike | None = None,
+    basis: _ArrayLike | None = None,
     max_iterations: int = 100,
     tolerance: float = 1e-9,
 ) -> HumanCorrection:
     """argmin_z theta^T Phi(xi + deform(B z, index)) + effort ||B z||^2 (B = basis or I)."""
 
 def confidence_detail(
-    u_h: ArrayLike,
-    u_star: ArrayLike,
+    u_h: _ArrayLike,
+    u_star: _ArrayLike,
     lam: float = 1.0,
     k: float | None = None,
     beta_max: float = 1e6,
-) -> tuple[float, str]: ...
+) -> tuple[float, _ConfidenceKind]: ...
 def update_weights(
-    theta: ArrayLike,
-    phi_h: ArrayLike,
-    phi_r: ArrayLike,
+    theta: _ArrayLike,
+    phi_h: _ArrayLike,
+    phi_r: _ArrayLike,
     *,
-    alpha: float | ArrayLike | None = None,
+    alpha: float | _ArrayLike | None = None,
     beta: float | None = None,
     model: RelevanceModel | None = None,
     theta_min: float = 0.0,
-    theta_max: float = ...,
+    theta_max: float = ...,  # default: inf (no upper bound)
     likelihood_ratio: float | None = None,
-) -> tuple[F64, float]: ...
+) -> tuple[_F64, float]: ...
 def chi2_pdf(x: float, df: float, loc: float = 0.0, scale: float = 1.0) -> float: ...
 
+@final
 class Plan:
     """Result of :func:`plan`; only status 'converged' is a (local) optimum."""
 
     @property
-    def xi(self) -> F64:
+    def xi(self) -> _F64:
         """(T, dof) waypoints from start to goal."""
     @property
-    def status(self) -> str:
+    def status(self) -> _PlanStatus:
         """'converged', 'max_iterations', 'stalled' or 'failed'."""
     @property
     def converged(self) -> bool: ...
@@ -269,11 +321,11 @@ class Plan:
 
 def plan(
     feature_set: FeatureSet,
-    theta: ArrayLike,
-    start: ArrayLike,
-    goal: ArrayLike,
+    theta: _ArrayLike,
+    start: _ArrayLike,
+    goal: _ArrayLike,
     n_waypoints: int,
-    seed: ArrayLike | None = None,
+    seed: _ArrayLike | None = None,
     *,
     smoothness: float = 1.0,
     max_iterations: int = 100,
@@ -285,17 +337,18 @@ def plan(
     endpoints fixed, within joint limits."""
 
 def trajectory_cost(
-    feature_set: FeatureSet, theta: ArrayLike, xi: ArrayLike, smoothness: float = 1.0
+    feature_set: FeatureSet, theta: _ArrayLike, xi: _ArrayLike, smoothness: float = 1.0
 ) -> tuple[float, float, float]:
     """(total, feature, smoothness) cost of xi (T, dof)."""
 
 # ---------------------------------------------------------------- Algorithm 2: diagnosis
 
-def shift_trajectory(robot: Robot, xi: ArrayLike, delta: ArrayLike) -> tuple[F64, list[int]]:
+def shift_trajectory(robot: Robot, xi: _ArrayLike, delta: _ArrayLike) -> tuple[_F64, list[int]]:
     """xi + delta: each end-effector position moved by delta (3,), orientation kept (IK,
     within joint limits). Returns (xi_shifted (T, dof), unreachable waypoint indices); an
     unreachable waypoint holds a best-effort configuration that misses its pose."""
 
+@final
 class FeatureDiagnosis:
     """One feature's diagnosis: values where the trajectories are and shifted by delta,
     u*_Delta (eq. 13) and beta_Delta (eq. 12)."""
@@ -325,12 +378,13 @@ class FeatureDiagnosis:
     def beta_kind(self) -> str:
         """'finite', 'capped', 'excess', or 'unsolved (<status>)'."""
 
+@final
 class Diagnosis:
     """Result of :func:`diagnose`. When `reachable` is False the shifted values come from
     best-effort waypoints listed in unreachable_r / unreachable_h."""
 
     @property
-    def delta(self) -> F64: ...
+    def delta(self) -> _F64: ...
     @property
     def features(self) -> list[FeatureDiagnosis]: ...
     @property
@@ -344,17 +398,17 @@ class Diagnosis:
     @property
     def max_position_error(self) -> float: ...
     @property
-    def xi_r_shifted(self) -> F64: ...
+    def xi_r_shifted(self) -> _F64: ...
     @property
-    def xi_h_shifted(self) -> F64: ...
+    def xi_h_shifted(self) -> _F64: ...
 
 def diagnose(
     feature_set: FeatureSet,
-    xi_r: ArrayLike,
-    u_h: ArrayLike,
+    xi_r: _ArrayLike,
+    u_h: _ArrayLike,
     deformation: Deformation,
     index: int,
-    delta: ArrayLike,
+    delta: _ArrayLike,
     *,
     lam: float = 1.0,
     k: float | None = None,
@@ -364,7 +418,7 @@ def diagnose(
     Phi_i(xi_R + delta + deform(u)) = Phi_i(xi_H + delta), and beta_Delta."""
 
 def realign(
-    feature_set: FeatureSet, features: Sequence[str], object: str, new_position: ArrayLike
+    feature_set: FeatureSet, features: Sequence[str], object: str, new_position: _ArrayLike
 ) -> FeatureSet:
     """A new FeatureSet where each named feature is wrapped as itself evaluated with the
     end effector displaced by Delta = o_train(object) - new_position (eq. 14); objects and
@@ -374,7 +428,7 @@ def realign(
 
 def train_feature(
     name: str,
-    traces: Sequence[ArrayLike],
+    traces: Sequence[_ArrayLike],
     *,
     hidden: Sequence[int] = (64, 64),
     epochs: int = 100,
@@ -383,17 +437,19 @@ def train_feature(
     batch_size: int = 32,
     seed: int = 0,
     equal_ends: bool = True,
-    inputs: Sequence[str] | None = None,
+    inputs: Sequence[_StatePart] | None = None,
     progress: Callable[[int, float], object] | None = None,
 ) -> tuple[Feature, dict[str, Any]]:
     """Learn a feature from traces (list of (L_i, D) raw states, each from HIGH to LOW
     feature value). Returns (learned Feature normalised to [0, 1] over the training states,
-    {"losses": (epochs,) F64, "pairs": int, "epochs": int}). inputs: the parts of the task
+    {"losses": (epochs,) _F64, "pairs": int, "epochs": int}). inputs: the parts of the task
     state read, of "position", "rotation", "objects" (None: all); unread parts and
     coordinates constant over the traces get zero weights. progress(epoch, loss) is
     called after every epoch (epoch from 1)."""
 
-def raw_states(robot: Robot, qs: ArrayLike, objects: dict[str, ArrayLike] | None = None) -> F64:
+def raw_states(
+    robot: Robot, qs: _ArrayLike, objects: Mapping[str, _ArrayLike] | None = None
+) -> _F64:
     """(N, D) task states [p_ee, R_ee row-major, objects in dict order] of qs (N, dof)."""
 
 # ---------------------------------------------------------------- batches (rayon, GIL released)
@@ -404,10 +460,10 @@ def raw_states(robot: Robot, qs: ArrayLike, objects: dict[str, ArrayLike] | None
 
 def batch_optimal_correction(
     feature_set: FeatureSet,
-    xi_bases: ArrayLike,
-    targets: ArrayLike,
+    xi_bases: _ArrayLike,
+    targets: _ArrayLike,
     deformation: Deformation,
-    indices: ArrayLike,
+    indices: _ArrayLike,
     features: Sequence[str] | None = None,
     *,
     threads: int | None = None,
@@ -418,26 +474,26 @@ def batch_optimal_correction(
 
 def batch_detect(
     feature_set: FeatureSet,
-    xi_r: ArrayLike,
-    u_h: ArrayLike,
-    indices: ArrayLike,
+    xi_r: _ArrayLike,
+    u_h: _ArrayLike,
+    indices: _ArrayLike,
     deformation: Deformation,
     *,
     lam: float = 1.0,
     k: float | None = None,
     feature_tolerance: float = 1e-3,
     threads: int | None = None,
-) -> tuple[F64, F64, list[str]]:
+) -> tuple[_F64, _F64, list[str]]:
     """Per push (xi_r (N, T, dof), u_h (N, dof), indices (N,)): u* by explain_push and
     beta-hat, as Learner.detect does it. Returns (betas (N,), u_star_norms (N,), u*
     statuses); beta is 0.0 where u* did not converge."""
 
 def batch_diagnose(
     feature_set: FeatureSet,
-    xi_r: ArrayLike,
-    u_h: ArrayLike,
-    indices: ArrayLike,
-    deltas: ArrayLike,
+    xi_r: _ArrayLike,
+    u_h: _ArrayLike,
+    indices: _ArrayLike,
+    deltas: _ArrayLike,
     deformation: Deformation,
     *,
     lam: float = 1.0,
