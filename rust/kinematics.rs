@@ -527,6 +527,15 @@ impl Robot {
         check_finite("target", target.as_slice())?;
         if let Some(r) = orientation {
             check_finite("orientation", r.matrix().as_slice())?;
+            // A Rotation3 built unchecked may hold any matrix; its quaternion
+            // would silently be some other rotation.
+            let m = r.matrix();
+            if (m.transpose() * m - nalgebra::Matrix3::identity()).norm() > 1e-6 || m.determinant() < 0.0 {
+                return Err(Error::Value {
+                    arg: "orientation",
+                    problem: "not a rotation matrix (orthonormal, determinant +1)".into(),
+                });
+            }
         }
         validate_options(opts)?;
 
@@ -1869,5 +1878,29 @@ mod tests {
         );
         let robot = Robot::from_urdf_str(&continuous, "b").unwrap();
         assert_eq!(robot.joint_limits(), &[(f64::NEG_INFINITY, f64::INFINITY)]);
+    }
+
+    #[test]
+    fn an_orientation_that_is_not_a_rotation_is_refused() {
+        let robot = Robot::from_urdf_str(PLANAR, "tip").unwrap();
+        let target = Vector3::new(0.5, 0.5, 0.0);
+        for m in [
+            nalgebra::Matrix3::from_diagonal(&Vector3::new(2.0, 1.0, 1.0)),
+            nalgebra::Matrix3::from_diagonal(&Vector3::new(-1.0, 1.0, 1.0)),
+            nalgebra::Matrix3::from_element(f64::NAN),
+        ] {
+            let r = Rotation3::from_matrix_unchecked(m);
+            let got = robot.ik(&target, Some(&r), &[0.1, 0.2], &IkOptions::default());
+            assert!(
+                matches!(
+                    got,
+                    Err(Error::Value {
+                        arg: "orientation",
+                        ..
+                    }) | Err(Error::NonFinite { .. })
+                ),
+                "{got:?}"
+            );
+        }
     }
 }

@@ -109,3 +109,57 @@ def test_bad_input_is_refused(world):
         explained_shares(fs, xi, np.full(7, np.nan), deform, 6)
     with pytest.raises(cg.errors.ShapeError, match="basis"):
         explained_shares(fs, xi, np.ones(7), deform, 6, np.ones((6, 3)))
+
+
+def test_joint_share_closed_form_and_optimality():
+    """joint_share against closed forms and the KKT conditions of its
+    non-negative least squares, on random problems in 3 and 7 dimensions."""
+    from corrigible.explain import joint_share
+
+    rng = np.random.default_rng(0)
+    for k in (3, 7):
+        for _ in range(50):
+            g = rng.normal(size=(int(rng.integers(1, 6)), k))
+            # A push along a non-negative combination is fully explained.
+            c = rng.uniform(0.1, 2.0, size=len(g)) * (rng.random(len(g)) < 0.7)
+            if len(g) <= k and c.any():
+                share, parts = joint_share(g, -(c @ g))
+                assert share == pytest.approx(1.0, abs=1e-9)
+                assert parts.sum() == pytest.approx(share, abs=1e-9)
+            # Any push: the residual is optimal (KKT of min ||y + G^T c||, c >= 0).
+            y = rng.normal(size=k)
+            share, parts = joint_share(g, y)
+            assert 0.0 <= share <= 1.0 + 1e-12
+            assert parts.sum() == pytest.approx(share, abs=1e-9)
+            coef = np.where(np.abs(g @ y) > 0, parts * (y @ y) / -(g @ y), 0.0)
+            r = y + coef @ g
+            grad = g @ r  # d/dc of ||r||^2 / 2
+            assert np.all(coef >= 0)
+            assert np.all(grad >= -1e-9)  # no coefficient wants to grow
+            assert np.all(np.abs(grad[coef > 1e-12]) < 1e-9)  # active ones are stationary
+    # A push opposite to every gradient's descent is not explained at all.
+    g = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    assert joint_share(g, np.array([1.0, 1.0, 0.0]))[0] == 0.0
+    # Each of two features explains half of a push along their sum.
+    share, parts = joint_share(g, np.array([-1.0, -1.0, 0.0]))
+    assert share == pytest.approx(1.0) and parts == pytest.approx([0.5, 0.5])
+    with pytest.raises(ValueError):
+        joint_share(np.ones((13, 3)), np.ones(3))
+
+
+def test_a_human_weighing_two_features_is_explained_jointly(world):
+    """Assumption 1 off: a rational human who weighs both features pushes along
+    a combination of their descents, so neither alone explains it but the two
+    together do, at any effort."""
+    from corrigible.explain import joint_share
+
+    fs, xi, deform = world
+    for effort in (1e-3, 1e-1):
+        human = SimulatedHuman(fs, [2.0, 3.0], effort=effort)
+        push = human.correct(xi, deform, index=6)
+        b = push_basis(fs.robot, xi[6], "force")
+        s = explained_shares(fs, xi, push.u, deform, 6, b)
+        share, parts = joint_share(s.gradients, s.y)
+        assert share > 1 - 1e-6
+        assert np.all(parts > 0)
+        assert max(f.share for f in s.features) < share - 1e-3

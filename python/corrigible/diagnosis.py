@@ -37,6 +37,14 @@ moved, the weight is the same and the steeper explanation wins). Then:
 When another hypothesis is within the tie, the verdict says ``ambiguous``: the
 robot acts on the winner and reports that it could ask.
 
+When no single feature of the robot's explains the push (a human who weighs
+several features at once: the paper's Assumption 1 off), every hypothesis is
+scored again together with the robot's other touched features as they are, by
+the share a non-negative combination of their descents explains
+(:func:`corrigible.explain.joint_share`), and the same rules pick the verdict
+(``Verdict.joint``). Dev split, full preset: 82.1 -> 82.9 % right, no family
+worse; as-is features named by the one that explains most.
+
 Nothing here depends on the push's size, on the human's effort lambda or on the
 units of u: shares are cosines, activities are feature values in [0, 1], and
 strengths are only compared with each other within one push.
@@ -155,6 +163,8 @@ class Hypothesis:
     explains: bool
     #: The robot's weight of the feature (1 when not given; 0 for a missing one).
     weight: float = 1.0
+    #: The feature's gradient with respect to the push, in the push basis.
+    gradient: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def strength(self) -> float:
@@ -197,6 +207,9 @@ class Verdict:
     #: The winner and the different hypotheses within the tie of it, winner
     #: first: what the robot would ask the human to choose between.
     near: list = field(default_factory=list)
+    #: True when no single feature explains the push and the verdict rests on
+    #: several at once (shares of :func:`corrigible.explain.joint_share`).
+    joint: bool = False
 
     @property
     def share(self) -> float:
@@ -340,12 +353,56 @@ def judge(
     for fs, meta in hypothesis_sets(feature_set, candidates, objects_now):
         shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
         hyps += _hypotheses(meta, shares, model, weights)
-    return _verdict(hyps, model, shares)
+    v = _verdict(hyps, model, shares)
+    if v.best is None:
+        # No single feature explains the push: a human who weighs several at
+        # once (the paper's Assumption 1 off) pushes along a combination.
+        joint = _joint_hypotheses(hyps, model, shares.y)
+        if joint:
+            jv = _verdict(joint, model, shares)
+            if jv.best is not None or jv.suggested is not None:
+                jv.hypotheses = hyps + joint
+                jv.joint = True
+                return jv
+    return v
+
+
+def _joint_hypotheses(hyps: list, model: ShareModel, y) -> list:
+    """The hypotheses again, each scored together with the robot's other
+    touched features as they are (:func:`corrigible.explain.joint_share`): the
+    robot's features as they are (named by the one explaining most), each
+    feature following a moved or new object instead of itself, and each
+    missing feature of a known kind added."""
+    from dataclasses import replace
+
+    from .explain import joint_share
+
+    as_is = [
+        h for h in hyps if h.kind == "as-is" and model.touched(h.score) and h.gradient is not None
+    ]
+    if y is None or not as_is or len(as_is) > 11:
+        return []
+
+    def scored(h, share, name=None):
+        s = replace(h.score, share=share, cosine=float(np.sqrt(max(share, 0.0))))
+        out = replace(h, score=s, explains=model.explains(s))
+        return out if name is None else replace(out, feature=name)
+
+    share, parts = joint_share(np.array([h.gradient for h in as_is]), y)
+    main = as_is[int(np.argmax(parts))]
+    out = [scored(main, share)]
+    for h in hyps:
+        if h.kind == "as-is" or h.gradient is None or not model.touched(h.score):
+            continue
+        others = [a.gradient for a in as_is if h.kind == "missing" or a.feature != h.feature]
+        share, _ = joint_share(np.array([*others, h.gradient]), y)
+        out.append(scored(h, share))
+    return out
 
 
 def _hypotheses(meta, shares, model, weights: dict) -> list:
-    hyps = []
-    for (name, kind, c), s in zip(meta, shares.features):
+    hyps: list = []
+    for i, ((name, kind, c), s) in enumerate(zip(meta, shares.features)):
         hyps.append(
             Hypothesis(
                 feature=name,
@@ -356,6 +413,7 @@ def _hypotheses(meta, shares, model, weights: dict) -> list:
                 score=s,
                 explains=model.explains(s),
                 weight=float(weights.get(name, 0.0)),
+                gradient=None if shares.gradients is None else shares.gradients[i],
             )
         )
     return hyps

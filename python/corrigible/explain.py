@@ -84,6 +84,10 @@ class PushShares:
     push_norm: float  # ||u_H||
     in_span: float  # share of ||u_H||^2 inside the basis (1 for exact human pushes)
     k: int  # the basis' rank: the dimension of what the human can push
+    #: (M, k) each feature's gradient with respect to the push, and the push
+    #: itself (k,), in the basis: what joint explanations are computed from.
+    gradients: np.ndarray | None = None
+    y: np.ndarray | None = None
 
     def by_name(self) -> dict[str, FeatureShare]:
         return {f.name: f for f in self.features}
@@ -148,4 +152,42 @@ def explained_shares(
         push_norm=float(np.sqrt(u2)),
         in_span=y2 / u2 if u2 > 0.0 else 0.0,
         k=int(b.shape[1]),
+        gradients=g,
+        y=y,
     )
+
+
+def joint_share(gradients: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
+    """The share of the push y explained by several features at once, and each
+    one's part of it: 1 - min over c >= 0 of ||y + sum_i c_i g_i||^2 / ||y||^2
+    (a human who weighs them theta_i pushes y = -sum_i theta_i g_i / (2
+    lambda), which has joint share 1 at any effort). Parts sum to the share.
+
+    Exact: the optimum is the least-squares fit on some set of at most k
+    gradients with positive coefficients, and every such set is tried (the
+    robot has a handful of features; more than 12 are refused)."""
+    from itertools import combinations
+
+    g = np.asarray(gradients, dtype=float)
+    y = np.asarray(y, dtype=float)
+    m = g.shape[0]
+    if m > 12:
+        raise ValueError(f"joint_share: at most 12 features, got {m}")
+    y2 = float(y @ y)
+    best_res, best_c = y2, np.zeros(m)
+    if y2 <= 0.0:
+        return 0.0, best_c
+    for size in range(1, min(m, g.shape[1]) + 1):
+        for subset in combinations(range(m), size):
+            a = -g[list(subset)].T  # (k, size): y ~ a c
+            c, *_ = np.linalg.lstsq(a, y, rcond=None)
+            if np.any(c <= 0.0):
+                continue
+            r = y - a @ c
+            res = float(r @ r)
+            if res < best_res:
+                best_res = res
+                best_c = np.zeros(m)
+                best_c[list(subset)] = c
+    parts = best_c * -(g @ y) / y2
+    return 1.0 - best_res / y2, parts
