@@ -9,7 +9,7 @@ use nalgebra::DMatrix;
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -68,19 +68,29 @@ pub(crate) fn interruptible<T: Send>(
     work: impl FnOnce() -> crate::error::Result<T> + Send,
 ) -> PyResult<T> {
     let flag = interrupt::StopFlag::default();
+    // Set by the worker before it wakes the watcher: `is_finished` turns true
+    // only after the thread has returned, so waiting on it alone would miss
+    // the wake-up and sleep a whole poll period on every call.
+    let done = AtomicBool::new(false);
     std::thread::scope(|scope| {
         let watcher = std::thread::current();
         let worker = {
             let flag = Arc::clone(&flag);
+            let done = &done;
             scope.spawn(move || {
                 let out = interrupt::with_flag(Some(flag), work);
+                done.store(true, Ordering::Release);
                 watcher.unpark();
                 out
             })
         };
         loop {
+            let finished = || done.load(Ordering::Acquire) || worker.is_finished();
+            if finished() {
+                break;
+            }
             py.detach(|| std::thread::park_timeout(SIGNAL_POLL));
-            if worker.is_finished() {
+            if finished() {
                 break;
             }
             if let Err(signal) = py.check_signals() {
