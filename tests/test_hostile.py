@@ -169,6 +169,12 @@ CASES = [
     # Values that overflow or say nothing.
     ("complex trajectory", "FS.phi(XI + 5j)", "TypeError", "complex"),
     (
+        "orientation that is not a rotation",
+        "R.ik([0.4, 0.0, 0.3], HOME, orientation=np.diag([2.0, 1.0, 1.0]))",
+        "ParameterError",
+        "not a rotation",
+    ),
+    (
         "theta of 1e308",
         "corrigible.trajectory_cost(FS, [1e308, 1.0], XI)",
         "ParameterError",

@@ -333,13 +333,10 @@ def _run_isolated(code: str, timeout: float = 60) -> subprocess.CompletedProcess
     )
 
 
-def test_a_huge_deformation_in_a_file_is_refused_before_it_is_built(learner, tmp_path):
-    # Sizes whose product wraps past 2**64 overflowed a buffer in the core.
-    doc = json.loads(_saved(learner, tmp_path).read_text())
-    doc["payload"]["deformation"].update(n_waypoints=2**63 - 2, window=2**63 - 4)
-    path = tmp_path / "huge.json"
-    path.write_text(json.dumps(_resign(doc)))
-    r = _run_isolated(
+def _load_isolated(path, timeout: float = 60) -> subprocess.CompletedProcess:
+    """persist.load(path) in a fresh interpreter; prints "refused: <message>"
+    for a ParameterError."""
+    return _run_isolated(
         f"""
         from corrigible.persist import load
         from corrigible.errors import ParameterError
@@ -347,8 +344,18 @@ def test_a_huge_deformation_in_a_file_is_refused_before_it_is_built(learner, tmp
             load({str(path)!r})
         except ParameterError as e:
             print("refused:", e)
-        """
+        """,
+        timeout=timeout,
     )
+
+
+def test_a_huge_deformation_in_a_file_is_refused_before_it_is_built(learner, tmp_path):
+    # Sizes whose product wraps past 2**64 overflowed a buffer in the core.
+    doc = json.loads(_saved(learner, tmp_path).read_text())
+    doc["payload"]["deformation"].update(n_waypoints=2**63 - 2, window=2**63 - 4)
+    path = tmp_path / "huge.json"
+    path.write_text(json.dumps(_resign(doc)))
+    r = _load_isolated(path)
     assert r.returncode == 0, r.stderr
     assert "refused:" in r.stdout and "n_waypoints" in r.stdout
 
@@ -392,17 +399,7 @@ def test_a_file_too_large_is_refused_unread(tmp_path):
 def test_load_does_not_block_on_a_fifo(tmp_path):
     fifo = tmp_path / "learner.json"
     os.mkfifo(fifo)
-    r = _run_isolated(
-        f"""
-        from corrigible.persist import load
-        from corrigible.errors import ParameterError
-        try:
-            load({str(fifo)!r})
-        except ParameterError as e:
-            print("refused:", e)
-        """,
-        timeout=30,
-    )
+    r = _load_isolated(fifo, timeout=30)
     assert "refused:" in r.stdout and "not a regular file" in r.stdout, r.stderr
 
 

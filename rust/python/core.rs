@@ -152,16 +152,10 @@ impl PyRobot {
                         format!("orientation: expected shape (3, 3), got {shape:?}"),
                     ));
                 }
-                let m = nalgebra::Matrix3::from_row_slice(&v);
-                if (m.transpose() * m - nalgebra::Matrix3::identity()).norm() > 1e-6 || m.determinant() < 0.0
-                {
-                    return Err(error_class(
-                        py,
-                        "ParameterError",
-                        "orientation: not a rotation matrix".into(),
-                    ));
-                }
-                Some(Rotation3::from_matrix_unchecked(m))
+                // Robot::ik refuses a matrix that is not a rotation.
+                Some(Rotation3::from_matrix_unchecked(
+                    nalgebra::Matrix3::from_row_slice(&v),
+                ))
             }
         };
         let mut opts = IkOptions::default();
