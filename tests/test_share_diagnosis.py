@@ -70,15 +70,9 @@ def _rational_a1_seeds(family, k=2):
         "aligned",
         "moved",
         "new_object",
-        pytest.param(
-            "missing",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known limit: in missing dev seed 8 a robot feature (obj1) explains "
-                "the pushes of 5-12 Nm while the larger and smaller pushes of the same human "
-                "are 'missing' (see README, known limits)",
-            ),
-        ),
+        "missing",
+        "multi_object",
+        "unknown_identity",
     ],
 )
 def test_generated_verdicts_do_not_depend_on_the_push_size(family):
@@ -205,7 +199,7 @@ def test_share_model_refuses_bad_constants():
     for bad in (
         {"threshold": 1.5},
         {"width": 0.0},
-        {"min_activity": -1},
+        {"min_relative_activity": -1},
         {"tie_ratio": float("nan")},
         {"tie_ratio": 0.5},
     ):
@@ -302,4 +296,73 @@ def test_an_ambiguous_verdict_can_ask_the_human_and_the_answer_is_recorded():
     # The human names the true explanation: the gap, following its moved end.
     label = spec.label
     assert out.info["answer"] == f"{label['feature']}@{label['object']}"
-    assert out.decision == "misaligned" and out.realigned == [label["feature"]]
+    assert out.decision == "misaligned" and out.realigned[0] == label["feature"]
+    # The moved end's own proximity reads it too, so it follows as well.
+    assert sorted(out.realigned) == sorted([label["feature"], label["object"]])
+
+
+def test_templates_leave_out_what_the_robot_already_has(panda):
+    """A missing proximity at the place of one of the robot's own (or where a
+    candidate object would take it) is the robot's feature at another width,
+    not a missing one; the rest is tried at every width."""
+    from corrigible.diagnosis import TEMPLATE_WIDTHS, Candidate, covered, templates
+
+    fs = cg.FeatureSet(
+        panda,
+        [cg.features.Proximity("laptop", "laptop", 0.15), cg.features.Height("h", 0.0, 0.5)],
+        {"laptop": [0.5, 0.0, 0.1]},
+    )
+    now = {"laptop": [0.5, 0.0, 0.1], "phone": [0.3, 0.3, 0.1], "cup": [0.2, -0.4, 0.1]}
+    labels = [label for label, _ in templates(now, covered=covered(fs, []))]
+    assert "height" not in labels and "proximity to laptop" not in labels
+    for label in ("planar proximity to laptop", "proximity to phone", "planar proximity to cup"):
+        assert labels.count(label) == len(TEMPLATE_WIDTHS)
+    # The laptop feature would follow the phone as a copy: the phone is covered too.
+    phone = Candidate(
+        "phone", "new", "laptop", np.subtract(now["laptop"], now["phone"]), now["phone"]
+    )
+    labels = [label for label, _ in templates(now, covered=covered(fs, [phone]))]
+    assert "proximity to phone" not in labels and "proximity to cup" in labels
+    # Without the robot's features, everything is a template.
+    assert len(templates(now)) == 1 + 2 * len(now) * len(TEMPLATE_WIDTHS)
+
+
+def test_a_moved_object_realigns_every_feature_that_reads_it(panda, endpoints):
+    """The vase moved onto the path; the push is about the vase's proximity.
+    The gap between laptop and vase reads the vase too, so it follows as well
+    (only its vase end), and equals the true gap feature on the path."""
+    laptop, vase_train, vase_now = [0.60, -0.30, 0.1], [0.2, -0.5, 0.1], [0.48, 0.10, 0.26]
+    prox = cg.features.Proximity("vase", "vase", 0.12)
+    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
+    fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_train})
+    learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
+    xi = np.linspace(*endpoints, 20)
+    true_fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_now})
+    human = cg.SimulatedHuman(true_fs, [3.0, 0.0], effort=0.01)
+    push = human.correct(xi, learner.deformation, index=8)
+    out = Diagnoser({"laptop": laptop, "vase": vase_now})(learner, xi, push.u, 8)
+    assert out.decision == "misaligned" and out.verdict.best.feature == "vase"
+    assert sorted(out.realigned) == ["gap", "vase"]
+    assert np.allclose(out.feature_set.waypoint_values(xi), true_fs.waypoint_values(xi), atol=1e-9)
+
+
+def test_relative_activity_is_the_value_near_the_push_over_the_largest(panda, endpoints):
+    """A feature small all along the path is touched where it is largest; one
+    whose core the path passes elsewhere is not touched by a push far from it."""
+    from corrigible.explain import explained_shares
+
+    xi = np.linspace(*endpoints, 20)
+    ee = np.array([panda.fk(q) for q in xi])
+    far = ee[2] + [0.0, 0.0, 0.5]  # far above the start: small everywhere, largest there
+    near_end = ee[-1]  # the path's end passes through this one's core
+    fs = cg.FeatureSet(
+        panda,
+        [cg.features.Proximity("far", "far", 0.1), cg.features.Proximity("end", "end", 0.05)],
+        {"far": far, "end": near_end},
+    )
+    u = np.array([0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    s = explained_shares(fs, xi, u, cg.Deformation(20, 0.05, window=3), 2).by_name()
+    assert s["far"].activity < 1e-3 and s["far"].relative_activity > 0.9
+    assert s["end"].scale > 0.99 and s["end"].relative_activity < 1e-3
+    m = ShareModel()
+    assert m.touched(s["far"]) and not m.touched(s["end"])

@@ -262,14 +262,18 @@ def _evaluate(args: argparse.Namespace) -> int:
         _count(args.workers, "--workers", 1, MAX_WORKERS)
     _writable_folder(args.out)
     model = None
-    if args.threshold is not None or args.min_activity is not None or args.share_model:
+    if args.threshold is not None or args.min_relative_activity is not None or args.share_model:
         from .diagnosis import ShareModel
 
         base = _share_model(args) or ShareModel()
         model = {
             **base.to_json(),
             **({"threshold": args.threshold} if args.threshold is not None else {}),
-            **({"min_activity": args.min_activity} if args.min_activity is not None else {}),
+            **(
+                {"min_relative_activity": args.min_relative_activity}
+                if args.min_relative_activity is not None
+                else {}
+            ),
         }
     try:
         summary = run_sweep(
@@ -436,8 +440,14 @@ def main(argv: list[str] | None = None) -> int:
         help="the robot's features: frozen analytic copies at the training positions "
         "(default) or learned from traces in the training layout (FERL; slower)",
     )
-    ev.add_argument("--threshold", type=float, help="the ShareModel threshold (default 0.8)")
-    ev.add_argument("--min-activity", type=float, help="the ShareModel activity floor")
+    ev.add_argument(
+        "--threshold", type=float, help="the ShareModel threshold (default: ShareModel.threshold)"
+    )
+    ev.add_argument(
+        "--min-relative-activity",
+        type=float,
+        help="the ShareModel floor of a touched feature (its value near the push over its largest)",
+    )
     ev.add_argument("--share-model", metavar="FILE", help="from `corrigible calibrate --share`")
     ev.add_argument("--json", action="store_true", help="print the summary as JSON")
     ev.add_argument("--quiet", action="store_true", help="no progress output")

@@ -12,11 +12,15 @@ Hypotheses, scored with the same measure (:mod:`corrigible.explain`):
 * ``new``: feature i applies to a new object j as it did to training object
   j' (a behaviour-invariant copy, shifted by o_j' - o_j);
 * ``missing``: none of them does, or a feature the robot lacks but knows the
-  kind of (the proximity to an object it sees, the height: :func:`templates`)
-  explains the push better than its features as they are.
+  kind of (the proximity to an object it sees, at a few widths, or the height:
+  :func:`templates`) explains the push better than its features as they are.
+  A template at the place of one of the robot's own features of that kind
+  (where it is, or where a candidate would take it) is that feature at
+  another width, not a missing one, and does not compete.
 
 A hypothesis *explains* the push when its feature is touched by the push
-(activity >= ``min_activity``) and the push lies along its descent direction
+(its value near the push is at least ``min_relative_activity`` of its largest
+along the trajectory) and the push lies along its descent direction
 (share >= the :class:`ShareModel` threshold). The explaining hypothesis with
 the largest share wins (a rational push about the feature has share 1). Shares
 whose unexplained parts (1 - share) are within ``tie_ratio`` of each other are
@@ -76,14 +80,17 @@ class ShareModel:
     ``corrigible calibrate --share`` fits both from labelled simulated pushes.
     """
 
-    #: Chosen on the dev seeds of `corrigible evaluate` (0.7-0.95 tried; see the
-    #: README): a lower one lets other features' gradients explain pushes by
-    #: chance, a higher one rejects noisy humans' pushes.
-    threshold: float = 0.9
+    #: Chosen on the dev seeds of `corrigible evaluate` (full preset, first
+    #: pushes re-judged offline: 0.7-0.95 tried, 0.7-0.85 a plateau within 0.7
+    #: points, 0.9 1.4 points lower): a lower one lets other features'
+    #: gradients explain pushes by chance, a higher one rejects noisy humans'.
+    threshold: float = 0.8
     width: float = 0.02
-    #: A feature whose largest value on the moved waypoints is below this is
-    #: untouched by the push (features are in [0, 1]); dev: 0, 1e-3, 3e-3, 1e-2 tried.
-    min_activity: float = 1e-3
+    #: A feature whose largest value on the moved waypoints is below this share
+    #: of its largest along the trajectory is untouched by the push
+    #: (FeatureShare.relative_activity). Dev split (offline re-judging of the
+    #: full preset's first pushes): 1e-3 to 5e-2 tried, 0.01-0.03 a plateau.
+    min_relative_activity: float = 0.01
     #: Explanations whose unexplained part (1 - share) is within this factor of
     #: the best's are told apart by strength, and the verdict is ambiguous when
     #: they are different hypotheses. A ratio, not a difference: a rational
@@ -93,7 +100,7 @@ class ShareModel:
     tie_ratio: float = 2.0
 
     def __post_init__(self):
-        for name in ("threshold", "width", "min_activity", "tie_ratio"):
+        for name in ("threshold", "width", "min_relative_activity", "tie_ratio"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ParameterError(f"{name}: must be a finite number, got {v!r}")
@@ -101,8 +108,10 @@ class ShareModel:
             raise ParameterError(f"threshold: must be in (0, 1), got {self.threshold}")
         if self.width <= 0.0:
             raise ParameterError(f"width: must be > 0, got {self.width}")
-        if not 0.0 <= self.min_activity < 1.0:
-            raise ParameterError(f"min_activity: must be in [0, 1), got {self.min_activity}")
+        if not 0.0 <= self.min_relative_activity < 1.0:
+            raise ParameterError(
+                f"min_relative_activity: must be in [0, 1), got {self.min_relative_activity}"
+            )
         if self.tie_ratio < 1.0:
             raise ParameterError(f"tie_ratio: must be >= 1, got {self.tie_ratio}")
 
@@ -120,7 +129,14 @@ class ShareModel:
         return float(1.0 / (1.0 + math.exp(-max(min(z, 700.0), -700.0))))
 
     def touched(self, f: FeatureShare) -> bool:
-        return f.activity >= self.min_activity and f.sensitivity > 0.0
+        """The push changes the feature where it matters along the trajectory
+        (module doc of :mod:`corrigible.explain`); a feature that is 0 near the
+        push, or flat, is untouched whatever its share."""
+        return (
+            f.activity > 0.0
+            and f.sensitivity > 0.0
+            and f.relative_activity >= self.min_relative_activity
+        )
 
     def explains(self, f: FeatureShare) -> bool:
         return self.touched(f) and f.share >= self.threshold
@@ -266,17 +282,68 @@ def _pick(explaining: list[Hypothesis], model: ShareModel):
     return best, runner, runner is not None, [best, *others]
 
 
-def templates(objects_now: dict, table_z: float = 0.0) -> list[tuple[str, Feature]]:
+#: Widths (m) a missing proximity is tried at. The robot knows the kind of
+#: feature, not its width, and over a window of waypoints the descent
+#: direction depends on the width (it weighs the waypoints differently), so
+#: the best share over a log grid spanning table-top distances is the
+#: template's (a profile over the unknown parameter).
+TEMPLATE_WIDTHS = (0.05, 0.1, 0.2, 0.4)
+
+
+def templates(
+    objects_now: dict, table_z: float = 0.0, covered: list | None = None
+) -> list[tuple[str, Feature]]:
     """Features the robot does not have but knows the kind of, as (name,
     Feature reading objects named "now:<object>"): the proximity (in 3-D and in
-    the table plane) to every object it sees, and the height above the table.
-    Only their directions matter to the share (a proximity's gradient points
-    to the object's centre whatever its width), so one wide width serves."""
-    out = [("height", Feature.height("template:height", float(table_z), 1.0))]
-    for name in objects_now:
+    the table plane, at each of :data:`TEMPLATE_WIDTHS`) to every object it
+    sees, and the height above the table. `covered` (from :func:`covered`)
+    lists what the robot's own features already are: a template of the same
+    kind at the same place is the robot's feature at another width, not a
+    missing one, and is left out."""
+    covered = covered or []
+
+    def is_covered(kind, planar, position):
+        for k, pl, pos in covered:
+            if k != kind or pl != planar:
+                continue
+            if pos is None or np.allclose(pos, position, atol=1e-6):
+                return True
+        return False
+
+    out = []
+    if not is_covered("height", None, None):
+        out.append(("height", Feature.height("template:height", float(table_z), 1.0)))
+    for name, pos in objects_now.items():
         for planar in (False, True):
+            if is_covered("proximity", planar, np.asarray(pos, float)):
+                continue
             label = f"{'planar ' if planar else ''}proximity to {name}"
-            out.append((label, Feature.proximity(f"template:{label}", f"now:{name}", 0.3, planar)))
+            for w in TEMPLATE_WIDTHS:
+                out.append(
+                    (label, Feature.proximity(f"template:{label}@{w}", f"now:{name}", w, planar))
+                )
+    return out
+
+
+def covered(feature_set: FeatureSet, candidates: list[Candidate]) -> list:
+    """(kind, planar, position) of every height and proximity feature of the
+    robot, at its object's position as the robot has it and at every position
+    a candidate object would take it to: what :func:`templates` leaves out."""
+    out: list = []
+    for f in feature_set.features:
+        d, delta = f.to_dict(), np.zeros(3)
+        while d.get("kind") == "shifted":
+            delta = delta + np.asarray(d["delta"], float)
+            d = d["inner"]
+        if d["kind"] == "height":
+            out.append(("height", None, None))
+        elif d["kind"] == "proximity" and d["object"] in feature_set.objects:
+            src = d["object"]
+            at = np.asarray(feature_set.objects[src], float) - delta
+            out.append(("proximity", bool(d["planar"]), at))
+            for c in candidates:
+                if c.source == src:
+                    out.append(("proximity", bool(d["planar"]), np.asarray(c.position, float)))
     return out
 
 
@@ -319,7 +386,7 @@ def hypothesis_sets(
                 objects_now_named[c.alias] = np.asarray(c.position, float)
     if objects_now is not None:
         objects_now_named.update({f"now:{k}": np.asarray(v, float) for k, v in objects_now.items()})
-        for label, f in templates(objects_now):
+        for label, f in templates(objects_now, covered=covered(feature_set, candidates)):
             now.append(f)
             now_meta.append((label, "missing", None))
     out = [(FeatureSet(feature_set.robot, own, feature_set.objects), own_meta)]

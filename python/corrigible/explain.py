@@ -22,10 +22,16 @@ linear in u), without a solve that can fail to converge.
 
 Two more numbers per feature keep the share honest:
 
-* ``activity``: the feature's largest value (features are in [0, 1]) over the
-  waypoints the push moved. A push that moves a feature only in its far tail
-  points along the tail's gradient by accident; "untouched" features cannot
-  explain a push however well they are aligned with it.
+* ``activity``: the feature's largest value over the waypoints the push
+  moved, and ``scale``, its largest over the whole trajectory (before and
+  after the push). Their ratio, ``relative_activity``, says whether the push
+  is where the feature matters along this trajectory: a push that moves a
+  feature only in its far tail, while the trajectory passes through the
+  feature's core elsewhere, points along the tail's gradient by accident.
+  Relative, not absolute: a feature that is small all along the trajectory
+  (a narrow gap the path passes far from) is still touched where it is
+  largest. "Untouched" features cannot explain a push however well they are
+  aligned with it.
 * ``sensitivity`` ||g_i||: how much the feature changes per unit of push. Two
   hypotheses about the same feature (as it is, or moved with an object) that
   both point the right way are told apart by it: the human's weight is the
@@ -71,9 +77,17 @@ class FeatureShare:
     sensitivity: float  # ||g||: change of Phi per unit of push (Nm)
     activity: float  # the feature's largest value on the moved waypoints, in [0, 1]
     change: float  # Phi(xi_H) - Phi(xi_R)
+    scale: float = 1.0  # the feature's largest value on any waypoint of xi_R or xi_H
+
+    @property
+    def relative_activity(self) -> float:
+        """activity / scale, in [0, 1] (0 for a feature that is 0 everywhere)."""
+        return self.activity / self.scale if self.scale > 0.0 else 0.0
 
     def to_json(self) -> dict:
-        return {k: float(v) if k != "name" else v for k, v in self.__dict__.items()}
+        out = {k: float(v) if k != "name" else v for k, v in self.__dict__.items()}
+        out["relative_activity"] = self.relative_activity
+        return out
 
 
 @dataclass
@@ -127,10 +141,11 @@ def explained_shares(
     phi_r = np.asarray(feature_set.phi(xi_r))
     phi_h = np.asarray(feature_set.phi(xi_h))
     vals = np.maximum(
-        np.asarray(feature_set.waypoint_values(xi_r))[moved],
-        np.asarray(feature_set.waypoint_values(xi_h))[moved],
+        np.asarray(feature_set.waypoint_values(xi_r)),
+        np.asarray(feature_set.waypoint_values(xi_h)),
     )
-    activity = vals.max(axis=0) if vals.size else np.zeros(len(feature_set))
+    activity = vals[moved].max(axis=0) if moved.any() else np.zeros(len(feature_set))
+    scale = vals.max(axis=0)
     out = []
     for i, name in enumerate(feature_set.names):
         gn2 = float(g[i] @ g[i])
@@ -145,6 +160,7 @@ def explained_shares(
                 sensitivity=float(np.sqrt(gn2)),
                 activity=float(activity[i]),
                 change=float(phi_h[i] - phi_r[i]),
+                scale=float(scale[i]),
             )
         )
     return PushShares(

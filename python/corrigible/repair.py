@@ -457,6 +457,14 @@ def _reads_every_object(feature) -> bool:
     return d["kind"] == "learned"
 
 
+def _reads_object(feature, name: str) -> bool:
+    """An analytic feature (proximity, between) that reads object `name`."""
+    d = feature.to_dict()
+    if d["kind"] == "proximity":
+        return d["object"] == name
+    return d["kind"] == "between" and name in d["objects"]
+
+
 def with_feature(fs, feature, objects: dict | None = None):
     """`fs` with `feature` appended and, if given, objects it did not have."""
     if not objects:
@@ -545,7 +553,9 @@ class Diagnoser:
         from traces; ExactTeacher: the true feature); None leaves it missing.
     identities_known: False when the robot sees positions but not which object
         is which (the paper's object-uncertainty remark): every unexplained
-        position is paired with every training object.
+        position is paired with every training object no longer at its place
+        (moved), and, when more objects appeared than left, with every other
+        one too (a copy).
     appearance: {object name: anything comparable, e.g. (shape, size)}: a new
         object is paired only with training objects that look the same (the
         paper's behaviour-invariant copies), when any does; None: with all.
@@ -610,18 +620,25 @@ class Diagnoser:
                 for src in self._lookalikes(name, trained):
                     out.append(Candidate(name, "new", src, trained[src] - pos, pos))
             return out
-        for pos in self.objects_now.values():
-            if any(np.allclose(pos, t, atol=1e-6) for t in trained.values()):
-                continue
+
+        def seen_at(p, places):
+            return any(np.allclose(p, q, atol=1e-6) for q in places)
+
+        now = list(self.objects_now.values())
+        appeared = [p for p in now if not seen_at(p, trained.values())]
+        vacated = [s for s, o in trained.items() if not seen_at(o, now)]
+        # Objects do not vanish: while every object seen at a new place can be
+        # one that left its training place, none is a copy of one still there.
+        copies = len(appeared) > len(vacated)
+        for pos in appeared:
             key = f"unnamed@{np.round(pos, 3).tolist()}"
             if done(key, pos):
                 continue
             for src, o_train in trained.items():
-                still_there = any(
-                    np.allclose(o_train, p, atol=1e-6) for p in self.objects_now.values()
-                )
-                kind = "new" if still_there else "moved"
-                out.append(Candidate(key, kind, src, o_train - pos, pos))
+                if src in vacated:
+                    out.append(Candidate(key, "moved", src, o_train - pos, pos))
+                elif copies:
+                    out.append(Candidate(key, "new", src, o_train - pos, pos))
         return out
 
     def _asked(self, learner, xi_r, u_h, index, v, cands, out):
@@ -694,6 +711,16 @@ class Diagnoser:
                 new, reads_now = follow(inner, name, cand.source, cand.alias, cand.delta)
                 feats = [new if f.name == name else f for f in fs.features]
                 out.realigned.append(name)
+                reading_now = {name: inner} if reads_now else {}
+                # The object moved: every other feature that reads it by name is
+                # as stale as the one the push was about, so it follows too (the
+                # push tells which feature it is about, perception that they moved).
+                for j, f in enumerate(feats):
+                    if f.name != name and _reads_object(f, cand.source):
+                        feats[j], now_too = follow(f, f.name, cand.source, cand.alias, cand.delta)
+                        if now_too:
+                            reading_now[f.name] = f
+                        out.realigned.append(f.name)
             else:
                 # A behaviour-invariant copy for the new object (phi_{M+1}).
                 name = f"{best.feature}@{best.object}"
@@ -701,13 +728,18 @@ class Diagnoser:
                 feats = [*fs.features, new]
                 theta = np.append(theta, theta[fs0.names.index(best.feature)])
                 out.added.append(name)
+                reading_now = {name: inner} if reads_now else {}
             objects = dict(fs.objects)
-            if reads_now:
+            if reading_now:
                 if any(_reads_every_object(f) for f in fs.features):
                     # A learned feature reads every object: adding one would
                     # change its input. Fall back to the black-box shift.
-                    new = Feature.shifted(name, inner, cand.delta)
-                    feats = [new if f.name == name else f for f in feats]
+                    feats = [
+                        Feature.shifted(f.name, reading_now[f.name], cand.delta)
+                        if f.name in reading_now
+                        else f
+                        for f in feats
+                    ]
                 else:
                     objects[cand.alias] = np.asarray(cand.position, float)
             fs = FeatureSet(fs.robot, feats, objects)

@@ -140,7 +140,7 @@ def save(doc: dict, path) -> None:
 
 
 #: The ShareModel fields a model file holds.
-MODEL_FIELDS = ("threshold", "width", "min_activity", "tie_ratio")
+MODEL_FIELDS = ("threshold", "width", "min_relative_activity", "tie_ratio")
 
 
 def load_model(path):
@@ -164,6 +164,7 @@ def load_model(path):
     ):
         raise ParameterError(
             f"share model '{path}': its model fields ({', '.join(MODEL_FIELDS)}) are missing "
-            "or not numbers (files from before tie_ratio replaced tie must be fitted again)"
+            "or not numbers (files from before min_relative_activity replaced min_activity "
+            "must be fitted again)"
         )
     return ShareModel(**{k: float(m[k]) for k in MODEL_FIELDS})
