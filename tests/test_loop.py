@@ -162,6 +162,22 @@ def test_format_report_names_what_happened(runs):
     assert f"{r.true_cost_before:.4f} before, {r.true_cost_after:.4f} after" in text
 
 
+def test_format_report_shows_a_feature_learned_at_the_correction():
+    """The missing feature is learned at the first correction: it had no weight
+    before, and the report says so instead of failing."""
+    from corrigible.repair import ExactTeacher
+
+    s = dataclasses.replace(load("missing_feature"), learner_model="frozen")
+    robot = corrigible.Robot.from_urdf(s.urdf, s.ee_link)
+    teacher = ExactTeacher(make_human(s, robot, np.random.default_rng(0)))
+    r = run_scenario(s, simulate=False, repair=True, teacher=teacher)
+    c = r.corrections[0]
+    new = [n for n in c.theta_after if n not in c.theta_before]
+    assert new, "the missing feature should have been learned"
+    text = format_report(s, r)
+    assert f"(new) -> {c.theta_after[new[0]]:.4f}" in text
+
+
 # ---------------------------------------------------------------- Learner.detect
 
 

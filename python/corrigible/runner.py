@@ -424,9 +424,11 @@ def format_report(scenario: Scenario, result: RunResult) -> str:
         )
         out.append(f"  {'feature':<10} {'Phi(xi_R)':>10} {'Phi(xi_H)':>10}  theta before -> after")
         for n in c.phi_r:
+            # A feature learned at this correction has no weight before it.
+            before = f"{c.theta_before[n]:>12.4f}" if n in c.theta_before else f"{'(new)':>12}"
             out.append(
                 f"  {n:<10} {c.phi_r[n]:>10.4f} {c.phi_h[n]:>10.4f}  "
-                f"{c.theta_before[n]:>12.4f} -> {c.theta_after[n]:.4f}"
+                f"{before} -> {c.theta_after[n]:.4f}"
             )
         out.extend(_diagnosis_lines(c.extra))
         out.append(
