@@ -102,6 +102,12 @@ CASES = {
         ("calibrate", "--share", "--out", "missing/share.json"),
         ["does not exist"],
     ),
+    "run --out a file": (("run", "vase", "--no-sim", "--out", "a_file"), ["--out", "not a folder"]),
+    "run --save in a missing folder": (
+        ("run", "vase", "--no-sim", "--save", "missing/learner.json"),
+        ["--save", "does not exist"],
+    ),
+    "run --seed -1": (("run", "vase", "--no-sim", "--seed", "-1"), ["--seed"]),
     "evaluate --out a file": (("evaluate", "--out", "a_file"), ["--out", "not a folder"]),
     "evaluate --out under a file": (("evaluate", "--out", "a_file/x"), ["not a folder"]),
     # counts out of range
@@ -160,3 +166,27 @@ def test_an_internal_bug_is_not_masked_as_bad_input(monkeypatch):
     monkeypatch.setattr(cli, "_scenarios", bug)
     with pytest.raises(RuntimeError, match="a bug of ours"):
         cli.main(["scenarios"])
+
+
+def test_run_writes_figures_and_a_loadable_learner_quietly(tmp_path):
+    """`run --out --save --quiet --seed --json`: figures, the learner as the run
+    left it (its weights are the report's final ones), parseable JSON on
+    stdout and no progress on stderr."""
+    import json
+
+    from corrigible import persist
+
+    out = tmp_path / "out"
+    r, _ = _corrigible(
+        "run", "vase", "--no-sim", "--quiet", "--json", "--seed", "3",
+        "--out", str(out), "--save", str(out / "learner.json"),
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert ".." not in r.stderr, r.stderr
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "vase_3d.png", "vase_betas.png", "vase_features.png", "vase_top.png"
+    ]  # fmt: skip
+    learner = persist.load(out / "learner.json")
+    assert learner.theta_dict() == pytest.approx(doc["final"]["theta_after"])

@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from pathlib import Path
 
 #: Most scenes per family `corrigible evaluate --n` accepts.
 MAX_SCENES = 100_000
@@ -28,11 +29,11 @@ def _count(value, flag: str, lo: int, hi: int) -> int:
     return value
 
 
-def _writable_file(path: str) -> None:
+def _writable_file(path: str, flag: str = "--out") -> None:
     """Check an output file before the work whose result it will hold."""
     from ._files import check_writable_file
 
-    check_writable_file(path, "--out")
+    check_writable_file(path, flag)
 
 
 def _writable_folder(path: str) -> None:
@@ -77,7 +78,15 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load(args.scenario)
     if args.model is not None:
         scenario = dataclasses.replace(scenario, learner_model=args.model)
-    say = _progress(args.json)
+    if args.seed is not None:
+        scenario = dataclasses.replace(scenario, seed=_count(args.seed, "--seed", 0, 2**63 - 1))
+    # Output paths are checked before the work whose results they will hold.
+    if args.out is not None:
+        _writable_folder(args.out)
+        Path(args.out).mkdir(parents=True, exist_ok=True)  # --save may point into it
+    if args.save is not None:
+        _writable_file(args.save, "--save")
+    say = _progress(args.json or args.quiet)
     if say:
         say(
             f"scenario '{scenario.name}': {'PyBullet GUI' if args.gui else 'headless'}"
@@ -93,6 +102,17 @@ def _run(args: argparse.Namespace) -> int:
         diagnosis=args.diagnosis,
         model=_share_model(args),
     )
+    if args.save is not None:
+        from . import persist
+
+        persist.save(result.learner, args.save, urdf=scenario.urdf, ee_link=scenario.ee_link)
+        if say:
+            say(f"learner saved to {args.save} (corrigible.persist.load reads it)")
+    if args.out is not None:
+        written = _demo_figures({scenario.name: (scenario, result)}, args.out, say)
+        if say:
+            for path in written.get(scenario.name, []):
+                say(f"wrote {path}")
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
     else:
@@ -319,6 +339,16 @@ def main(argv: list[str] | None = None) -> int:
     run = sub.add_parser("run", help="run Algorithm 1 on a scenario (a bundled name or a file)")
     run.add_argument("scenario", help="bundled scenario name (see `corrigible scenarios`) or path")
     run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.add_argument("--quiet", action="store_true", help="no progress output on stderr")
+    run.add_argument("--seed", type=int, help="the scenario's random seed (default: its own)")
+    run.add_argument(
+        "--out", metavar="DIR", help="write the run's figures (PNG) to DIR (needs matplotlib)"
+    )
+    run.add_argument(
+        "--save",
+        metavar="FILE",
+        help="save the learner as the run left it (corrigible.persist.load reads it)",
+    )
     run.add_argument("--gui", action="store_true", help="show the PyBullet GUI")
     run.add_argument(
         "--no-sim",

@@ -210,6 +210,9 @@ class RunResult:
     xi_before: np.ndarray
     xi_after: np.ndarray
     extra: dict = field(default_factory=dict)
+    #: The learner as the run left it (features, weights, deformation): what
+    #: ``corrigible.persist.save`` writes. Not part of the JSON.
+    learner: Learner | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict:
         return {
@@ -339,4 +342,5 @@ def algorithm1(
         theta_after=learner.theta_dict(),
         xi_before=xi0,
         xi_after=xi,
+        learner=learner,
     )
