@@ -301,3 +301,33 @@ def test_cli_refuses_a_bad_calibration_file(tmp_path):
     r = _corrigible("run", "vase", "--no-sim", "--calibration", str(bad))
     assert r.returncode == 2
     assert "ParameterError" in r.stderr and "unsupported version 99" in r.stderr
+
+
+def test_a_calibration_is_used_only_for_the_features_it_was_fitted_for(tmp_path):
+    """beta-hat depends on the robot's features: a fit for frozen analytic
+    copies is refused for learned ones, with the command that fits the right one;
+    a file that does not say which it was fitted for is refused too."""
+    counts = {"relevant": 0, "irrelevant": 0}
+    cal = Calibration((2.0, 0.0, 1.0), (1.0, 0.0, 0.5), 0.5, counts, learner_model="frozen")
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    back = Calibration.load(path)
+    assert back.learner_model == "frozen"
+    assert back.relevance_model_for("frozen").relevant == cal.relevance_model().relevant
+    with pytest.raises(ParameterError, match="calibrate --model learned"):
+        back.relevance_model_for("learned")
+    unrecorded = Calibration((2.0, 0.0, 1.0), (1.0, 0.0, 0.5), 0.5, counts)
+    with pytest.raises(ParameterError, match="does not record"):
+        unrecorded.relevance_model_for("frozen")
+    doc = json.loads(path.read_text())
+    doc["learner_model"] = "magic"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ParameterError, match="learner_model"):
+        Calibration.load(path)
+
+
+def test_calibrate_records_the_model_it_simulated_with():
+    cal = calibrate(["vase"], n=3, seed=0, learner_model="frozen")
+    assert cal.learner_model == "frozen"
+    with pytest.raises(ParameterError, match="learner_model"):
+        calibrate(["vase"], n=3, learner_model="exact")

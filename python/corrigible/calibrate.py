@@ -464,6 +464,25 @@ class Calibration:
     scenarios: list = field(default_factory=list)
     settings: dict = field(default_factory=dict)
     details: list = field(default_factory=list, repr=False)
+    #: The robot's features the betas were simulated with ("frozen" analytic
+    #: copies or "learned" networks): beta-hat depends on them, so a fit for one
+    #: does not hold for the other (:meth:`relevance_model_for`). None: not recorded.
+    learner_model: Optional[str] = None
+
+    def relevance_model_for(self, learner_model: str) -> RelevanceModel:
+        """The relevance model, for a robot whose features are `learner_model`;
+        ParameterError when the fit was made for other features or says not."""
+        if self.learner_model != learner_model:
+            fitted = (
+                f"was fitted for {self.learner_model} features"
+                if self.learner_model is not None
+                else "does not record which features it was fitted for"
+            )
+            raise ParameterError(
+                f"calibration {fitted}, and this robot's are {learner_model}: fit one with "
+                f"`corrigible calibrate --model {learner_model}`"
+            )
+        return self.relevance_model()
 
     def relevance_model(self) -> RelevanceModel:
         return RelevanceModel(
@@ -543,6 +562,7 @@ class Calibration:
             "scenarios": list(self.scenarios),
             "settings": dict(self.settings),
             "details": list(self.details),
+            "learner_model": self.learner_model,
         }
 
     def save(self, path: Union[str, Path]) -> None:
@@ -631,7 +651,12 @@ class Calibration:
             or not isinstance(details, list)
         ):
             raise bad("'scenarios' and 'details' must be lists, 'settings' an object")
-        return cls(relevant, irrelevant, prior, dict(counts), rb, ib, scenarios, settings, details)
+        model = data.get("learner_model")
+        if model not in (None, "frozen", "learned"):
+            raise bad(f"'learner_model' must be 'frozen' or 'learned', got {model!r}")
+        return cls(
+            relevant, irrelevant, prior, dict(counts), rb, ib, scenarios, settings, details, model
+        )
 
     @classmethod
     def load(cls, path: Union[str, Path]) -> Calibration:
@@ -660,6 +685,7 @@ def calibrate(
     *,
     prior_relevant: Union[float, str] = 0.5,
     irrelevant: str = "auto",
+    learner_model: str = "frozen",
     **simulate_options,
 ) -> Calibration:
     """Simulate labelled corrections on every scenario (names, paths or
@@ -677,13 +703,18 @@ def calibrate(
     The prior P(E = 1) is `prior_relevant` (default 1/2: how many samples of
     each class the simulation yields is its design, not how often real
     corrections are relevant), or the share of relevant samples with
-    ``prior_relevant="counts"``.
+    ``prior_relevant="counts"``. `learner_model`: the robot's features in every
+    scenario, "frozen" analytic copies or "learned" networks (slower; what
+    `corrigible demo` uses); the calibration records it.
     Raises ParameterError when a class has fewer than 2 samples in all.
     """
     from .scenario import Scenario, load
 
+    if learner_model not in ("frozen", "learned"):
+        raise ParameterError(f"learner_model: must be 'frozen' or 'learned', got {learner_model!r}")
     rng = np.random.default_rng(seed)
     loaded = [s if isinstance(s, Scenario) else load(s) for s in (scenarios or DEFAULT_SCENARIOS)]
+    loaded = [dataclasses.replace(s, learner_model=learner_model) for s in loaded]
     if irrelevant == "auto":
         source = "features" if any(feature_labels(s)[1] for s in loaded) else "random"
     elif irrelevant in ("features", "random"):
@@ -733,6 +764,7 @@ def calibrate(
         scenarios=[s.name for s in loaded],
         settings=settings,
         details=details,
+        learner_model=learner_model,
     )
 
 
@@ -742,7 +774,10 @@ def format_report(cal: Calibration) -> str:
     def dens(d: Density) -> str:
         return f"chi2(df {d[0]:.4g}, loc {d[1]:g}, scale {d[2]:.4g})  (mean {d[0] * d[2]:.4g})"
 
-    out = [f"calibration on {', '.join(cal.scenarios)}  ({cal.settings})"]
+    out = [
+        f"calibration on {', '.join(cal.scenarios)}, {cal.learner_model or 'unrecorded'} "
+        f"features  ({cal.settings})"
+    ]
     for d in cal.details:
         out.append(
             f"  {d['scenario']:<18} relevant {d['relevant']:>4}  irrelevant {d['irrelevant']:>4}"

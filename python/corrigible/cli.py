@@ -98,7 +98,7 @@ def _run(args: argparse.Namespace) -> int:
         gui=args.gui,
         repair=not args.no_repair,
         progress=say,
-        relevance=_relevance(args),
+        relevance=_relevance(args, scenario.learner_model),
         diagnosis=args.diagnosis,
         model=_share_model(args),
     )
@@ -130,7 +130,7 @@ def _demo(args: argparse.Namespace) -> int:
     from .scenario import load
 
     _writable_folder(args.out)
-    relevance = _relevance(args)  # read once, before the first scenario runs
+    relevance = _relevance(args, args.model)  # read once, before the first scenario runs
     say = _progress(args.json)
     results = {}
     for name in DEMO_SCENARIOS:
@@ -211,13 +211,14 @@ def _demo_figures(results: dict, out: str, say) -> dict:
         return {}
 
 
-def _relevance(args: argparse.Namespace):
-    """The RelevanceModel of `--calibration FILE`, or None (the built-in one)."""
+def _relevance(args: argparse.Namespace, learner_model: str):
+    """The RelevanceModel of `--calibration FILE`, or None (the built-in one);
+    refused when it was fitted for other features than `learner_model`."""
     if getattr(args, "calibration", None) is None:
         return None
     from .calibrate import Calibration
 
-    return Calibration.load(args.calibration).relevance_model()
+    return Calibration.load(args.calibration).relevance_model_for(learner_model)
 
 
 def _share_model(args: argparse.Namespace):
@@ -266,7 +267,14 @@ def _calibrate(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     options = {} if args.rationality is None else {"rationality": args.rationality}
-    cal = calibrate(names, n=args.n, seed=args.seed, irrelevant=args.irrelevant, **options)
+    cal = calibrate(
+        names,
+        n=args.n,
+        seed=args.seed,
+        irrelevant=args.irrelevant,
+        learner_model=args.model,
+        **options,
+    )
     print(format_report(cal))
     cal.save(args.out)
     print(f"wrote {args.out}")
@@ -414,6 +422,13 @@ def main(argv: list[str] | None = None) -> int:
         "--n", type=int, default=50, help="corrections per class and scenario (at most 10000)"
     )
     cal.add_argument("--seed", type=int, default=0, help="random seed")
+    cal.add_argument(
+        "--model",
+        choices=("frozen", "learned"),
+        default="frozen",
+        help="the robot's features to fit for: frozen analytic copies (default; what `run` "
+        "uses on the bundled scenarios) or learned networks (what `demo` uses; slower)",
+    )
     cal.add_argument(
         "--out", default="calibration.json", metavar="FILE", help="where to write the JSON"
     )
