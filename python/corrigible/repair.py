@@ -759,15 +759,30 @@ class Diagnoser:
             mark = None
         else:
             return out  # missing, and nobody to ask: nothing is learned
-        # Check the repair: the repaired feature must explain this very push.
-        shares = explained_shares(fs, xi_r, u_h, learner.deformation, index, basis).by_name()
-        after = shares[name]
+        # Check the repair: the repaired feature must explain this very push, by
+        # the measure the verdict used (alone, or with the other touched
+        # features as they are when the verdict was a joint one).
+        pushed = explained_shares(fs, xi_r, u_h, learner.deformation, index, basis)
+        after = pushed.by_name()[name]
+        if v.joint and pushed.gradients is not None and self.model.touched(after):
+            from dataclasses import replace
+
+            from .explain import joint_share
+
+            rows = [
+                g
+                for f, g in zip(pushed.features, pushed.gradients)
+                if f.name == name or self.model.touched(f)
+            ]
+            if len(rows) <= 12:  # joint_share's bound (the verdict's too)
+                after = replace(after, share=joint_share(np.array(rows), pushed.y)[0])
         out.share_repaired = after.share
         if not self.model.explains(after):
             out.decision = "repair_failed"
             out.reason = (
                 f"after the repair, '{name}' explains a share {after.share:.3f} of the push "
-                f"(activity {after.activity:.3g}); the threshold is {self.model.threshold}"
+                f"{'with the others ' if v.joint else ''}(relative activity "
+                f"{after.relative_activity:.3g}); the threshold is {self.model.threshold}"
             )
             out.realigned, out.added, out.learned = [], [], []
             return out
