@@ -366,3 +366,25 @@ def test_relative_activity_is_the_value_near_the_push_over_the_largest(panda, en
     assert s["end"].scale > 0.99 and s["end"].relative_activity < 1e-3
     m = ShareModel()
     assert m.touched(s["far"]) and not m.touched(s["end"])
+
+
+def test_a_joint_verdict_is_checked_with_the_joint_share():
+    """Assumption 1 off: no single feature explains the push, the gap following
+    its moved end does together with the others (a joint verdict). Its repair
+    is checked by that same measure, so it is applied, not reported failed."""
+    found = None
+    for seed in range(60):
+        spec = generate("multi_object", seed)
+        if spec.assumption1 or spec.human != "rational" or spec.sensed:
+            continue
+        s = spec.scenario()
+        fp = runner.first_push(s)
+        d = Diagnoser(s.positions("test"), push=s.human_push, appearance=runner.appearance(s))
+        out = d(fp.learner, fp.xi, fp.push.u, fp.index)
+        if out.verdict.joint and out.verdict.decision == "misaligned":
+            found = out
+            break
+    assert found is not None, "no joint misaligned verdict in 60 multi-object dev scenes"
+    assert found.decision == "misaligned", found.reason
+    assert found.share_repaired >= ShareModel().threshold
+    assert found.verdict.best.feature in found.realigned
