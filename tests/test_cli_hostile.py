@@ -186,7 +186,7 @@ def test_run_writes_figures_and_a_loadable_learner_quietly(tmp_path):
     doc = json.loads(r.stdout)
     assert ".." not in r.stderr, r.stderr
     assert sorted(p.name for p in out.glob("*.png")) == [
-        "vase_3d.png", "vase_betas.png", "vase_features.png", "vase_top.png"
+        "vase_3d.png", "vase_betas.png", "vase_features.png", "vase_learning.png", "vase_top.png"
     ]  # fmt: skip
     learner = persist.load(out / "learner.json")
     assert learner.theta_dict() == pytest.approx(doc["final"]["theta_after"])

@@ -23,7 +23,7 @@ from corrigible.runner import run_scenario  # noqa: E402
 from corrigible.scenario import load  # noqa: E402
 
 SCENARIOS = ("vase", "laptop_moved", "missing_feature")
-KINDS = ("top", "3d", "features", "betas")
+KINDS = ("top", "3d", "features", "betas", "learning")
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

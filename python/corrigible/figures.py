@@ -64,7 +64,9 @@ def slug(name: str) -> str:
 
 
 def write_figures(result, out_dir, name: str | None = None) -> list[Path]:
-    """Write `<name>_top.png`, `_3d.png`, `_features.png` and `_betas.png` for a
+    """Write `<name>_top.png`, `_3d.png`, `_features.png`, `_betas.png` and
+    `_learning.png` (weights, true cost and ||u_H|| against ||u*|| over the
+    corrections) for a
     :func:`corrigible.runner.run_scenario` result into `out_dir` (created if
     needed); `name` defaults to the scenario's name. Returns the paths."""
     art = getattr(result, "artifacts", None)
@@ -79,6 +81,7 @@ def write_figures(result, out_dir, name: str | None = None) -> list[Path]:
         _save(_three_d(art, curves), out / f"{stem}_3d.png"),
         _save(_features(result, art), out / f"{stem}_features.png"),
         _save(_betas(result, art), out / f"{stem}_betas.png"),
+        _save(_learning(result, art), out / f"{stem}_learning.png"),
     ]
 
 
@@ -375,12 +378,17 @@ def feature_values(feature_set, qs) -> np.ndarray:
 
 
 def _draw_objects_side(ax, scenario, y: float, near: float = 0.25):
-    """Objects within `near` of the slice y, at (x, z): training grey and hollow."""
-    for name, _, train, test, _, colour in _objects(scenario):
+    """Objects within `near` of the slice y, at (x, z): training grey and hollow;
+    one the slice does not cut is drawn faint, with how far off the slice it is
+    (its features still shape the values drawn there)."""
+    for name, shape, train, test, size, colour in _objects(scenario):
         moved = bool(np.linalg.norm(train - test) > 1e-9)
+        half = size[1] / 2 if shape == "box" else size[0]  # box y extent; cylinder radius
         for pos, now in ((train, False), (test, True)):
-            if (not now and not moved) or abs(pos[1] - y) > near:
+            off = pos[1] - y
+            if (not now and not moved) or abs(off) > near:
                 continue
+            cut = abs(off) <= half
             ax.plot(
                 pos[0],
                 pos[2],
@@ -390,11 +398,14 @@ def _draw_objects_side(ax, scenario, y: float, near: float = 0.25):
                 mfc=colour if now else "none",
                 mec="black" if now else "grey",
                 mew=1.5,
+                alpha=1.0 if cut else 0.35,
             )
             ax.text(
                 pos[0],
                 pos[2] + 0.04,
-                name + ("" if now or not moved else " (training)"),
+                name
+                + ("" if now or not moved else " (training)")
+                + ("" if cut else f" ({off:+.2f} m off the slice)"),
                 ha="center",
                 fontsize=8,
                 color="black" if now else "0.35",
@@ -414,12 +425,15 @@ def _features(result, art):
         feature_values(after, q_side),
     )
     names = list(after.names) + [n for n in before.names if n not in after.names]
-    realigned, learned, taught = set(), set(), {}
+    realigned, learned, taught, added = set(), set(), {}, set()
     for c in result.corrections:
         realigned |= set(c.extra.get("realigned", []))
+        added |= set(c.extra.get("added", []))
         for n in c.extra.get("learned", []):
             learned.add(n)
             taught[n] = c.extra.get("taught_feature")
+    repaired = bool(realigned or learned or added)
+    start, end = ("BEFORE", "AFTER") if repaired else ("START", "END")
     lo, hi = p_top.min(axis=0), p_top.max(axis=0)
     zhi = p_side[:, 2].max() if len(p_side) else 0.6
     w = 3.2
@@ -428,8 +442,13 @@ def _features(result, art):
     axes = fig.subplots(len(names), 3, squeeze=False)
     fig.suptitle(
         f"{_title(art)}: the robot's features, phi(q) at EE positions on a grid (gripper down)\n"
-        f"BEFORE and AFTER the repair seen from above at z = {z:.2f} m (the plan's mean height); "
-        f"AFTER also from the side at y = {y:.2f} m",
+        + (
+            "BEFORE and AFTER the repair"
+            if repaired
+            else "at the START and the END of the run (no repair: the features did not change)"
+        )
+        + f",\nseen from above at z = {z:.2f} m (the plan's mean height); "
+        f"{end} also from the side at y = {y:.2f} m",
         fontsize=10,
     )
     traj = _ee(art["robot"], art["xi_before"])
@@ -460,7 +479,7 @@ def _features(result, art):
                 ax.set_xlim(lo[0] - 0.05, hi[0] + 0.05)
                 ax.set_ylim(lo[1] - 0.05, hi[1] + 0.05)
                 ax.set_ylabel("y (m)")
-            when = ("BEFORE", "AFTER", "AFTER, side")[col]
+            when = (start, end, f"{end}, side")[col]
             if v is None:
                 ax.set_title(f"{when}: no feature '{n}' yet", fontsize=9)
                 ax.set_facecolor("0.93")
@@ -486,6 +505,51 @@ def _features(result, art):
             ax.set_xlabel("x (m)")
         if sc is not None:
             fig.colorbar(sc, ax=axes[row, :].tolist(), shrink=0.8, label=f"phi_{n}")
+    return fig
+
+
+def _learning(result, art):
+    """What the corrections did, one column per correction: the robot's weights
+    (a feature learned on the way starts at its first value), the plan's true
+    cost, and the push ||u_H|| beside what the features explain of it ||u*||."""
+    recs = result.corrections
+    fig = _new_figure((11.5, 3.6))
+    ax_w, ax_c, ax_u = fig.subplots(1, 3)
+    fig.suptitle(f"{_title(art)}: over the corrections", fontsize=10)
+    steps = np.arange(len(recs) + 1)
+    names = list(result.theta_after)
+    for n in names:
+        ws = [result.theta_before.get(n, np.nan)] + [c.theta_after.get(n, np.nan) for c in recs]
+        ax_w.plot(steps, ws, "o-", label=n, ms=4)
+    ax_w.set_xlabel("after correction")
+    ax_w.set_ylabel("theta")
+    ax_w.set_title("the robot's weights", fontsize=9)
+    ax_w.legend(fontsize=7)
+    costs = [result.true_cost_before] + [c.true_cost_after for c in recs]
+    ax_c.plot(steps, costs, "o-", color="black", ms=4)
+    ax_c.set_xlabel("after correction")
+    ax_c.set_ylabel("true cost of the plan")
+    ax_c.set_title("the human's cost of the robot's plan", fontsize=9)
+    for ax in (ax_w, ax_c):
+        ax.set_xticks(steps)
+        ax.grid(alpha=0.3)
+    if recs:
+        k = np.arange(1, len(recs) + 1)
+        pushes = art.get("corrections", [])
+        detected = [
+            float(p["detection"].u_star.norm) if p.get("detection") is not None else np.nan
+            for p in pushes[: len(recs)]
+        ] + [np.nan] * (len(recs) - len(pushes))
+        ax_u.bar(k - 0.27, [c.u_h_norm for c in recs], 0.27, label="||u_H|| (the push)")
+        ax_u.bar(k, detected, 0.27, label="||u*|| as detected")
+        ax_u.bar(k + 0.27, [c.u_star_norm for c in recs], 0.27, label="||u*|| after any repair")
+        ax_u.set_xticks(k)
+        ax_u.legend(fontsize=7)
+    else:
+        ax_u.text(0.5, 0.5, "no corrections", ha="center", va="center", transform=ax_u.transAxes)
+    ax_u.set_xlabel("correction")
+    ax_u.set_ylabel("Nm")
+    ax_u.set_title("push against what the features explain", fontsize=9)
     return fig
 
 
