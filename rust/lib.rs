@@ -1,3 +1,26 @@
+//! corrigible: learning from physical corrections with a feature set that can
+//! be wrong, after Lourenço, Bobu, Rojas and Wahlberg, "Diagnosing and
+//! Augmenting Feature Representations in Correctional Inverse Reinforcement
+//! Learning". The numbers of the method, free of Python; `python` (feature
+//! `python`) is the thin PyO3 layer.
+//!
+//! The modules follow the paper's pipeline:
+//!
+//! 1. [`kinematics`]: the arm from a URDF, forward kinematics, Jacobians, IK.
+//! 2. [`features`]: phi(q, objects) in [0, 1] with gradients, summed along a
+//!    trajectory ([`trajectory`]); [`mlp`] for learned features.
+//! 3. [`deformation`]: xi_H = xi_R + mu A^-1 U_H (the push bends the plan).
+//! 4. [`correction`] and [`confidence`]: u* (eq. 5 and 13), the correction the
+//!    features explain, and beta-hat (eq. 7, Algorithm 1).
+//! 5. [`update`]: the confidence-weighted weight update (eq. 10-11).
+//! 6. [`diagnosis`]: Algorithm 2, Delta and the shifted trajectories through IK,
+//!    beta_Delta per feature; [`training`] learns a missing feature (FERL).
+//! 7. [`planner`]: the robot's plan for theta (an SQP over Clarabel QPs).
+//!
+//! Around them: [`human`] (the simulated human's own optimal push), [`batch`]
+//! (many corrections over a thread pool), [`limits`] (bounds on every size from
+//! outside), [`interrupt`] (Ctrl-C), [`error`] (one error type).
+
 pub mod batch;
 pub mod confidence;
 pub mod correction;
