@@ -138,6 +138,7 @@ def run_sweep(
 ) -> dict:
     """Run (or resume) a sweep into `out` and write its report; returns the
     summary (corrigible.evaluate.report.aggregate plus meta)."""
+    from .._files import write_atomic
     from .report import write_report
 
     if preset not in PRESETS:
@@ -187,10 +188,9 @@ def run_sweep(
     )
     t0 = time.perf_counter()
     for i, r in enumerate(_pool_map(todo, workers, ray), 1):
-        p = scenes / f"{r['scene']['id']}.json"
-        tmp = p.with_suffix(".tmp")
-        tmp.write_text(json.dumps(r, sort_keys=True, indent=1))
-        tmp.replace(p)  # a killed run never leaves half a file behind
+        # Atomic with a unique temporary name: a killed run never leaves half a
+        # file behind, and two sweeps into one folder do not write one .tmp.
+        write_atomic(scenes / f"{r['scene']['id']}.json", json.dumps(r, sort_keys=True, indent=1))
         results.append(r)
         if not quiet:
             _progress(i, len(todo), t0, sys.stderr)
