@@ -322,3 +322,54 @@ def test_bad_input(tmp_path):
         aggregate(twice)
     with pytest.raises(ValueError, match="split"):
         write_report(make_results(), tmp_path, meta={"preset": "small"})
+
+
+def test_targets_are_measured_and_judged(tmp_path):
+    """The issue's targets, from a hand-made set whose answers are known: two
+    moved scenes (one right), a noisy aligned one, a new object whose copy is
+    no growth; always_learn adds a feature per move."""
+
+    def scene(i, family, human, push, label, right, added, regret):
+        obj = None if label == "aligned" else "obj0"
+        s = {
+            "id": f"{family}-{i:05d}",
+            "family": family,
+            "seed": i,
+            "split": "test",
+            "robot": "panda",
+            "human": human,
+            "assumption1": True,
+            "n_corrections": 1,
+            "label": {"decision": label, "object": obj, "feature": obj},
+            "push_norm": push,
+        }
+        methods = {
+            "repair": _entry(verdict=_verdict(label, obj), right=right, regret=regret, added=added),
+            "always_learn": _entry(verdict=_verdict("missing"), right=False, regret=0.5, added=1),
+            "oracle": _entry(regret=0.0),
+        }
+        return {"scene": s, "methods": methods}
+
+    results = [
+        scene(0, "moved", "rational", 2.0, "misaligned", True, 0, 0.0),
+        scene(1, "moved", "rational", 5.0, "misaligned", False, 0, 0.3),
+        scene(2, "aligned", "noisy", 5.0, "aligned", True, 0, 0.0),
+        scene(3, "new_object", "rational", 2.0, "misaligned", True, 1, 0.0),
+    ]
+    t = aggregate(results)["targets"]
+    assert t["right"] == {"rational": pytest.approx(2 / 3), "noisy": 1.0}
+    assert t["right_by_push"]["rational"]["1-3"] == 1.0
+    assert t["right_by_push"]["rational"]["3-10"] == 0.0
+    assert t["features_added_moved"] == {"repair": 0.0, "always_learn": 1.0}
+    assert t["median_regret"] == {"repair": 0.0, "always_learn": 0.5}
+    assert t["median_regret_misaligned"]["repair"] == 0.0
+    meta = {"split": "test", "preset": "tiny", "n_scenes": 4, "seconds": 3.0, "workers": 2}
+    write_report(results, tmp_path, meta=meta)
+    text = (tmp_path / "report.md").read_text()
+    section = text.split("## Targets")[1].split("\n## ")[0]
+    rows = {line.split(" | ")[0].strip("| "): line for line in section.splitlines() if "|" in line}
+    assert "**missed**" in rows["right verdicts, rational humans"]  # 3-10 Nm: 0 %
+    assert rows["features added where an object moved"].endswith("| met |")
+    assert rows["median regret against the baselines"].endswith("| met |")
+    assert "750 s per 1,000 scenes" in rows["sweep time"]
+    assert "**missed**" in rows["sweep time"]

@@ -115,6 +115,7 @@ def aggregate(results: list[dict]) -> dict:
         "by_pushes": cells(_sensed, sensed, _verdict_cell, diagnosing),
         "by_robot": cells(lambda s: _str(s.get("robot")), robots, _verdict_cell, diagnosing),
         "confusion": {m: _confusion([(s, e) for s, mm, e in ok if mm == m]) for m in diagnosing},
+        "targets": _targets(ok, methods),
         "growth": {m: _growth([e for _, mm, e in ok if mm == m]) for m in methods},
         "errors": {
             "count": len(errors),
@@ -125,6 +126,57 @@ def aggregate(results: list[dict]) -> dict:
             ],
         },
     }
+
+
+#: The method the evaluation-suite issue sets targets for, and the bars.
+TARGET_METHOD = "repair"
+TARGET_RIGHT = 0.95  # right verdicts, rational humans, in every push bin
+TARGET_MISALIGNED_REGRET = 0.10  # median regret against the oracle on misaligned cases
+TARGET_SECONDS_PER_1000 = 600.0  # a sweep of 1,000 scenes on this 2-core machine
+
+
+def _targets(ok: list, methods: list[str]) -> dict:
+    """The numbers the issue's targets are read from (for TARGET_METHOD): right
+    verdicts of rational and noisy humans overall and per push bin, features
+    added where an object moved against always_learn's, and median regrets of
+    every method, overall and on misaligned cases. {} without the method."""
+    if TARGET_METHOD not in methods:
+        return {}
+
+    def of(m, keep=lambda s: True):
+        return [(s, e) for s, mm, e in ok if mm == m and keep(s)]
+
+    def right_share(pairs):
+        rights = [e.get("right") for _, e in pairs if e.get("right") is not None]
+        return _share(sum(1 for r in rights if r), len(rights))
+
+    def misaligned(s):
+        return _label_decision(s) == "misaligned"
+
+    def moved(s):  # misaligned because an object moved (a new object's copy is no growth)
+        return misaligned(s) and _str(s.get("family")) != "new_object"
+
+    def median_regret(pairs):
+        xs = [float(e["regret"]) for _, e in pairs if _finite(e.get("regret"))]
+        return statistics.median(xs) if xs else None
+
+    out: dict = {"method": TARGET_METHOD, "right": {}, "right_by_push": {}}
+    for h in ("rational", "noisy"):
+        pairs = of(TARGET_METHOD, lambda s, h=h: _human(s) == h)
+        out["right"][h] = right_share(pairs)
+        out["right_by_push"][h] = {
+            b: right_share([(s, e) for s, e in pairs if _push_bin(s) == b]) for b in PUSH_BINS
+        }
+    out["features_added_moved"] = {
+        m: _mean(e.get("features_added") for _, e in of(m, moved))
+        for m in (TARGET_METHOD, "always_learn")
+        if m in methods
+    }
+    out["median_regret"] = {m: median_regret(of(m)) for m in methods if m != "oracle"}
+    out["median_regret_misaligned"] = {
+        m: median_regret(of(m, misaligned)) for m in methods if m != "oracle"
+    }
+    return out
 
 
 def _validated(results: list[dict]) -> list[dict]:
@@ -371,6 +423,7 @@ def _markdown(agg: dict, meta: dict, figures: dict) -> str:
         "",
     ]
     lines += _run_section(agg, meta)
+    lines += _targets_section(agg, meta)
     lines += _family_section(agg)
     lines += _accuracy_sections(agg)
     lines += _confusion_section(agg, figures)
@@ -432,6 +485,82 @@ def _run_section(agg: dict, meta: dict) -> list[str]:
         lines.append("none given")
     lines.append("")
     return lines
+
+
+def _targets_section(agg: dict, meta: dict) -> list[str]:
+    """The evaluation-suite issue's targets, measured here: met or missed, by how much."""
+    t = agg.get("targets") or {}
+    if not t:
+        return []
+
+    def pct(x):
+        return "-" if x is None else f"{100 * x:.1f}%"
+
+    def verdict(ok):
+        return "-" if ok is None else ("met" if ok else "**missed**")
+
+    rows = []
+    for h in ("rational", "noisy"):
+        bins = {b: v for b, v in t["right_by_push"][h].items() if v is not None}
+        worst = min(bins.items(), key=lambda kv: kv[1]) if bins else None
+        measured = f"{pct(t['right'][h])} overall" + (
+            f"; lowest bin {worst[0]} Nm: {pct(worst[1])}" if worst else ""
+        )
+        ok = None if worst is None else worst[1] >= TARGET_RIGHT and t["right"][h] >= TARGET_RIGHT
+        bar = f">= {100 * TARGET_RIGHT:.0f}% in every push bin"
+        rows.append([f"right verdicts, {h} humans", bar, measured, verdict(ok)])
+    fa = t.get("features_added_moved", {})
+    mine, learn = fa.get(t["method"]), fa.get("always_learn")
+    rows.append(
+        [
+            "features added where an object moved",
+            "0 (always_learn adds one per move)",
+            f"{_num(mine)} per scene" + ("" if learn is None else f" (always_learn {_num(learn)})"),
+            verdict(None if mine is None else mine == 0),
+        ]
+    )
+    regrets = t.get("median_regret", {})
+    me = regrets.get(t["method"])
+    others = {m: r for m, r in regrets.items() if m != t["method"] and r is not None}
+    best_other = min(others.items(), key=lambda kv: kv[1]) if others else None
+    rows.append(
+        [
+            "median regret against the baselines",
+            "lower than every non-oracle baseline",
+            f"{_num(me)}"
+            + ("" if best_other is None else f" (best baseline {best_other[0]}: "
+               f"{_num(best_other[1])})"),
+            verdict(None if me is None or best_other is None else me < best_other[1]),
+        ]
+    )  # fmt: skip
+    mis = t.get("median_regret_misaligned", {}).get(t["method"])
+    rows.append(
+        [
+            "median regret on misaligned cases",
+            f"<= {TARGET_MISALIGNED_REGRET:.2f} of the oracle's cost",
+            _num(mis),
+            verdict(None if mis is None else mis <= TARGET_MISALIGNED_REGRET),
+        ]
+    )
+    # Only the scenes this invocation ran took its time (a resumed sweep skips the rest).
+    seconds, n = meta.get("seconds"), meta.get("n_run", meta.get("n_scenes"))
+    per_1000 = None
+    if _finite(seconds) and isinstance(n, int) and n > 0:
+        per_1000 = 1000.0 * float(seconds) / n
+    rows.append(
+        [
+            "sweep time",
+            f"1,000 scenes in under {TARGET_SECONDS_PER_1000 / 60:.0f} min (2 cores)",
+            "-"
+            if per_1000 is None
+            else f"{per_1000:.0f} s per 1,000 scenes "
+            f"({len(agg['methods'])} methods, {meta.get('workers', '?')} workers)",
+            verdict(None if per_1000 is None else per_1000 < TARGET_SECONDS_PER_1000),
+        ]
+    )
+    lines = ["## Targets", "", f"The evaluation-suite issue's targets, for `{t['method']}`.", ""]
+    lines += _table(["target", "bar", "measured", ""], rows)
+    return lines + [""]
 
 
 def _family_section(agg: dict) -> list[str]:

@@ -208,6 +208,7 @@ def run_sweep(
         "n_scenes": len(tasks),
         "rejections": rejections,
         "seconds": round(time.perf_counter() - t0, 1),
+        "n_run": len(todo),  # scenes this invocation ran (the rest were resumed)
         "workers": workers if not ray else f"ray {ray}",
         "command": command,
         "teacher": teacher,
