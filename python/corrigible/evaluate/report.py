@@ -133,6 +133,7 @@ TARGET_METHOD = "repair"
 TARGET_RIGHT = 0.95  # right verdicts, rational humans, in every push bin
 TARGET_MISALIGNED_REGRET = 0.10  # median regret against the oracle on misaligned cases
 TARGET_SECONDS_PER_1000 = 600.0  # a sweep of 1,000 scenes on this 2-core machine
+TARGET_BASELINES = ("plain", "beta_adaptive", "always_learn", "paper_beta")
 
 
 def _targets(ok: list, methods: list[str]) -> dict:
@@ -521,7 +522,8 @@ def _targets_section(agg: dict, meta: dict) -> list[str]:
     )
     regrets = t.get("median_regret", {})
     me = regrets.get(t["method"])
-    others = {m: r for m, r in regrets.items() if m != t["method"] and r is not None}
+    # The baselines, not variants of the method itself (repair_ask asks the human).
+    others = {m: r for m, r in regrets.items() if m in TARGET_BASELINES and r is not None}
     best_other = min(others.items(), key=lambda kv: kv[1]) if others else None
     rows.append(
         [
