@@ -8,6 +8,7 @@ they are shown.
 """
 
 import os
+import re
 import runpy
 import shutil
 import subprocess
@@ -39,7 +40,12 @@ def test_mkdocs_build_strict(tmp_path):
     core = (site / "api" / "core" / "index.html").read_text()
     for name in ("Robot", "FeatureSet", "Feature.to_dict", "optimal_correction"):
         assert f'id="corrigible._core.{name}"' in core, name
-    assert "80.1" in (site / "results" / "index.html").read_text()
+    # The results page includes the README's results block: its overall row shows up.
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("[start:results]")[1].split("[end:results]")[0]
+    overall = next(line for line in block.splitlines() if line.startswith("| **all** |"))
+    figure = re.search(r"\d+\.\d+ %", overall).group(0).replace(" %", "")
+    assert figure in (site / "results" / "index.html").read_text()
 
 
 def test_worked_example_runs(capsys):
