@@ -883,7 +883,7 @@ fn link_hint(model: &urdf_rs::Robot) -> String {
 
 /// Parse a URDF document after checking its size and nesting depth, which
 /// the XML parser would otherwise follow into a stack overflow.
-fn parse_urdf(xml: &str) -> std::result::Result<urdf_rs::Robot, String> {
+pub(crate) fn parse_urdf(xml: &str) -> std::result::Result<urdf_rs::Robot, String> {
     if xml.len() > MAX_URDF_BYTES {
         return Err(format!("larger than {MAX_URDF_BYTES} bytes"));
     }

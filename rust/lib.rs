@@ -1,4 +1,5 @@
 pub mod batch;
+pub mod collision;
 pub mod confidence;
 pub mod correction;
 pub mod deformation;

@@ -44,10 +44,24 @@
 //!   deliver (a kink, e.g. a feature clamped to [0, 1]) and the plan is `Stalled`.
 //! * `MaxIterations` (iteration limit) and `Failed` (the QP solver failed)
 //!   return the best trajectory found, which is never worse than the seed.
+//!
+//! With a `CollisionScene` (`plan_with_collisions`), as in TrajOpt, every link
+//! sphere keeps `margin` from every obstacle at each interior waypoint and at
+//! the midpoint of each segment, and the joint limits are pulled in by
+//! `joint_margin`. Each QP carries the signed distances linearised at x_k for
+//! the pairs closer than `margin + ACTIVE_DISTANCE`, as l1 penalties with
+//! slacks (min ... + mu sum s, d + grad d . step + s >= margin, s >= 0), so a
+//! QP is feasible even from a seed in collision; steps are judged on the
+//! exact merit cost + mu * sum over all pairs of max(0, margin - d). When the
+//! SQP stops with a violation above `COLLISION_TOLERANCE`, mu grows tenfold
+//! (up to `MU_MAX`) and the SQP goes on; if even that leaves a violation the
+//! plan is `Infeasible` and comes with its clearance (never silently).
 
+use crate::collision::CollisionScene;
 use crate::error::{check_finite, check_len, check_positive, Error, Num, Result};
 use crate::features::{FeatureSet, Workspace};
 use crate::interrupt;
+use crate::kinematics::{Frames, Robot};
 use crate::limits::{at_most, check_magnitude, MAX_ITERATIONS};
 use crate::trajectory::Trajectory;
 use clarabel::algebra::CscMatrix;
@@ -102,6 +116,9 @@ pub enum PlanStatus {
     Stalled,
     /// The QP solver failed.
     Failed,
+    /// A collision constraint could not be met (the plan's `min_distance` is
+    /// below the margin); the trajectory is the best compromise found.
+    Infeasible,
 }
 
 impl PlanStatus {
@@ -111,6 +128,7 @@ impl PlanStatus {
             PlanStatus::MaxIterations => "max_iterations",
             PlanStatus::Stalled => "stalled",
             PlanStatus::Failed => "failed",
+            PlanStatus::Infeasible => "infeasible",
         }
     }
 }
@@ -128,6 +146,10 @@ pub struct Plan {
     pub feature_cost: f64,
     /// w_s sum_t ||q_{t+1} - q_t||^2.
     pub smoothness_cost: f64,
+    /// With a collision scene: the smallest model distance between a link
+    /// sphere and an obstacle over the waypoints (start and goal included)
+    /// and the segment midpoints (None without one, or without obstacles).
+    pub min_distance: Option<f64>,
 }
 
 impl Plan {
@@ -172,7 +194,27 @@ pub fn plan(
     seed: Option<&Trajectory>,
     opts: &PlannerOptions,
 ) -> Result<Plan> {
+    plan_with_collisions(fs, theta, start, goal, n_waypoints, seed, opts, None)
+}
+
+/// `plan`, keeping the arm `collision.margin()` away from the scene's
+/// obstacles and `collision.joint_margin()` inside its joint limits (see the
+/// module doc).
+#[allow(clippy::too_many_arguments)]
+pub fn plan_with_collisions(
+    fs: &FeatureSet,
+    theta: &[f64],
+    start: &[f64],
+    goal: &[f64],
+    n_waypoints: usize,
+    seed: Option<&Trajectory>,
+    opts: &PlannerOptions,
+    collision: Option<&CollisionScene>,
+) -> Result<Plan> {
     check_theta(fs, theta)?;
+    if let Some(c) = collision {
+        c.check_robot(fs.robot())?;
+    }
     let robot = fs.robot();
     let dof = robot.dof();
     for (arg, q) in [("start", start), ("goal", goal)] {
@@ -214,6 +256,15 @@ pub fn plan(
     xi.waypoint_mut(0).copy_from_slice(start);
     xi.waypoint_mut(n_waypoints - 1).copy_from_slice(goal);
     let mut problem = Problem::new(fs, theta, n_waypoints, opts);
+    if let Some(c) = collision {
+        problem.limits = c.joint_limits(robot);
+        for t in 1..n_waypoints - 1 {
+            for (v, &(lo, hi)) in xi.waypoint_mut(t).iter_mut().zip(&problem.limits) {
+                *v = v.clamp(lo, hi);
+            }
+        }
+        problem.collide = Some(Collide::new(c, fs.robot(), n_waypoints));
+    }
     let plan = problem.run(xi, opts)?;
     interrupt::check()?;
     Ok(plan)
@@ -292,6 +343,156 @@ const CURVATURE_STEP: f64 = 1e-6;
 const LIMIT_SNAP: f64 = 1e-6;
 /// The trust box used when asking whether any progress is possible at all.
 const UNBOUNDED_RADIUS: f64 = 1e3;
+
+/// Pairs closer than margin + this (m) are linearised into each QP; farther
+/// ones cannot come within the margin in one step without the exact merit
+/// rejecting it.
+const ACTIVE_DISTANCE: f64 = 0.1;
+/// The largest collision violation (m) a plan may keep and still meet its
+/// constraints.
+pub const COLLISION_TOLERANCE: f64 = 1e-4;
+/// First and largest l1 penalty weight mu (cost per metre of violation).
+const MU_START: f64 = 10.0;
+const MU_MAX: f64 = 1e5;
+
+/// One linearised distance: value at x_k and gradient in the joint space of
+/// the (at most two) interior waypoints its configuration mixes.
+struct Row {
+    value: f64,
+    grad: Vec<f64>,
+    /// (interior waypoint index, weight): the configuration is
+    /// sum weight * q, the midpoint of a segment or a waypoint.
+    parts: Vec<(usize, f64)>,
+}
+
+/// The collision side of a solve.
+struct Collide<'a> {
+    scene: &'a CollisionScene,
+    robot: &'a Robot,
+    mu: f64,
+    frames: Frames,
+    q: Vec<f64>,
+    d: Vec<f64>,
+    g: Vec<f64>,
+    /// Where distances are taken: (a, b) is the midpoint of waypoints a and
+    /// b (a == b: the waypoint itself). Every waypoint and every segment; the
+    /// fixed endpoints only count towards the plan's clearance.
+    points: Vec<(usize, usize)>,
+    rows: Vec<Row>,
+}
+
+impl<'a> Collide<'a> {
+    fn new(scene: &'a CollisionScene, robot: &'a Robot, n_waypoints: usize) -> Self {
+        let points = (0..n_waypoints)
+            .map(|t| (t, t))
+            .chain((0..n_waypoints - 1).map(|t| (t, t + 1)))
+            .collect();
+        Self {
+            scene,
+            robot,
+            mu: MU_START,
+            frames: robot.new_frames(),
+            q: vec![0.0; robot.dof()],
+            d: vec![0.0; scene.n_pairs()],
+            g: vec![0.0; scene.n_pairs() * robot.dof()],
+            points,
+            rows: Vec::new(),
+        }
+    }
+
+    fn forward(&mut self, xi: &Trajectory, (a, b): (usize, usize)) {
+        let (qa, qb) = (xi.waypoint(a), xi.waypoint(b));
+        for (v, (x, y)) in self.q.iter_mut().zip(qa.iter().zip(qb)) {
+            *v = if a == b { *x } else { 0.5 * (x + y) };
+        }
+        self.robot.forward(&self.q, &mut self.frames);
+    }
+
+    /// (sum over points and pairs of max(0, margin - d), smallest d, smallest
+    /// d where a variable moves it: not at the fixed start and goal).
+    fn violation(&mut self, xi: &Trajectory) -> (f64, f64, f64) {
+        let m = self.scene.margin();
+        let last = xi.n_waypoints() - 1;
+        let (mut sum, mut least, mut free) = (0.0, f64::INFINITY, f64::INFINITY);
+        for k in 0..self.points.len() {
+            let (a, b) = self.points[k];
+            let fixed = a == b && (a == 0 || a == last);
+            self.forward(xi, (a, b));
+            self.scene
+                .distances_into(self.robot, &self.frames, &mut self.d, None);
+            for &v in &self.d {
+                sum += (m - v).max(0.0);
+                least = least.min(v);
+                if !fixed {
+                    free = free.min(v);
+                }
+            }
+        }
+        (sum, least, free)
+    }
+
+    /// The rows of the pairs within margin + ACTIVE_DISTANCE at xi.
+    fn linearise(&mut self, xi: &Trajectory) {
+        let dof = self.robot.dof();
+        let n = xi.n_waypoints();
+        let reach = self.scene.margin() + ACTIVE_DISTANCE;
+        self.rows.clear();
+        for k in 0..self.points.len() {
+            let (a, b) = self.points[k];
+            let parts: Vec<(usize, f64)> = if a == b {
+                vec![(a, 1.0)]
+            } else {
+                vec![(a, 0.5), (b, 0.5)]
+            }
+            .into_iter()
+            .filter(|&(w, _)| 0 < w && w < n - 1)
+            .map(|(w, f)| (w - 1, f))
+            .collect();
+            if parts.is_empty() {
+                continue;
+            }
+            self.forward(xi, (a, b));
+            self.scene
+                .distances_into(self.robot, &self.frames, &mut self.d, Some(&mut self.g));
+            for (r, &v) in self.d.iter().enumerate() {
+                if v < reach {
+                    self.rows.push(Row {
+                        value: v,
+                        grad: self.g[r * dof..(r + 1) * dof].to_vec(),
+                        parts: parts.clone(),
+                    });
+                }
+            }
+        }
+    }
+
+    /// grad d . step for one row.
+    fn linear(&self, row: &Row, step: &[f64]) -> f64 {
+        let dof = self.robot.dof();
+        row.parts
+            .iter()
+            .map(|&(w, f)| {
+                f * row
+                    .grad
+                    .iter()
+                    .zip(&step[w * dof..(w + 1) * dof])
+                    .map(|(g, s)| g * s)
+                    .sum::<f64>()
+            })
+            .sum()
+    }
+
+    /// mu * (linearised violation now - after `step`).
+    fn predicted_gain(&self, step: &[f64]) -> f64 {
+        let m = self.scene.margin();
+        let gain: f64 = self
+            .rows
+            .iter()
+            .map(|r| (m - r.value).max(0.0) - (m - r.value - self.linear(r, step)).max(0.0))
+            .sum();
+        self.mu * gain
+    }
+}
 
 /// A symmetric block-tridiagonal matrix over the interior waypoints: `diag[i]`
 /// is block (i, i), `off[i]` block (i, i + 1) (its transpose is (i + 1, i)).
@@ -429,6 +630,8 @@ struct Problem<'a> {
     block: DVector<f64>,
     /// Scratch of `BlockTridiagonal::is_positive_definite`.
     pd: [DMatrix<f64>; 4],
+    /// The collision constraints, when planning with a scene.
+    collide: Option<Collide<'a>>,
 }
 
 /// Buffers of the finite-difference curvature.
@@ -446,11 +649,20 @@ struct Point {
     jac: DMatrix<f64>,
     feature: f64,
     smooth: f64,
+    /// Collision violation (sum over points and pairs), smallest distance,
+    /// and smallest distance away from the fixed endpoints.
+    viol: f64,
+    least: f64,
+    least_free: f64,
 }
 
 impl Point {
     fn cost(&self) -> f64 {
         self.feature + self.smooth
+    }
+    /// The exact l1 merit; the cost itself without collisions (mu = 0, viol = 0).
+    fn merit(&self, mu: f64) -> f64 {
+        self.cost() + mu * self.viol
     }
 }
 
@@ -533,6 +745,7 @@ impl<'a> Problem<'a> {
             bd: vec![0.0; (n_waypoints - 2) * dof],
             block: DVector::zeros(dof),
             pd: std::array::from_fn(|_| DMatrix::zeros(dof, dof)),
+            collide: None,
         }
     }
 
@@ -548,6 +761,9 @@ impl<'a> Problem<'a> {
             xi,
             feature: 0.0,
             smooth: 0.0,
+            viol: 0.0,
+            least: f64::INFINITY,
+            least_free: f64::INFINITY,
         }
     }
 
@@ -557,7 +773,28 @@ impl<'a> Problem<'a> {
             .phi_subset_into(&p.xi, &self.active, &mut self.ws, &mut p.phi, Some(&mut p.jac))?;
         p.feature = self.theta.iter().zip(&p.phi).map(|(a, b)| a * b).sum();
         p.smooth = self.w_s * squared_steps(&p.xi);
+        if let Some(c) = &mut self.collide {
+            (p.viol, p.least, p.least_free) = c.violation(&p.xi);
+        }
         Ok(())
+    }
+
+    fn mu(&self) -> f64 {
+        self.collide.as_ref().map_or(0.0, |c| c.mu)
+    }
+
+    /// The model and the collision rows around `p`.
+    fn linearise(&mut self, p: &Point, curvature: bool, model: &mut Model) {
+        self.model_into(p, curvature, model);
+        if let Some(c) = &mut self.collide {
+            c.linearise(&p.xi);
+        }
+    }
+
+    /// The improvement the model promises for step d, penalties included.
+    fn promised(&mut self, model: &Model, d: &[f64]) -> f64 {
+        let gain = self.collide.as_ref().map_or(0.0, |c| c.predicted_gain(d));
+        self.predicted(model, d) + gain
     }
 
     /// theta^T d phi / d q at one configuration, per-waypoint features only.
@@ -788,6 +1025,11 @@ impl<'a> Problem<'a> {
     /// Clarabel copies its inputs, so `qp` (P, A and b) is rebuilt in place
     /// each call and only A is left as it is: it depends on n alone.
     fn solve_qp(&self, model: &Model, bounds: &Bounds, qp: &mut QpData) -> Option<Vec<f64>> {
+        if let Some(c) = &self.collide {
+            if !c.rows.is_empty() {
+                return self.solve_qp_collide(c, model, bounds, qp);
+            }
+        }
         let n = model.grad.len();
         let (lo, hi) = (&bounds.lo[..], &bounds.hi[..]);
         model.hess.upper_csc_into(model.dense_off, &mut qp.p);
@@ -801,6 +1043,80 @@ impl<'a> Problem<'a> {
             SolverStatus::Solved | SolverStatus::AlmostSolved => {
                 let mut d = solver.solution.x.clone();
                 // Interior-point solutions can sit a hair outside their bounds.
+                for ((v, l), h) in d.iter_mut().zip(lo).zip(hi) {
+                    *v = v.clamp(*l, *h);
+                }
+                d.iter().all(|v| v.is_finite()).then_some(d)
+            }
+            _ => None,
+        }
+    }
+
+    /// The QP with the collision rows as l1 penalties: variables (d, s),
+    /// min g^T d + 1/2 d^T B d + mu sum s over lo <= d <= hi,
+    /// -grad . d - s <= value - margin and -s <= 0. Returns d.
+    fn solve_qp_collide(
+        &self,
+        c: &Collide,
+        model: &Model,
+        bounds: &Bounds,
+        qp: &mut QpData,
+    ) -> Option<Vec<f64>> {
+        let n = model.grad.len();
+        let m = c.rows.len();
+        let dof = self.dof;
+        let (lo, hi) = (&bounds.lo[..], &bounds.hi[..]);
+        model.hess.upper_csc_into(model.dense_off, &mut qp.p);
+        let nnz = qp.p.rowval.len();
+        qp.p.colptr.extend(std::iter::repeat_n(nnz, m));
+        (qp.p.m, qp.p.n) = (n + m, n + m);
+        // Rows touching each interior waypoint, in row order.
+        let mut touching: Vec<Vec<(usize, f64)>> = vec![Vec::new(); self.n_interior()];
+        for (r, row) in c.rows.iter().enumerate() {
+            for &(w, f) in &row.parts {
+                touching[w].push((r, f));
+            }
+        }
+        let (mut colptr, mut rowval, mut nzval) = (vec![0], Vec::new(), Vec::new());
+        for col in 0..n {
+            let (w, j) = (col / dof, col % dof);
+            rowval.extend([col, n + col]);
+            nzval.extend([1.0, -1.0]);
+            for &(r, f) in &touching[w] {
+                let v = -f * c.rows[r].grad[j];
+                if v != 0.0 {
+                    rowval.push(2 * n + r);
+                    nzval.push(v);
+                }
+            }
+            colptr.push(rowval.len());
+        }
+        for k in 0..m {
+            rowval.extend([2 * n + k, 2 * n + m + k]);
+            nzval.extend([-1.0, -1.0]);
+            colptr.push(rowval.len());
+        }
+        let a = CscMatrix::new(2 * n + 2 * m, n + m, colptr, rowval, nzval);
+        let margin = c.scene.margin();
+        let b: Vec<f64> = hi
+            .iter()
+            .copied()
+            .chain(lo.iter().map(|v| -v))
+            .chain(c.rows.iter().map(|r| r.value - margin))
+            .chain(std::iter::repeat_n(0.0, m))
+            .collect();
+        let q: Vec<f64> = model
+            .grad
+            .iter()
+            .copied()
+            .chain(std::iter::repeat_n(c.mu, m))
+            .collect();
+        let cones = [NonnegativeConeT(2 * n + 2 * m)];
+        let mut solver = DefaultSolver::new(&qp.p, &q, &a, &b, &cones, self.settings.clone()).ok()?;
+        solver.solve();
+        match solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => {
+                let mut d = solver.solution.x[..n].to_vec();
                 for ((v, l), h) in d.iter_mut().zip(lo).zip(hi) {
                     *v = v.clamp(*l, *h);
                 }
@@ -826,7 +1142,7 @@ impl<'a> Problem<'a> {
         let mut cur = self.point(xi);
         self.evaluate(&mut cur)?;
         let mut model = self.new_model();
-        self.model_into(&cur, opts.feature_curvature, &mut model);
+        self.linearise(&cur, opts.feature_curvature, &mut model);
         let mut bounds = Bounds {
             lo: vec![0.0; n],
             hi: vec![0.0; n],
@@ -836,73 +1152,106 @@ impl<'a> Problem<'a> {
         let mut delta = opts.trust_radius;
         let mut iterations = 0;
         let status = loop {
-            // An interrupted plan stops like one out of iterations; `run` then
-            // reports the interruption instead.
-            if iterations >= opts.max_iterations || interrupt::requested() {
-                break PlanStatus::MaxIterations;
-            }
-            let x = &cur.xi.as_slice()[interior.clone()];
-            self.step_bounds(x, delta, &mut bounds);
-            let Some(mut d) = self.solve_qp(&model, &bounds, &mut qp) else {
-                break PlanStatus::Failed;
-            };
-            let Bounds { lo, hi, by_trust } = &bounds;
-            iterations += 1;
-            // Put variables the QP left a hair inside a joint limit onto it.
-            for c in 0..n {
-                let (ql, qh) = self.limits[c % dof];
-                if !by_trust[c].1 && hi[c] - d[c] < LIMIT_SNAP {
-                    d[c] = qh - x[c];
-                } else if !by_trust[c].0 && d[c] - lo[c] < LIMIT_SNAP {
-                    d[c] = ql - x[c];
+            let status = loop {
+                // An interrupted plan stops like one out of iterations; `run` then
+                // reports the interruption instead.
+                if iterations >= opts.max_iterations || interrupt::requested() {
+                    break PlanStatus::MaxIterations;
                 }
-            }
-            let limited = d.iter().zip(by_trust).any(|(v, &(tl, th))| {
-                (th && *v >= delta * (1.0 - 1e-5)) || (tl && *v <= -delta * (1.0 - 1e-5))
-            });
-            let pred = self.predicted(&model, &d);
-            let threshold = opts.tolerance * cur.cost().abs().max(1e-3);
-            cand.xi.as_mut_slice().copy_from_slice(cur.xi.as_slice());
-            for (c, (v, s)) in cand.xi.as_mut_slice()[interior.clone()]
-                .iter_mut()
-                .zip(&d)
-                .enumerate()
-            {
-                let (ql, qh) = self.limits[c % dof];
-                *v = (*v + s).clamp(ql, qh);
-            }
-            self.evaluate(&mut cand)?;
-            let actual = cur.cost() - cand.cost();
-            if !limited && pred <= threshold {
-                if actual > 0.0 {
+                let mu = self.mu();
+                let x = &cur.xi.as_slice()[interior.clone()];
+                self.step_bounds(x, delta, &mut bounds);
+                let Some(mut d) = self.solve_qp(&model, &bounds, &mut qp) else {
+                    break PlanStatus::Failed;
+                };
+                let Bounds { lo, hi, by_trust } = &bounds;
+                iterations += 1;
+                // Put variables the QP left a hair inside a joint limit onto it.
+                for c in 0..n {
+                    let (ql, qh) = self.limits[c % dof];
+                    if !by_trust[c].1 && hi[c] - d[c] < LIMIT_SNAP {
+                        d[c] = qh - x[c];
+                    } else if !by_trust[c].0 && d[c] - lo[c] < LIMIT_SNAP {
+                        d[c] = ql - x[c];
+                    }
+                }
+                let limited = d.iter().zip(by_trust).any(|(v, &(tl, th))| {
+                    (th && *v >= delta * (1.0 - 1e-5)) || (tl && *v <= -delta * (1.0 - 1e-5))
+                });
+                let pred = self.promised(&model, &d);
+                let threshold = opts.tolerance * cur.merit(mu).abs().max(1e-3);
+                cand.xi.as_mut_slice().copy_from_slice(cur.xi.as_slice());
+                for (c, (v, s)) in cand.xi.as_mut_slice()[interior.clone()]
+                    .iter_mut()
+                    .zip(&d)
+                    .enumerate()
+                {
+                    let (ql, qh) = self.limits[c % dof];
+                    *v = (*v + s).clamp(ql, qh);
+                }
+                self.evaluate(&mut cand)?;
+                let actual = cur.merit(mu) - cand.merit(mu);
+                if !limited && pred <= threshold {
+                    if actual > 0.0 {
+                        std::mem::swap(&mut cur, &mut cand);
+                        if self.collide.is_some() {
+                            self.linearise(&cur, opts.feature_curvature, &mut model);
+                        }
+                    }
+                    break PlanStatus::Converged;
+                }
+                let ratio = if pred > 0.0 {
+                    actual / pred
+                } else {
+                    f64::NEG_INFINITY
+                };
+                if ratio > 0.1 {
                     std::mem::swap(&mut cur, &mut cand);
+                    self.linearise(&cur, opts.feature_curvature, &mut model);
+                    if ratio > 0.75 {
+                        delta = (1.5 * delta).min(opts.trust_radius);
+                    }
+                } else {
+                    delta *= 0.5;
+                    if delta < opts.min_trust_radius {
+                        // Is any progress possible at all? Minimise the model over
+                        // the joint limits alone.
+                        let x = &cur.xi.as_slice()[interior.clone()];
+                        self.step_bounds(x, UNBOUNDED_RADIUS, &mut bounds);
+                        break match self.solve_qp(&model, &bounds, &mut qp) {
+                            None => PlanStatus::Failed,
+                            Some(d) if self.promised(&model, &d) <= threshold => PlanStatus::Converged,
+                            Some(_) => PlanStatus::Stalled,
+                        };
+                    }
                 }
-                break PlanStatus::Converged;
-            }
-            let ratio = if pred > 0.0 {
-                actual / pred
-            } else {
-                f64::NEG_INFINITY
             };
-            if ratio > 0.1 {
-                std::mem::swap(&mut cur, &mut cand);
-                self.model_into(&cur, opts.feature_curvature, &mut model);
-                if ratio > 0.75 {
-                    delta = (1.5 * delta).min(opts.trust_radius);
+            // Still in collision at a stationary point of the merit: weigh the
+            // violation more and go on (TrajOpt's penalty loop).
+            let margin = self.collide.as_ref().map(|c| c.scene.margin());
+            if let (Some(m), Some(c)) = (margin, self.collide.as_mut()) {
+                // (A collision at the fixed start or goal no weight can move.)
+                let violated = m - cur.least_free > COLLISION_TOLERANCE;
+                let stopped = matches!(status, PlanStatus::Converged | PlanStatus::Stalled);
+                if violated && stopped && c.mu < MU_MAX && iterations < opts.max_iterations {
+                    c.mu *= 10.0;
+                    delta = opts.trust_radius;
+                    continue;
                 }
-            } else {
-                delta *= 0.5;
-                if delta < opts.min_trust_radius {
-                    // Is any progress possible at all? Minimise the model over
-                    // the joint limits alone.
-                    let x = &cur.xi.as_slice()[interior.clone()];
-                    self.step_bounds(x, UNBOUNDED_RADIUS, &mut bounds);
-                    break match self.solve_qp(&model, &bounds, &mut qp) {
-                        None => PlanStatus::Failed,
-                        Some(d) if self.predicted(&model, &d) <= threshold => PlanStatus::Converged,
-                        Some(_) => PlanStatus::Stalled,
-                    };
-                }
+            }
+            break status;
+        };
+        let (status, min_distance) = match &self.collide {
+            None => (status, None),
+            Some(c) => {
+                let least = (c.scene.n_pairs() > 0).then_some(cur.least);
+                let violated = c.scene.margin() - cur.least > COLLISION_TOLERANCE;
+                let status = if violated && status != PlanStatus::Failed {
+                    PlanStatus::Infeasible
+                } else {
+                    status
+                };
+                (status, least)
             }
         };
         Ok(Plan {
@@ -912,6 +1261,7 @@ impl<'a> Problem<'a> {
             xi: cur.xi,
             status,
             iterations,
+            min_distance,
         })
     }
 }
@@ -1467,5 +1817,139 @@ mod tests {
         assert!((feature - want_f).abs() < 1e-14);
         assert!((smooth - 2.0 * d2 / (T - 1) as f64).abs() < 1e-12);
         assert!((total - feature - smooth).abs() < 1e-14);
+    }
+
+    fn panda_urdf() -> std::path::PathBuf {
+        crate::test_support::pybullet_data().join("franka_panda/panda.urdf")
+    }
+
+    fn sphere_at(name: &str, c: [f64; 3], r: f64) -> crate::collision::Obstacle {
+        crate::collision::Obstacle::new(name, crate::collision::Shape::Sphere { radius: r }, c).unwrap()
+    }
+
+    #[test]
+    fn an_obstacle_on_the_path_is_avoided_by_the_margin() {
+        let fs = scene();
+        let robot = fs.robot();
+        let theta = [1.0, 0.5, 0.0];
+        let opts = PlannerOptions::default();
+        let free = plan(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        // A ball 4 cm below the unconstrained plan's end effector half way.
+        let p = robot.ee_pose(free.xi.waypoint(10)).unwrap().translation.vector;
+        let obstacles = vec![sphere_at("ball", [p.x, p.y, p.z - 0.04], 0.05)];
+        let cs = CollisionScene::from_urdf(robot, &panda_urdf(), obstacles, 0.02, 0.05).unwrap();
+        let before = cs.clearance(robot, &free.xi, 2).unwrap().unwrap();
+        assert!(
+            before.distance < 0.0,
+            "the unconstrained plan should hit the ball: {before:?}"
+        );
+        let p = plan_with_collisions(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts, Some(&cs)).unwrap();
+        assert_eq!(p.status, PlanStatus::Converged, "{p:?}");
+        // Waypoints and segment midpoints: what the constraints cover.
+        let after = cs.clearance(robot, &p.xi, 2).unwrap().unwrap();
+        assert!(after.distance >= 0.02 - COLLISION_TOLERANCE, "{after:?}");
+        assert!((p.min_distance.unwrap() - after.distance).abs() < 1e-12);
+        // Some pair sits on the margin: the constraint is what bends the plan.
+        assert!(after.distance < 0.02 + 1e-3, "{after:?}");
+        let lim = cs.joint_limits(robot);
+        for q in p.xi.waypoints().skip(1).take(T - 2) {
+            for (v, (lo, hi)) in q.iter().zip(&lim) {
+                assert!(lo <= v && v <= hi);
+            }
+        }
+        assert!(p.cost > free.cost, "the constrained optimum costs more");
+    }
+
+    #[test]
+    fn an_unreachable_clearance_is_reported_as_infeasible() {
+        let fs = scene();
+        let robot = fs.robot();
+        // A ball around the goal's end effector: the last interior waypoints cannot leave it.
+        let g = robot.ee_pose(&goal()).unwrap().translation.vector;
+        let cs = CollisionScene::from_urdf(
+            robot,
+            &panda_urdf(),
+            vec![sphere_at("ball", g.into(), 0.15)],
+            0.02,
+            0.0,
+        )
+        .unwrap();
+        let p = plan_with_collisions(
+            &fs,
+            &[1.0, 0.5, 0.0],
+            &PANDA_HOME,
+            &goal(),
+            T,
+            None,
+            &PlannerOptions::default(),
+            Some(&cs),
+        )
+        .unwrap();
+        assert_eq!(p.status, PlanStatus::Infeasible);
+        assert_eq!(p.status.as_str(), "infeasible");
+        assert!(!p.converged());
+        assert!(p.min_distance.unwrap() < 0.02 - COLLISION_TOLERANCE);
+    }
+
+    #[test]
+    fn far_obstacles_change_nothing() {
+        let fs = scene();
+        let robot = fs.robot();
+        let cs = CollisionScene::from_urdf(
+            robot,
+            &panda_urdf(),
+            vec![sphere_at("far", [5.0, 5.0, 5.0], 0.1)],
+            0.02,
+            0.0,
+        )
+        .unwrap();
+        let theta = [1.0, 0.5, 2.0];
+        let opts = PlannerOptions::default();
+        let a = plan(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts).unwrap();
+        let b = plan_with_collisions(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts, Some(&cs)).unwrap();
+        assert_eq!(a.xi, b.xi);
+        assert_eq!((a.status, a.iterations), (b.status, b.iterations));
+        assert!(a.min_distance.is_none() && b.min_distance.unwrap() > 4.0);
+    }
+
+    #[test]
+    fn the_joint_margin_holds_where_the_optimum_wants_the_limit() {
+        let (fs, start, goal) = limit_scene(panda());
+        let hi = fs.robot().joint_limits()[0].1;
+        let cs = CollisionScene::from_urdf(fs.robot(), &panda_urdf(), vec![], 0.02, 0.05).unwrap();
+        let p = plan_with_collisions(
+            &fs,
+            &[-5.0],
+            &start,
+            &goal,
+            8,
+            None,
+            &PlannerOptions::default(),
+            Some(&cs),
+        )
+        .unwrap();
+        assert_eq!(p.status, PlanStatus::Converged);
+        for t in 1..7 {
+            let v = p.xi.waypoint(t)[0];
+            assert!((v - (hi - 0.05)).abs() < 1e-9, "waypoint {t}: joint 0 at {v}");
+        }
+    }
+
+    #[test]
+    fn a_scene_for_another_robot_is_refused() {
+        let fs = scene();
+        let other = Robot::from_urdf_file(&panda_urdf(), "panda_link7").unwrap();
+        let cs = CollisionScene::from_urdf(&other, &panda_urdf(), vec![], 0.02, 0.0).unwrap();
+        let r = plan_with_collisions(
+            &fs,
+            &[1.0, 0.0, 0.0],
+            &PANDA_HOME,
+            &goal(),
+            T,
+            None,
+            &PlannerOptions::default(),
+            Some(&cs),
+        );
+        assert!(matches!(r, Err(Error::Value { arg: "collision", .. })));
     }
 }
