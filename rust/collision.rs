@@ -879,14 +879,11 @@ mod tests {
         }
         // Every mesh vertex lies inside its capsule.
         let dir = pybullet_data().join("franka_panda/meshes/collision");
-        for (link, file) in [
-            ("panda_link4", "link4.obj"),
-            ("panda_hand", "hand.obj"),
-            ("panda_link7", "link7.obj"),
-        ] {
+        let files = (1..=7).map(|i| (format!("panda_link{i}"), format!("link{i}.obj")));
+        for (link, file) in files.chain([("panda_hand".to_string(), "hand.obj".to_string())]) {
             let c = s.capsules().iter().find(|c| c.source == link).unwrap();
             // These links' collision origins are the identity in the Panda's URDF.
-            for v in read_mesh_vertices(&dir.join(file)).unwrap() {
+            for v in read_mesh_vertices(&dir.join(&file)).unwrap() {
                 let ab = c.b - c.a;
                 let t = if ab.norm() > 0.0 {
                     ((v - c.a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from . import diagnosis, errors, explain, features, human
 from ._core import (
+    CollisionScene,
     Correction,
     Deformation,
     Diagnosis,
@@ -55,6 +56,7 @@ def confidence(
 __version__ = "0.1.0"
 
 __all__ = [
+    "CollisionScene",
     "Correction",
     "Deformation",
     "Diagnosis",

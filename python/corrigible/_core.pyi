@@ -14,7 +14,7 @@ _F64: TypeAlias = npt.NDArray[np.float64]
 # The fixed strings the core returns or accepts.
 _CorrectionStatus: TypeAlias = Literal["converged", "infeasible", "max_iterations", "degenerate"]
 _HumanStatus: TypeAlias = Literal["converged", "max_iterations", "failed"]
-_PlanStatus: TypeAlias = Literal["converged", "max_iterations", "stalled", "failed"]
+_PlanStatus: TypeAlias = Literal["converged", "max_iterations", "stalled", "failed", "infeasible"]
 _ConfidenceKind: TypeAlias = Literal["finite", "capped", "excess"]
 _StatePart: TypeAlias = Literal["position", "rotation", "objects"]
 
@@ -33,6 +33,7 @@ __all__ = [
     "LIMITS",
     "Plan",
     "plan",
+    "CollisionScene",
     "trajectory_cost",
     "HumanCorrection",
     "human_correction",
@@ -316,8 +317,43 @@ class Plan:
     def feature_cost(self) -> float: ...
     @property
     def smoothness_cost(self) -> float: ...
+    @property
+    def min_distance(self) -> float | None:
+        """With a CollisionScene: the smallest link-obstacle distance (m) over the
+        waypoints and segment midpoints."""
     def check(self) -> Plan:
         """Self if converged; raises ConvergenceError otherwise."""
+
+@final
+class CollisionScene:
+    """Link spheres bounding the URDF's collision geometry, static obstacles
+    (name, shape, center, size) and the margins a collision-aware plan keeps."""
+
+    def __new__(
+        cls,
+        robot: Robot,
+        urdf: str | PathLike[str],
+        obstacles: Sequence[tuple[str, str, _ArrayLike, _ArrayLike]],
+        *,
+        margin: float = 0.02,
+        joint_margin: float = 0.05,
+    ) -> CollisionScene: ...
+    @property
+    def margin(self) -> float: ...
+    @property
+    def joint_margin(self) -> float: ...
+    @property
+    def obstacle_names(self) -> list[str]: ...
+    @property
+    def links(self) -> list[str]: ...
+    @property
+    def n_spheres(self) -> int: ...
+    def capsules(self, robot: Robot) -> list[tuple[str, _F64, _F64, float]]:
+        """(chain link, a, b, radius) of each modelled link's bounding capsule."""
+    def link_distances(self, robot: Robot, q: _ArrayLike) -> _F64:
+        """(links, obstacles) smallest signed distances (m) at configuration q."""
+    def clearance(self, robot: Robot, xi: _ArrayLike, substeps: int = 2) -> dict[str, Any] | None:
+        """{distance, at, link, obstacle, margin, clear}: xi's closest approach."""
 
 def plan(
     feature_set: FeatureSet,
@@ -332,9 +368,10 @@ def plan(
     trust_radius: float = 0.3,
     min_trust_radius: float = 1e-5,
     tolerance: float = 1e-6,
+    collision: CollisionScene | None = None,
 ) -> Plan:
     """argmin theta . Phi(xi) + smoothness * sum ||q_{t+1} - q_t||^2,
-    endpoints fixed, within joint limits."""
+    endpoints fixed, within joint limits (and clear of `collision`'s obstacles)."""
 
 def trajectory_cost(
     feature_set: FeatureSet, theta: _ArrayLike, xi: _ArrayLike, smoothness: float = 1.0

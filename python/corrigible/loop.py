@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Callable, Optional
 import numpy as np
 
 from ._core import (
+    CollisionScene,
     Correction,
     Deformation,
     FeatureSet,
@@ -107,6 +108,7 @@ class Learner:
         smoothness: float = 1.0,
         theta_max: float = float("inf"),
         feature_tolerance: float = 1e-3,
+        collision: CollisionScene | None = None,
     ):
         self.feature_set = feature_set
         self.theta = np.asarray(theta, dtype=float).copy()
@@ -127,6 +129,8 @@ class Learner:
         self.smoothness = smoothness
         self.theta_max = theta_max
         self.feature_tolerance = feature_tolerance
+        #: What plans keep clear of (corrigible.collision); None: no obstacles.
+        self.collision = collision
 
     @property
     def names(self) -> list[str]:
@@ -143,11 +147,25 @@ class Learner:
         from . import plan as _plan
 
         p = _plan(
-            self.feature_set, self.theta, start, goal, n_waypoints, seed, smoothness=self.smoothness
+            self.feature_set,
+            self.theta,
+            start,
+            goal,
+            n_waypoints,
+            seed,
+            smoothness=self.smoothness,
+            collision=self.collision,
         )
         if p.status == "failed":
             raise ConvergenceError(f"the planner failed: {p!r}")
         return p
+
+    def clearance(self, xi) -> dict | None:
+        """xi's closest approach to the obstacles (CollisionScene.clearance), None
+        without a collision scene."""
+        if self.collision is None:
+            return None
+        return self.collision.clearance(self.feature_set.robot, xi)
 
     def detect(
         self, xi_r: np.ndarray, u_h: np.ndarray, index: int, feature_set: FeatureSet | None = None
@@ -255,7 +273,9 @@ def algorithm1(
     say = progress or (lambda s: None)
     say("planning xi_R ...")
     plan = learner.plan(start, goal, n_waypoints)
+    _say_clearance(say, "xi_R", plan)
     xi = xi0 = plan.xi
+    first_plan = {"status": plan.status, "min_distance": plan.min_distance}
     theta0 = learner.theta_dict()
     cost0 = float(human.true_cost(xi))
     records: list[CorrectionRecord] = []
@@ -273,6 +293,18 @@ def algorithm1(
             f"beta-hat = {d.beta:.4g}"
         )
         extra: dict = {}
+        # Is the human's corrected trajectory physically possible? (Learned from
+        # all the same, as the paper's update does, but never silently.)
+        xi_h_clear = learner.clearance(learner.deformation.apply(xi, u_h, index))
+        if xi_h_clear is not None:
+            extra["xi_h_clearance"] = xi_h_clear
+            extra["xi_h_collides"] = not xi_h_clear["clear"]
+            if not xi_h_clear["clear"]:
+                say(
+                    f"  warning: the deformed xi_H brings {xi_h_clear['link']} to "
+                    f"{xi_h_clear['distance']:.3f} m of {xi_h_clear['obstacle']} (margin "
+                    f"{xi_h_clear['margin']} m) at waypoint {xi_h_clear['at']:.1f}"
+                )
         before = learner.theta.copy()
         names_before = learner.names
         if diagnoser is not None:
@@ -310,6 +342,9 @@ def algorithm1(
         cost_before = float(human.true_cost(xi))
         say("replanning ...")
         plan = learner.plan(start, goal, n_waypoints, seed=xi)
+        _say_clearance(say, "the replan", plan)
+        if plan.min_distance is not None:
+            extra["plan_min_distance"] = plan.min_distance
         xi = plan.xi
         records.append(
             CorrectionRecord(
@@ -339,4 +374,13 @@ def algorithm1(
         theta_after=learner.theta_dict(),
         xi_before=xi0,
         xi_after=xi,
+        extra={"first_plan": first_plan},
     )
+
+
+def _say_clearance(say: Callable[[str], None], what: str, plan) -> None:
+    if plan.status == "infeasible":
+        say(
+            f"  warning: {what} could not keep its collision margin: closest approach "
+            f"{plan.min_distance:.3f} m (plan status 'infeasible')"
+        )

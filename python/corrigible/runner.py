@@ -137,6 +137,12 @@ def make_learner(
     effort = (
         scenario.learner_effort if scenario.learner_effort is not None else scenario.human_effort
     )
+    collision = None
+    if scenario.collisions:
+        from .collision import scene_for
+
+        # The robot plans around the table and the objects where they stand now.
+        collision = scene_for(scenario, robot, "test")
     return Learner(
         fs,
         theta,
@@ -144,6 +150,7 @@ def make_learner(
         alpha=scenario.learner_alpha,
         effort=effort,
         smoothness=scenario.smoothness,
+        collision=collision,
     )
 
 

@@ -106,6 +106,10 @@ class Scenario:
     corrections: int
     one_feature_at_a_time: bool
     smoothness: float
+    #: Plan clear of the table and the objects ([planner] collisions, margin, joint_margin).
+    collisions: bool = True
+    margin: float = 0.02
+    joint_margin: float = 0.05
     learner_identities: str = "known"
     learner_initial: str = "given"  # "irl": theta from offline IRL on demonstrations
     learner_demonstrations: int = 5
@@ -243,6 +247,10 @@ def _one_of(*choices: str):
 
 def _positive(v: float) -> str | None:
     return None if v > 0 else f"must be positive, got {v}"
+
+
+def _non_negative(v: float) -> str | None:
+    return None if 0 <= v < float("inf") else f"must be >= 0 and finite, got {v}"
 
 
 def parse(text: str, source: str = "<string>") -> Scenario:
@@ -498,6 +506,11 @@ def parse(text: str, source: str = "<string>") -> Scenario:
 
     planner = top.table("planner", default={})
     smoothness = planner.get("smoothness", float, 1.0, check=_positive)
+    # Collision-aware planning (corrigible.collision): keep `margin` (m) from the
+    # table and the objects, `joint_margin` (rad) inside the joint limits.
+    collisions = planner.get("collisions", bool, True)
+    margin = planner.get("margin", float, 0.02, check=_non_negative)
+    joint_margin = planner.get("joint_margin", float, 0.05, check=_non_negative)
     planner.done()
     top.done()
 
@@ -529,6 +542,9 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         corrections=corrections,
         one_feature_at_a_time=one_at_a_time,
         smoothness=smoothness,
+        collisions=collisions,
+        margin=margin,
+        joint_margin=joint_margin,
         learner_identities=identities,
         learner_initial=initial,
         learner_demonstrations=demonstrations,

@@ -534,6 +534,35 @@ class Scene:
         )
         return np.array(s[4])
 
+    def closest(self, q=None, max_distance: float = 1.0) -> dict[str, tuple[float, str]]:
+        """{obstacle: (distance, link)}: PyBullet's own closest distance
+        (``getClosestPoints`` on the loaded collision shapes; negative when
+        penetrating) between the arm and the table (``"table"``) and each
+        object, with the arm's link that comes closest. With ``q`` the arm is
+        first teleported there (``reset``). Obstacles farther than
+        ``max_distance`` read (inf, "")."""
+        if q is not None:
+            self.reset(q)
+        bodies = dict(self._bodies_by_name())
+        names = {i: n for n, i in self.link_index.items()}
+        names[-1] = self._call(self._p.getBodyInfo, self.body)[0].decode()
+        out = {}
+        for name, body in bodies.items():
+            pts = self._call(self._p.getClosestPoints, self.body, body, float(max_distance))
+            if not pts:
+                out[name] = (float("inf"), "")
+                continue
+            best = min(pts, key=lambda c: c[8])
+            out[name] = (float(best[8]), names.get(best[3], str(best[3])))
+        return out
+
+    def _bodies_by_name(self):
+        if getattr(self, "table", None) is not None:
+            yield "table", self.table
+        for n, (body, obj) in self._objects.items():
+            if obj.collision:
+                yield n, body
+
     # ---------------------------------------------------------------- sensing
 
     def step(self, force=None, link: str | None = None) -> np.ndarray:

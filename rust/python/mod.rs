@@ -3,6 +3,7 @@
 //! No algorithm lives here. One file per area; each registers its names.
 
 mod batch;
+mod collision;
 mod convert;
 mod core;
 mod diagnosis;
@@ -20,5 +21,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     training::register(m)?;
     diagnosis::register(m)?;
     batch::register(m)?;
+    collision::register(m)?;
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! Bindings of the trajectory optimiser: `plan` and `trajectory_cost`.
 
+use super::collision::PyCollisionScene;
 use super::convert::{checked, interruptible, raise, to_array2, trajectory, vector, OrRaise};
 use super::core::PyFeatureSet;
 use crate::error::Error;
@@ -8,7 +9,8 @@ use numpy::PyArray2;
 use pyo3::prelude::*;
 
 /// The result of `plan`. Only `status == "converged"` is a (local) optimum;
-/// the other statuses ("max_iterations", "stalled", "failed") come with the
+/// the other statuses ("max_iterations", "stalled", "failed", "infeasible":
+/// a collision margin not met) come with the
 /// best trajectory found. `check()` raises ConvergenceError for those.
 #[pyclass(module = "corrigible", name = "Plan", frozen)]
 pub struct PyPlan {
@@ -23,7 +25,7 @@ impl PyPlan {
         let xi = &self.inner.xi;
         to_array2(py, xi.n_waypoints(), xi.dof(), xi.as_slice().to_vec())
     }
-    /// "converged", "max_iterations", "stalled" or "failed".
+    /// "converged", "max_iterations", "stalled", "failed" or "infeasible".
     #[getter]
     fn status(&self) -> &'static str {
         self.inner.status.as_str()
@@ -52,6 +54,12 @@ impl PyPlan {
     fn smoothness_cost(&self) -> f64 {
         self.inner.smoothness_cost
     }
+    /// With `collision`: the smallest model distance (m) between a link and an
+    /// obstacle over the waypoints and segment midpoints; None without.
+    #[getter]
+    fn min_distance(&self) -> Option<f64> {
+        self.inner.min_distance
+    }
     /// Return self if converged, else raise ConvergenceError with the status.
     fn check(slf: PyRef<'_, Self>) -> PyResult<Py<Self>> {
         let (ok, status, it) = (
@@ -65,13 +73,16 @@ impl PyPlan {
     fn __repr__(&self) -> String {
         format!(
             "Plan(status='{}', cost={:.6}, feature_cost={:.6}, smoothness_cost={:.6}, iterations={}, \
-             n_waypoints={})",
+             n_waypoints={}{})",
             self.inner.status.as_str(),
             self.inner.cost,
             self.inner.feature_cost,
             self.inner.smoothness_cost,
             self.inner.iterations,
-            self.inner.xi.n_waypoints()
+            self.inner.xi.n_waypoints(),
+            self.inner
+                .min_distance
+                .map_or(String::new(), |d| format!(", min_distance={d:.4}"))
         )
     }
 }
@@ -80,10 +91,13 @@ impl PyPlan {
 /// the joint configurations `start` and `goal` fixed and every waypoint inside
 /// the joint limits. `seed` (T, dof), e.g. the previous plan, must start at
 /// `start` and end at `goal`; the straight joint-space line is used when None.
+/// With `collision` (a CollisionScene) every link keeps its margin from the
+/// obstacles and the joints their margin inside the limits; status
+/// "infeasible" says the clearance could not be met (see `min_distance`).
 #[pyfunction]
 #[pyo3(signature = (feature_set, theta, start, goal, n_waypoints, seed=None, *,
                     smoothness=1.0, max_iterations=100, trust_radius=0.3,
-                    min_trust_radius=1e-5, tolerance=1e-6))]
+                    min_trust_radius=1e-5, tolerance=1e-6, collision=None))]
 #[allow(clippy::too_many_arguments)]
 fn plan(
     py: Python<'_>,
@@ -98,6 +112,7 @@ fn plan(
     trust_radius: f64,
     min_trust_radius: f64,
     tolerance: f64,
+    collision: Option<PyRef<'_, PyCollisionScene>>,
 ) -> PyResult<PyPlan> {
     let fs = &feature_set.get();
     let dof = fs.robot().dof();
@@ -122,8 +137,18 @@ fn plan(
         tolerance,
         ..Default::default()
     };
+    let scene = collision.as_ref().map(|c| &c.inner);
     let inner = interruptible(py, || {
-        planner::plan(fs, &theta, &start, &goal, n_waypoints, seed.as_ref(), &opts)
+        planner::plan_with_collisions(
+            fs,
+            &theta,
+            &start,
+            &goal,
+            n_waypoints,
+            seed.as_ref(),
+            &opts,
+            scene,
+        )
     })?;
     Ok(PyPlan { inner })
 }

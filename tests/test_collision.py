@@ -1,0 +1,218 @@
+"""Collision-aware planning checked against PyBullet's own distances.
+
+The truth is ``Scene.closest``: PyBullet's ``getClosestPoints`` between the
+arm's loaded collision shapes (the URDF meshes' convex hulls) and the table and
+objects, independent of corrigible's sphere model.
+
+Measured when written (Panda, 200 random configurations in the joint limits,
+table + laptop box + vase cylinder + a ball; pairs closer than 0.3 m): the
+model's distance never exceeded PyBullet's (worst model - truth -0.1 mm... see
+the test's message), median gap 1.6 cm, largest 6.4 cm (link5, whose capsule
+is loosest). Bundled scenarios, every plan and replan at waypoints and segment
+midpoints: smallest link-table distance -0.041 m (missing_feature's replan,
+the right finger 4 cm into the table) without the constraints, 0.023 m with
+them (margin 0.02 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import corrigible
+import numpy as np
+import pytest
+from corrigible import collision as C
+from corrigible import scenario as S
+from corrigible.errors import ParameterError, ShapeError
+
+p = pytest.importorskip("pybullet")
+sim = pytest.importorskip("corrigible.sim")
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+SEED = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+#: PyBullet's GJK distances (float32, a termination tolerance) came out below the
+#: model's by up to 0.44 mm at 9 cm (link6 to a sphere) in the run that wrote this
+#: file: 1 mm is allowed for that, not for the model (whose capsules hold every mesh
+#: vertex, rust/collision.rs).
+PB_TOL = 1e-3
+
+
+def _points(xi):
+    """Waypoints and segment midpoints: where the planner's constraints hold."""
+    xi = np.asarray(xi, float)
+    return [xi[t] for t in range(len(xi))] + [(xi[t] + xi[t + 1]) / 2 for t in range(len(xi) - 1)]
+
+
+def _truth_min(scene, xi) -> tuple[float, str, str]:
+    best = (np.inf, "", "")
+    for q in _points(xi):
+        for name, (d, link) in scene.closest(q, 2.0).items():
+            if d < best[0]:
+                best = (d, link, name)
+    return best
+
+
+def _scene_objects(sc):
+    return [sim.SceneObject(o.name, o.shape, o.test, o.size) for o in sc.objects]
+
+
+def _per_link_truth(scene, obstacle: str, link: str) -> float:
+    body = scene.table if obstacle == "table" else scene.object_body(obstacle)
+    pts = p.getClosestPoints(
+        scene.body, body, 0.3, linkIndexA=scene.link_index[link], physicsClientId=scene.client
+    )
+    return min((c[8] for c in pts), default=np.inf)
+
+
+def test_model_distances_never_exceed_pybullets():
+    sc = S.load("vase")
+    robot = corrigible.Robot.from_urdf(sc.urdf, sc.ee_link)
+    obstacles = C.obstacles(sc) + [("ball", "sphere", [0.45, -0.3, 0.25], [0.06])]
+    cs = corrigible.CollisionScene(robot, sc.urdf, obstacles)
+    objects = _scene_objects(sc) + [sim.SceneObject("ball", "sphere", (0.45, -0.3, 0.25), (0.06,))]
+    rng = np.random.default_rng(0)
+    lo, hi = robot.joint_limits().T
+    gaps, inside = [], 0
+    with sim.Scene(sc.urdf, sc.ee_link, objects=objects) as scene:
+        for _ in range(200):
+            q = rng.uniform(lo, hi)
+            scene.reset(q)
+            model = cs.link_distances(robot, q)
+            for i, link in enumerate(cs.links):
+                if link == robot.link_names[0]:
+                    assert np.all(np.isinf(model[i])), "the base is not modelled (nothing moves it)"
+                    continue
+                for k, obstacle in enumerate(cs.obstacle_names):
+                    truth = _per_link_truth(scene, obstacle, link)
+                    if not np.isfinite(truth):
+                        assert model[i, k] >= 0.3 - 0.05, (link, obstacle, model[i, k])
+                        continue
+                    if truth < 0:
+                        # Penetrating: PyBullet's depth (EPA, the translation that
+                        # separates the hull) need not be below the deepest
+                        # sphere's; what matters is that the model sees the contact.
+                        inside += 1
+                        assert model[i, k] < 0, (link, obstacle, q, model[i, k], truth)
+                        continue
+                    assert model[i, k] <= truth + PB_TOL, (link, obstacle, q, model[i, k], truth)
+                    gaps.append(truth - model[i, k])
+    gaps = np.array(gaps)
+    assert len(gaps) > 300 and inside > 10, (len(gaps), inside)
+    # Conservative, but not uselessly so: a capsule's radius at most.
+    assert np.median(gaps) < 0.03 and gaps.max() < 0.1, (np.median(gaps), gaps.max())
+
+
+def _run(sc):
+    from corrigible.runner import run_scenario
+
+    r = run_scenario(sc, simulate=False, repair=True)
+    plans = [r.xi_before] + [c["xi_after"] for c in r.artifacts["corrections"]]
+    return r, plans
+
+
+@pytest.mark.parametrize("name", sorted(S.bundled()))
+def test_bundled_plans_and_replans_keep_the_margin(name):
+    sc = S.load(name)
+    assert sc.collisions and sc.margin == C.MARGIN
+    r, plans = _run(sc)
+    with sim.Scene(sc.urdf, sc.ee_link, objects=_scene_objects(sc)) as scene:
+        for k, xi in enumerate(plans):
+            d, link, obstacle = _truth_min(scene, xi)
+            assert d >= sc.margin - PB_TOL, f"plan {k}: {link} at {d:.4f} m of {obstacle}"
+    for c in r.corrections:
+        assert c.plan_status != "infeasible"
+        assert c.extra["plan_min_distance"] >= sc.margin - 1e-4
+        assert isinstance(c.extra["xi_h_collides"], bool)
+        assert set(c.extra["xi_h_clearance"]) >= {"distance", "link", "obstacle", "clear"}
+
+
+def test_without_the_constraints_missing_feature_goes_into_the_table():
+    """The check above can fail: the same replan, unconstrained, puts a finger
+    into the table (and the human's deformed trajectory is flagged either way)."""
+    sc = dataclasses.replace(S.load("missing_feature"), collisions=False)
+    _, plans = _run(sc)
+    with sim.Scene(sc.urdf, sc.ee_link, objects=_scene_objects(sc)) as scene:
+        d, link, obstacle = min(_truth_min(scene, xi) for xi in plans)
+    assert d < 0 and obstacle == "table", (d, link, obstacle)
+    r, _ = _run(S.load("missing_feature"))
+    flags = [c.extra["xi_h_collides"] for c in r.corrections]
+    assert any(flags), "its xi_H goes into the table: the record must say so"
+
+
+def test_random_reachable_tasks_keep_the_margin():
+    robot = corrigible.Robot.from_urdf("franka_panda/panda.urdf", "panda_grasptarget")
+    rng = np.random.default_rng(1)
+    solved = infeasible = 0
+    with sim.Scene() as scene:
+        for trial in range(12):
+            objs = {
+                f"o{i}": np.array(
+                    [rng.uniform(0.35, 0.7), rng.uniform(-0.4, 0.4), rng.uniform(0.05, 0.2)]
+                )
+                for i in range(3)
+            }
+            shapes = [("box", [0.05, 0.05, 0.05]), ("cylinder", [0.04, 0.12]), ("sphere", [0.05])]
+            obstacles = [C.table_obstacle()] + [
+                (n, s, c, size) for (n, c), (s, size) in zip(objs.items(), shapes)
+            ]
+            for n in list(scene.object_names):
+                p.removeBody(scene.object_body(n), physicsClientId=scene.client)
+                del scene._objects[n]
+            for n, s, c, size in obstacles[1:]:
+                scene.add_object(sim.SceneObject(n, s, c, size))
+            fs = corrigible.FeatureSet(
+                robot,
+                [corrigible.features.Proximity(n, n, 0.15) for n in objs]
+                + [corrigible.features.Height("height", 0.0, 0.5)],
+                {n: c.tolist() for n, c in objs.items()},
+            )
+            try:
+                a = robot.ik(
+                    [rng.uniform(0.3, 0.7), rng.uniform(-0.5, -0.1), rng.uniform(0.1, 0.35)],
+                    SEED,
+                    orientation=DOWN,
+                )
+                b = robot.ik(
+                    [rng.uniform(0.3, 0.7), rng.uniform(0.1, 0.5), rng.uniform(0.1, 0.35)],
+                    a,
+                    orientation=DOWN,
+                )
+            except corrigible.errors.Error:
+                continue
+            cs = corrigible.CollisionScene(robot, "franka_panda/panda.urdf", obstacles)
+            if cs.clearance(robot, np.array([a, b]), 1)["distance"] < cs.margin:
+                continue  # an endpoint itself too close: no plan can help
+            # Negative weights pull the arm towards the objects and the table.
+            theta = rng.uniform(-2.0, 2.0, len(fs))
+            plan = corrigible.plan(fs, theta, a, b, 20, collision=cs)
+            d, link, obstacle = _truth_min(scene, plan.xi)
+            if plan.status == "infeasible":
+                infeasible += 1
+                assert plan.min_distance < cs.margin - 1e-4
+                continue
+            solved += 1
+            assert d >= cs.margin - PB_TOL, (trial, plan, link, obstacle, d)
+            lo, hi = robot.joint_limits().T
+            inner = plan.xi[1:-1]
+            assert np.all(inner >= lo + cs.joint_margin - 1e-9)
+            assert np.all(inner <= hi - cs.joint_margin + 1e-9)
+    assert solved >= 6, (solved, infeasible)
+
+
+def test_bad_obstacles_are_clear_errors():
+    robot = corrigible.Robot.from_urdf("franka_panda/panda.urdf", "panda_grasptarget")
+    urdf = "franka_panda/panda.urdf"
+    with pytest.raises(ParameterError, match="unknown shape 'cone'"):
+        corrigible.CollisionScene(robot, urdf, [("x", "cone", [0, 0, 0], [1])])
+    with pytest.raises(corrigible.errors.NonFiniteError):
+        corrigible.CollisionScene(robot, urdf, [("x", "box", [0, 0, 0], [np.nan, 1, 1])])
+    with pytest.raises(ShapeError):
+        corrigible.CollisionScene(robot, urdf, [("x", "box", [0, 0, 0], [1, 1])])
+    with pytest.raises(ParameterError, match="x"):
+        corrigible.CollisionScene(robot, urdf, [("x", "sphere", [0, 0, 0], [-1])])
+    with pytest.raises(ParameterError):
+        corrigible.CollisionScene(robot, urdf, [], margin=-0.1)
+    with pytest.raises(corrigible.errors.UrdfError):
+        corrigible.CollisionScene(robot, "no/such.urdf", [])
+    with pytest.raises(corrigible.errors.ScenarioError, match="margin"):
+        S.parse(S.bundled()["vase"].replace("[human]", "[planner]\nmargin = nan\n\n[human]"))
