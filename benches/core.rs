@@ -5,12 +5,13 @@
 //! The Panda URDF is found through $PYBULLET_DATA, else by asking Python for
 //! `pybullet_data.getDataPath()`.
 
+use corrigible::collision::{CollisionScene, Obstacle, Shape};
 use corrigible::correction::{optimal_correction, Correction, CorrectionOptions, CorrectionProblem};
 use corrigible::deformation::Deformation;
 use corrigible::diagnosis::{diagnose, DiagnosisOptions};
 use corrigible::features::{Feature, FeatureSet};
 use corrigible::kinematics::{IkOptions, Robot};
-use corrigible::planner::{plan, Plan, PlannerOptions};
+use corrigible::planner::{plan, plan_with_collisions, Plan, PlannerOptions};
 use corrigible::trajectory::Trajectory;
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{DMatrix, Matrix6xX, Vector3};
@@ -339,6 +340,91 @@ fn bench_plan(c: &mut Criterion) {
     group.finish();
 }
 
+/// `bench_plan` with collision constraints: the table (the simulator's box,
+/// top at z = 0) and the three feature objects as solids (a 6 cm cube, a
+/// cylinder of radius 3 cm and height 6 cm, a ball of radius 3.5 cm), margin
+/// 2 cm, joint margin 0.05 rad. With `bench_plan`'s weights the features keep
+/// the plan clear by themselves (the constraints are evaluated and linearised
+/// but do not bind at the optimum; the straight-line seed of the cold plan
+/// goes through object1); `attracted` weighs object1 negatively, so the
+/// unconstrained plan comes closer than the margin and the constraint binds.
+fn bench_plan_collision(c: &mut Criterion) {
+    let t = 20;
+    let fs = scene(3);
+    let (qa, qb) = (Q_A, q_b());
+    let opts = PlannerOptions::default();
+    let theta = [1.0, 0.8, 0.6];
+    let nudged = [1.1, 0.75, 0.6];
+    let (attracted, attracted_nudged) = ([1.0, -0.8, 0.6], [1.1, -0.75, 0.6]);
+    let shapes = [
+        Shape::Box { half: [0.03; 3] },
+        Shape::Cylinder {
+            radius: 0.03,
+            height: 0.06,
+        },
+        Shape::Sphere { radius: 0.035 },
+    ];
+    let table = Shape::Box {
+        half: [0.45, 0.8, 0.025],
+    };
+    let mut obstacles = vec![Obstacle::new("table", table, [0.65, 0.0, -0.025]).expect("valid table")];
+    for ((name, at), shape) in fs.object_names().iter().zip(fs.objects()).zip(shapes) {
+        obstacles.push(Obstacle::new(name, shape, [at.x, at.y, at.z]).expect("valid obstacle"));
+    }
+    let urdf = pybullet_data().join("franka_panda/panda.urdf");
+    let cs = CollisionScene::from_urdf(fs.robot(), &urdf, obstacles, 0.02, 0.05).expect("valid scene");
+    let solve = |theta: &[f64], seed: Option<&Trajectory>| -> Plan {
+        plan_with_collisions(&fs, theta, &qa, &qb, t, seed, &opts, Some(&cs)).expect("valid problem")
+    };
+    for (label, th) in [("bench_plan's", theta), ("attracted", attracted)] {
+        let free = plan(&fs, &th, &qa, &qb, t, None, &opts).expect("valid problem");
+        let before = cs
+            .clearance(fs.robot(), &free.xi, 2)
+            .expect("valid")
+            .expect("obstacles");
+        eprintln!(
+            "plan_collision: {label} weights, no constraints: {:.4} m ({} to {} at waypoint {})",
+            before.distance, before.link, before.obstacle, before.at
+        );
+        if label == "attracted" {
+            assert!(
+                before.distance < 0.02,
+                "the constraint would not bind: {before:?}"
+            );
+        }
+    }
+    let previous = solve(&theta, None);
+    let replanned = solve(&nudged, Some(&previous.xi));
+    let attracted_previous = solve(&attracted, None);
+    let attracted_replanned = solve(&attracted_nudged, Some(&attracted_previous.xi));
+    for (label, p) in [
+        ("cold", &previous),
+        ("replan", &replanned),
+        ("attracted,cold", &attracted_previous),
+        ("attracted,replan", &attracted_replanned),
+    ] {
+        assert!(p.converged(), "plan_collision/{label}: {:?}", p.status);
+        eprintln!(
+            "plan_collision/{label}/T={t},M=3: {} in {} SQP iterations, cost {:.6}, min distance {:.4} m",
+            p.status.as_str(),
+            p.iterations,
+            p.cost,
+            p.min_distance.expect("obstacles")
+        );
+    }
+    let mut group = c.benchmark_group("plan_collision");
+    group.bench_function("T=20,M=3", |b| {
+        b.iter(|| black_box(solve(black_box(&theta), None)))
+    });
+    group.bench_function("T=20,M=3,replan", |b| {
+        b.iter(|| black_box(solve(black_box(&nudged), Some(&previous.xi))))
+    });
+    group.bench_function("T=20,M=3,attracted,replan", |b| {
+        b.iter(|| black_box(solve(black_box(&attracted_nudged), Some(&attracted_previous.xi))))
+    });
+    group.finish();
+}
+
 /// Algorithm 2's diagnosis of one push for two features: both IK shifts of
 /// the trajectory (T = 20, position and orientation per waypoint), the four
 /// Phi evaluations and the two one-feature u* solves with their betas.
@@ -381,6 +467,7 @@ criterion_group!(
     bench_ik,
     bench_deformation_apply,
     bench_plan,
+    bench_plan_collision,
     bench_diagnosis
 );
 criterion_main!(benches);

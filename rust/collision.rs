@@ -351,6 +351,11 @@ impl CollisionScene {
     pub fn n_spheres(&self) -> usize {
         self.spheres.len()
     }
+    /// The capsule (index into `capsules()`) each sphere belongs to, in the
+    /// sphere order of `distances_into`.
+    pub fn sphere_capsules(&self) -> Vec<usize> {
+        self.spheres.iter().map(|s| s.capsule).collect()
+    }
     /// Sphere-obstacle pairs evaluated per configuration.
     pub fn n_pairs(&self) -> usize {
         self.spheres.len() * self.obstacles.len()
@@ -417,6 +422,23 @@ impl CollisionScene {
                     }
                 }
             }
+        }
+    }
+
+    /// The joint-space gradient (dof values) of pair `r`'s distance (the
+    /// sphere-major index of `distances_into`) at the kinematics in `frames`.
+    pub fn pair_gradient(&self, robot: &Robot, frames: &Frames, r: usize, out: &mut [f64]) {
+        let no = self.obstacles.len();
+        let sp = &self.spheres[r / no];
+        let p = (frames.link_poses()[sp.link] * sp.center).coords;
+        let (_, n) = self.obstacles[r % no].distance(&p);
+        out.fill(0.0);
+        for (i, v) in out.iter_mut().enumerate().take(self.joints_above[sp.link]) {
+            let z = frames.joint_axes()[i];
+            *v = match robot.joint_kinds()[i] {
+                JointKind::Revolute => n.dot(&z.cross(&(p - frames.joint_frames()[i].translation.vector))),
+                JointKind::Prismatic => n.dot(&z),
+            };
         }
     }
 

@@ -48,11 +48,14 @@
 //! With a `CollisionScene` (`plan_with_collisions`), as in TrajOpt, every link
 //! sphere keeps `margin` from every obstacle at each interior waypoint and at
 //! the midpoint of each segment, and the joint limits are pulled in by
-//! `joint_margin`. Each QP carries the signed distances linearised at x_k for
-//! the pairs closer than `margin + ACTIVE_DISTANCE`, as l1 penalties with
-//! slacks (min ... + mu sum s, d + grad d . step + s >= margin, s >= 0), so a
-//! QP is feasible even from a seed in collision; steps are judged on the
-//! exact merit cost + mu * sum over all pairs of max(0, margin - d). When the
+//! `joint_margin`. The distance of a link to an obstacle is that of its
+//! closest sphere (as TrajOpt takes one distance per link and object). Each
+//! QP carries these distances linearised at x_k where they are below
+//! `margin + ACTIVE_DISTANCE`, as l1 penalties with slacks
+//! (min ... + mu sum s, d + grad d . step + s >= margin, s >= 0), so a QP is
+//! feasible even from a seed in collision; steps are judged on the exact
+//! merit cost + mu * sum over points, links and obstacles of
+//! max(0, margin - d). When the
 //! SQP stops with a violation above `COLLISION_TOLERANCE`, mu grows tenfold
 //! (up to `MU_MAX`) and the SQP goes on; if even that leaves a violation the
 //! plan is `Infeasible` and comes with its clearance (never silently).
@@ -344,10 +347,12 @@ const LIMIT_SNAP: f64 = 1e-6;
 /// The trust box used when asking whether any progress is possible at all.
 const UNBOUNDED_RADIUS: f64 = 1e3;
 
-/// Pairs closer than margin + this (m) are linearised into each QP; farther
-/// ones cannot come within the margin in one step without the exact merit
-/// rejecting it.
-const ACTIVE_DISTANCE: f64 = 0.1;
+/// Link-obstacle distances below margin + this (m) are linearised into each
+/// QP; a step that brings a farther one inside the margin is rejected by the
+/// exact merit, which counts them all. Chosen for speed, not accuracy: 0.1 m
+/// gave 380 rows in the first QP of the benchmark's attracted replan, 0.03 m
+/// gives 38, ending at the same clearance (20.0 mm).
+const ACTIVE_DISTANCE: f64 = 0.03;
 /// The largest collision violation (m) a plan may keep and still meet its
 /// constraints.
 pub const COLLISION_TOLERANCE: f64 = 1e-4;
@@ -373,12 +378,14 @@ struct Collide<'a> {
     frames: Frames,
     q: Vec<f64>,
     d: Vec<f64>,
-    g: Vec<f64>,
     /// Where distances are taken: (a, b) is the midpoint of waypoints a and
     /// b (a == b: the waypoint itself). Every waypoint and every segment; the
     /// fixed endpoints only count towards the plan's clearance.
     points: Vec<(usize, usize)>,
     rows: Vec<Row>,
+    /// Per (capsule, obstacle): the closest sphere's pair index and distance.
+    closest: Vec<(usize, f64)>,
+    sphere_capsule: Vec<usize>,
 }
 
 impl<'a> Collide<'a> {
@@ -394,9 +401,25 @@ impl<'a> Collide<'a> {
             frames: robot.new_frames(),
             q: vec![0.0; robot.dof()],
             d: vec![0.0; scene.n_pairs()],
-            g: vec![0.0; scene.n_pairs() * robot.dof()],
             points,
             rows: Vec::new(),
+            closest: vec![(0, f64::INFINITY); scene.capsules().len() * scene.obstacles().len()],
+            sphere_capsule: scene.sphere_capsules(),
+        }
+    }
+
+    /// `self.closest` from the pair distances in `self.d`.
+    fn reduce(&mut self) {
+        let no = self.scene.obstacles().len();
+        self.closest.fill((0, f64::INFINITY));
+        for (s, &c) in self.sphere_capsule.iter().enumerate() {
+            for k in 0..no {
+                let r = s * no + k;
+                let slot = &mut self.closest[c * no + k];
+                if self.d[r] < slot.1 {
+                    *slot = (r, self.d[r]);
+                }
+            }
         }
     }
 
@@ -420,7 +443,8 @@ impl<'a> Collide<'a> {
             self.forward(xi, (a, b));
             self.scene
                 .distances_into(self.robot, &self.frames, &mut self.d, None);
-            for &v in &self.d {
+            self.reduce();
+            for &(_, v) in &self.closest {
                 sum += (m - v).max(0.0);
                 least = least.min(v);
                 if !fixed {
@@ -453,12 +477,16 @@ impl<'a> Collide<'a> {
             }
             self.forward(xi, (a, b));
             self.scene
-                .distances_into(self.robot, &self.frames, &mut self.d, Some(&mut self.g));
-            for (r, &v) in self.d.iter().enumerate() {
+                .distances_into(self.robot, &self.frames, &mut self.d, None);
+            self.reduce();
+            // Gradients of the active closest pairs only.
+            for &(r, v) in &self.closest {
                 if v < reach {
+                    let mut grad = vec![0.0; dof];
+                    self.scene.pair_gradient(self.robot, &self.frames, r, &mut grad);
                     self.rows.push(Row {
                         value: v,
-                        grad: self.g[r * dof..(r + 1) * dof].to_vec(),
+                        grad,
                         parts: parts.clone(),
                     });
                 }
