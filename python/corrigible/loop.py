@@ -260,7 +260,10 @@ def algorithm1(
 
     `human` is a SimulatedHuman (or anything with `choose_index`, `correct` and
     `true_cost`). `execute(xi, push)` runs the plan with the push in a simulator and
-    returns the u_H the robot measured; without it, u_H is the human's exact push.
+    returns the u_H the robot measured, or (u_H, sensing) with sensing a dict
+    (corrigible.sim.Execution.sensing) whose "usable" False means the torques were
+    not only the human's: that push is recorded in extra["rejected_pushes"] with
+    its reasons and not learned from. Without `execute`, u_H is the human's exact push.
 
     With `diagnoser` (corrigible.repair.Diagnoser: Algorithm 2 decided by the
     explained share) every push is judged by it; the loop applies the outcome
@@ -279,6 +282,7 @@ def algorithm1(
     theta0 = learner.theta_dict()
     cost0 = float(human.true_cost(xi))
     records: list[CorrectionRecord] = []
+    rejected: list[dict] = []  # pushes whose torques were not (only) the human's
     history: list = []  # (xi_R, u_H, index) of every push, for replay after learning a feature
     for i in range(corrections):
         index = human.choose_index(xi, learner.deformation)
@@ -286,13 +290,32 @@ def algorithm1(
         if np.linalg.norm(push.u) < min_push:
             say(f"correction {i + 1}: the human is satisfied, no push")
             break
-        u_h = np.asarray(execute(xi, push) if execute is not None else push.u, dtype=float)
+        sensing = None
+        out = execute(xi, push) if execute is not None else push.u
+        if isinstance(out, tuple):  # (u_H, how it was told from the world)
+            out, sensing = out
+        u_h = np.asarray(out, dtype=float)
+        if sensing is not None and not sensing.get("usable", True):
+            # The torques are not (only) the human's: nothing is learned from them.
+            say(
+                f"correction {i + 1}: push at waypoint {index} not learned from: "
+                + "; ".join(sensing["reasons"])
+            )
+            rejected.append(
+                {
+                    "index": int(index),
+                    "force": None if push.force is None else [float(v) for v in push.force],
+                    "u_h_norm": float(np.linalg.norm(u_h)),
+                    "sensing": sensing,
+                }
+            )
+            continue
         d = learner.detect(xi, u_h, index)
         say(
             f"correction {i + 1}: push at waypoint {index}, ||u_H|| = {np.linalg.norm(u_h):.3f}, "
             f"beta-hat = {d.beta:.4g}"
         )
-        extra: dict = {}
+        extra: dict = {} if sensing is None else {"sensing": sensing}
         # Is the human's corrected trajectory physically possible? (Learned from
         # all the same, as the paper's update does, but never silently.)
         xi_h_clear = learner.clearance(learner.deformation.apply(xi, u_h, index))
@@ -374,7 +397,7 @@ def algorithm1(
         theta_after=learner.theta_dict(),
         xi_before=xi0,
         xi_after=xi,
-        extra={"first_plan": first_plan},
+        extra={"first_plan": first_plan, "rejected_pushes": rejected},
     )
 
 

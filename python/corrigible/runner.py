@@ -271,7 +271,7 @@ def run_scenario(
             if push.force is None:
                 return push.u
             run = scene.execute(xi, push=(push.index, push.force, PUSH_SECONDS))
-            return run.u_h
+            return run.u_h, run.sensing
 
     try:
         result = algorithm1(

@@ -83,6 +83,10 @@ POSITION_GAIN = 0.1
 VELOCITY_GAIN = 1.0
 #: Motor force limit (N or Nm) for joints whose URDF gives no effort limit.
 DEFAULT_MAX_FORCE = 200.0
+#: A chain joint this close to a limit (rad or m) during a push may be held by
+#: the limit's reaction, which the torque estimate cannot tell from the human's:
+#: such a push is flagged as not usable (Execution.sensing).
+LIMIT_BAND = 0.01
 
 
 def _pybullet():
@@ -175,13 +179,15 @@ class StepInfo:
 class Execution:
     """The log of :meth:`Scene.execute`: one row per simulation step.
 
-    ``u_h`` is the **mean** of the raw (no dead band) torque estimate over the
-    steps the push was applied, ``u_h_peak`` the single step's estimate of
-    largest norm; ``u_h_model`` is the mean of ``J_v(q)^T F`` over the same
-    steps, at the measured q each step started from (what a perfect sensor
-    reads). All three are None without a push. ``waypoint_steps[k]`` is the
-    step at whose end waypoint k was due, so ``ee_path[waypoint_steps]``
-    compares with ``robot.fk(xi[k])``.
+    ``u_h`` is the **mean** of the raw (no dead band) torque estimate, less the
+    torque of the arm's contacts with the table and the objects, over the steps
+    the push was applied (``sensing`` says what was removed, and whether a joint
+    was at a limit, in which case the push is not ``usable``), ``u_h_peak`` the
+    single step's estimate of largest norm; ``u_h_model`` is the mean of
+    ``J_v(q)^T F`` over the same steps, at the measured q each step started
+    from (what a perfect sensor reads). All three are None without a push.
+    ``waypoint_steps[k]`` is the step at whose end waypoint k was due, so
+    ``ee_path[waypoint_steps]`` compares with ``robot.fk(xi[k])``.
     """
 
     times: np.ndarray  # (N,)
@@ -199,6 +205,10 @@ class Execution:
     u_h_model: np.ndarray | None = None
     stopped: bool = False  # on_step asked to stop before the end
     extra: dict = field(default_factory=dict)
+    #: (N, dof): the part of tau_raw the arm's contacts with the world account for.
+    tau_contact: np.ndarray | None = None
+    #: With a push: how u_h was separated from the world (see `_sensing`).
+    sensing: dict | None = None
 
     @property
     def ee_at_waypoints(self) -> np.ndarray:
@@ -217,6 +227,40 @@ def _vector(x, n: int, what: str) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ParameterError(f"{what} must be finite")
     return a
+
+
+def _sensing(scene, raw_mean, world, touched: dict, limited: set) -> dict:
+    """What separating the human from the world did during a push: the contacts
+    whose torque was removed from u_h, the joints at a limit, and whether the
+    push can be learned from. Not with a joint at a limit (its reaction is in
+    the estimate and cannot be removed), and not after a contact: the removal
+    uses PyBullet's reported contact forces, which came out 1-9 % off J^T F at
+    1 mm of penetration and 30-80 % at 5 mm (tests/test_sensing.py), so the
+    estimate is better than the raw one but not the human's push."""
+    names = scene.robot.joint_names
+    reasons = []
+    for (obstacle, link), f in sorted(touched.items()):
+        reasons.append(
+            f"{link} touched {obstacle} during the push (normal force up to {f:.1f} N): "
+            "its torque was removed from u_h only approximately"
+        )
+    if limited:
+        reasons.append(
+            "joint at its limit during the push ("
+            + ", ".join(names[j] for j in sorted(limited))
+            + "): its reaction is in the torque estimate"
+        )
+    return {
+        "usable": not limited and not touched,
+        "reasons": reasons,
+        "u_h_raw_norm": float(np.linalg.norm(raw_mean)),
+        "contact_torque_norm": float(np.linalg.norm(world.mean(axis=0))),
+        "contacts": [
+            {"obstacle": o, "link": link, "max_normal_force": f}
+            for (o, link), f in sorted(touched.items())
+        ],
+        "joints_at_limit": [names[j] for j in sorted(limited)],
+    }
 
 
 def _as_push(push) -> Push | None:
@@ -514,6 +558,9 @@ class Scene:
             self._call(self._p.resetJointState, self.body, self.movable[k], float(v), 0.0)
         self._command(q)
         self._raw = np.zeros(self.dof)
+        self._world = np.zeros(self.dof)
+        self._touching: list = []
+        self._at_limit: list = []
         self._sensed_q = q.copy()
 
     def configuration(self) -> np.ndarray:
@@ -599,12 +646,52 @@ class Scene:
             raw = raw + self.rng.normal(0.0, self.torque_noise, self.dof)
         self._raw = raw
         self._sensed_q = q0[self._chain]
+        self._world, self._touching = self._contact_torque()
+        lo, hi = self.robot.joint_limits().T
+        q = self._states()[0][self._chain]
+        self._at_limit = [
+            int(j) for j in np.nonzero((q <= lo + LIMIT_BAND) | (q >= hi - LIMIT_BAND))[0]
+        ]
         return self.external_torque()
 
+    def _contact_torque(self) -> tuple[np.ndarray, list]:
+        """The chain torque of the table's and objects' contact forces on the arm
+        in the last step (PyBullet's contact points: normal force and both
+        friction forces at each point, through the point's Jacobian), and
+        [(obstacle, link, normal force N)] of the contacts."""
+        pb = self._p
+        tau = np.zeros(self.dof)
+        touching = []
+        bodies = list(self._bodies_by_name())
+        if not bodies:
+            return tau, touching
+        q, _, _ = self._states()
+        zeros = [0.0] * len(q)
+        names = {i: n for n, i in self.link_index.items()}
+        for name, body in bodies:
+            for c in self._call(pb.getContactPoints, self.body, body):
+                link, pos = c[3], np.array(c[5])
+                force = c[9] * np.array(c[7]) + c[10] * np.array(c[11]) + c[12] * np.array(c[13])
+                if link >= 0:
+                    com, orn = self._call(pb.getLinkState, self.body, link)[:2]
+                else:
+                    com, orn = self._call(pb.getBasePositionAndOrientation, self.body)
+                rot = np.array(self._call(pb.getMatrixFromQuaternion, orn)).reshape(3, 3)
+                local = rot.T @ (pos - np.array(com))
+                jac, _ = self._call(
+                    pb.calculateJacobian, self.body, link, local.tolist(), q.tolist(), zeros, zeros
+                )
+                tau += (np.array(jac).T @ force)[self._chain]
+                touching.append((name, names.get(link, "base"), float(c[9])))
+        return tau, touching
+
     def external_torque(self, dead_band: bool = True) -> np.ndarray:
-        """The torque-sensing estimate of the last step, (dof,) Nm:
-        ``tau_ext = ID(q, qd, qdd) - tau_motor`` with the per-joint dead band
-        (``|tau_i| < band_i`` -> 0) unless ``dead_band=False``. Zero before any step.
+        """The torque-sensing estimate of the human's push in the last step, (dof,) Nm:
+        ``tau_ext = ID(q, qd, qdd) - tau_motor`` less the torque of the arm's
+        contacts with the table and the objects (:meth:`contact_torque`), with the
+        per-joint dead band (``|tau_i| < band_i`` -> 0) unless ``dead_band=False``.
+        Zero before any step. Joint-limit reactions are not removed (they cannot
+        be told apart); :attr:`joints_at_limit` says when one may be in it.
 
         ``ID`` is evaluated at (q, qd) at the start of the last step, with ``qdd``
         the velocity change over the step divided by the time step; ``tau_motor``
@@ -612,10 +699,25 @@ class Scene:
         axis means the world (the human) pushes the joint that way: J_v^T F for a
         force F at the EE.
         """
-        raw = self._raw.copy()
+        raw = self._raw - self._world
         if dead_band:
             raw[np.abs(raw) < self.dead_band] = 0.0
         return raw
+
+    def contact_torque(self) -> np.ndarray:
+        """(dof,) Nm: the part of the last step's estimate that the arm's contacts
+        with the table and the objects account for."""
+        return self._world.copy()
+
+    @property
+    def contacts(self) -> list[tuple[str, str, float]]:
+        """[(obstacle, arm link, normal force N)] of the last step's contacts."""
+        return list(self._touching)
+
+    @property
+    def joints_at_limit(self) -> list[int]:
+        """Chain joints within LIMIT_BAND of a limit after the last step."""
+        return list(self._at_limit)
 
     def hold_and_push(
         self,
@@ -642,7 +744,7 @@ class Scene:
         for k in range(push_steps):
             self.step(force, link)
             if k >= push_steps - average_steps:
-                acc += self._raw
+                acc += self._raw - self._world
         est = acc / average_steps
         if dead_band:
             est[np.abs(est) < self.dead_band] = 0.0
@@ -714,6 +816,7 @@ class Scene:
         if reset:
             self.reset(xi[0])
         log_q, log_ee, log_tau, log_raw, log_target, mask, log_qs = [], [], [], [], [], [], []
+        log_world, touched, limited = [], {}, set()
         stopped = False
         wall = time.perf_counter()
         for s in range(n_steps):
@@ -730,6 +833,12 @@ class Scene:
             log_ee.append(ee)
             log_tau.append(tau)
             log_raw.append(self._raw)
+            log_world.append(self._world)
+            if active:
+                for obstacle, link, normal in self._touching:
+                    key = (obstacle, link)
+                    touched[key] = max(touched.get(key, 0.0), normal)
+                limited.update(self._at_limit)
             log_qs.append(self._sensed_q)
             log_target.append(target)
             mask.append(active)
@@ -745,7 +854,7 @@ class Scene:
                     self.velocities(),
                     ee,
                     tau,
-                    self._raw.copy(),
+                    self._raw - self._world,
                     active,
                     min(int(t / seconds_per_segment + 1e-9), len(xi) - 1),
                 )
@@ -764,11 +873,15 @@ class Scene:
             push=push,
             stopped=stopped,
         )
+        ex.tau_contact = np.array(log_world).reshape(-1, self.dof)
         if push is not None and ex.push_mask.any():
-            raw = ex.tau_raw[ex.push_mask]
+            world = ex.tau_contact[ex.push_mask]
+            raw = ex.tau_raw[ex.push_mask] - world
             ex.index = push.index
             ex.u_h = raw.mean(axis=0)
             ex.u_h_peak = raw[int(np.argmax(np.linalg.norm(raw, axis=1)))]
+            raw_mean = ex.tau_raw[ex.push_mask].mean(axis=0)
+            ex.sensing = _sensing(self, raw_mean, world, touched, limited)
             if push.link is None:
                 ex.u_h_model = np.mean(
                     [
