@@ -92,6 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         relevance=_relevance(args),
         diagnosis=args.diagnosis,
         model=_share_model(args),
+        gui_hold=args.gui_hold,
     )
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
@@ -316,6 +317,13 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("scenario", help="bundled scenario name (see `corrigible scenarios`) or path")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument("--gui", action="store_true", help="show the PyBullet GUI")
+    run.add_argument(
+        "--gui-hold",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="with --gui: close the window after SECONDS at the end (default: wait until closed)",
+    )
     run.add_argument(
         "--no-sim",
         action="store_true",

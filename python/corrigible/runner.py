@@ -179,11 +179,17 @@ def appearance(scenario: Scenario) -> dict:
 
 def make_scene(scenario: Scenario, gui: bool = False):
     """The PyBullet world with the objects where they stand now."""
-    from .sim import Scene, SceneObject
+    from .sim import OBJECT_COLORS, Scene, SceneObject
 
     objects = [
-        SceneObject(name=o.name, shape=o.shape, position=o.test, size=o.size)
-        for o in scenario.objects
+        SceneObject(
+            name=o.name,
+            shape=o.shape,
+            position=o.test,
+            size=o.size,
+            color=OBJECT_COLORS[i % len(OBJECT_COLORS)],
+        )
+        for i, o in enumerate(scenario.objects)
     ]
     return Scene(scenario.urdf, scenario.ee_link, objects=objects, gui=gui)
 
@@ -201,6 +207,7 @@ def run_scenario(
     diagnosis: str = "share",
     model=None,
     teacher=None,
+    gui_hold: float | None = None,
 ) -> RunResult:
     """Algorithm 1 on a scenario. With `simulate`, each plan is executed in
     PyBullet and u_H is what the arm's torque sensing measured during the push;
@@ -270,6 +277,7 @@ def run_scenario(
             # joint torques; a pure joint-torque push has no physical stand-in here.
             if push.force is None:
                 return push.u
+            scene.draw_path(xi, (0.6, 0.6, 0.6), 2.0)
             run = scene.execute(xi, push=(push.index, push.force, PUSH_SECONDS))
             return run.u_h, run.sensing
 
@@ -286,6 +294,14 @@ def run_scenario(
             diagnoser=recorder.wrap(diagnoser),
             progress=say,
         )
+        if scene is not None and gui:
+            # The whole episode: the first plan and the last replan drawn, the
+            # replan run, then the window stays until closed (or gui_hold s).
+            scene.draw_path(result.xi_before, (0.6, 0.6, 0.6), 2.0, "first plan")
+            scene.draw_path(result.xi_after, (0.1, 0.7, 0.1), 4.0, "replanned")
+            say("showing the replanned path; close the window to finish")
+            scene.execute(result.xi_after)
+            scene.wait_for_close(gui_hold)
     finally:
         if scene is not None:
             scene.close()

@@ -46,7 +46,10 @@ plan with corrigible.Deformation.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -89,9 +92,44 @@ DEFAULT_MAX_FORCE = 200.0
 LIMIT_BAND = 0.01
 
 
+#: Colours of a scenario's objects, in their order (RGBA), so each can be told apart.
+OBJECT_COLORS = (
+    (0.85, 0.33, 0.10, 1.0),
+    (0.00, 0.45, 0.74, 1.0),
+    (0.47, 0.67, 0.19, 1.0),
+    (0.49, 0.18, 0.56, 1.0),
+    (0.93, 0.69, 0.13, 1.0),
+    (0.30, 0.75, 0.93, 1.0),
+)
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """File descriptor 1 pointed at 2 for the duration: PyBullet's C code prints
+    banners and GL information with printf, which would end up in a program's
+    stdout (and break `--json`). C's buffer is flushed before fd 1 comes back."""
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no real fd 1 (e.g. captured): nothing to protect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        try:
+            ctypes.CDLL(None).fflush(None)
+        except (OSError, AttributeError):  # pragma: no cover - no C library handle
+            pass
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _pybullet():
     try:
-        import pybullet
+        with _stdout_to_stderr():
+            import pybullet
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("corrigible.sim needs pybullet: pip install 'corrigible[sim]'") from e
     return pybullet
@@ -370,7 +408,8 @@ class Scene:
         self.rng = np.random.default_rng(seed)
         self._p = pb = _pybullet()
         self._objects: dict[str, tuple[int, SceneObject]] = {}
-        self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
+        with _stdout_to_stderr():
+            self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
         if self.client < 0:
             raise RuntimeError("could not connect to PyBullet" + (" (GUI)" if gui else ""))
         try:
@@ -482,7 +521,39 @@ class Scene:
         vis = self._call(pb.createVisualShape, geom, rgbaColor=list(obj.color), **vkw)
         body = self._call(pb.createMultiBody, 0.0, col, vis, list(obj.position))
         self._objects[obj.name] = (body, obj)
+        if self.gui:
+            half = {"box": s[2], "cylinder": s[1] / 2, "sphere": s[0]}[obj.shape]
+            top = np.array(obj.position) + [0.0, 0.0, half + 0.03]
+            self._call(pb.addUserDebugText, obj.name, top.tolist(), list(obj.color[:3]), 1.2)
         return body
+
+    # ------------------------------------------------------------------ drawing
+
+    def draw_path(self, xi, color=(0.1, 0.7, 0.1), width: float = 3.0, label: str | None = None):
+        """Draw the end-effector path of the plan xi (T, dof) as lines (GUI only;
+        nothing in DIRECT mode). Returns the debug item ids."""
+        if not self.gui:
+            return []
+        xi = np.asarray(xi, float)
+        pts = [self.robot.fk(q) for q in xi]
+        ids = [
+            self._call(self._p.addUserDebugLine, a.tolist(), b.tolist(), list(color), width)
+            for a, b in zip(pts[:-1], pts[1:])
+        ]
+        if label:
+            at = (pts[len(pts) // 2] + [0.0, 0.0, 0.04]).tolist()
+            ids.append(self._call(self._p.addUserDebugText, label, at, list(color), 1.0))
+        return ids
+
+    def wait_for_close(self, seconds: float | None = None) -> None:
+        """GUI only: return when the window is closed, or after ``seconds``."""
+        if not self.gui:
+            return
+        end = None if seconds is None else time.monotonic() + float(seconds)
+        while self._p.isConnected(physicsClientId=self.client):
+            if end is not None and time.monotonic() >= end:
+                return
+            time.sleep(0.05)
 
     # ------------------------------------------------------------------ state
 
