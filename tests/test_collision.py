@@ -5,13 +5,14 @@ arm's loaded collision shapes (the URDF meshes' convex hulls) and the table and
 objects, independent of corrigible's sphere model.
 
 Measured when written (Panda, 200 random configurations in the joint limits,
-table + laptop box + vase cylinder + a ball; pairs closer than 0.3 m): the
-model's distance never exceeded PyBullet's (worst model - truth -0.1 mm... see
-the test's message), median gap 1.6 cm, largest 6.4 cm (link5, whose capsule
-is loosest). Bundled scenarios, every plan and replan at waypoints and segment
-midpoints: smallest link-table distance -0.041 m (missing_feature's replan,
-the right finger 4 cm into the table) without the constraints, 0.023 m with
-them (margin 0.02 m).
+table + laptop box + vase cylinder + a ball; per link and obstacle, pairs closer
+than 0.3 m): 965 separated pairs, PyBullet's distance minus the model's median
+1.2 cm, 90th percentile 3.7 cm, largest 6.5 cm (link6 to the table), smallest
+-0.44 mm (link6 to the ball: PyBullet below the model, see PB_TOL); in all 33
+penetrating pairs the model saw the contact too. Bundled scenarios, every plan
+and replan at waypoints and segment midpoints: smallest link-table distance
+-0.041 m without the constraints (missing_feature's replan, the right finger
+4 cm into the table), 0.023 m with them (margin 0.02 m).
 """
 
 from __future__ import annotations

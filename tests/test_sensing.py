@@ -5,6 +5,14 @@ table's and the objects' contact forces, and a joint limit's reaction. The scene
 removes the contact torques it can compute (PyBullet's contact points through
 their Jacobians) and flags pushes during which the arm touched the world or a
 joint sat at a limit; those are not learned from (loop.algorithm1).
+
+Measured when written (pybullet 3.2.7, Panda): a 25 N push with a box 3 cm
+under the path (5 cm at its closest during the push), no contact: u_H vs J^T F
+2e-9 relative. Fingers 1 mm into a box, 30 N down: raw estimate 177 % off
+J^T F (14.4 against 18.5 Nm), with the contact torque removed 1.4 %; other
+forces gave 5-9 % at 1 mm and 31-83 % at 5 mm of penetration (150 N contact
+forces), hence the flag. panda_joint4 0.03 rad inside its limit: 3e-8; at the
+limit: 59 % off, and 7.0 Nm with no push at all.
 """
 
 from __future__ import annotations
