@@ -53,8 +53,8 @@ DESCRIPTIONS = {
     ("objects", "train"): "Where it stood while the robot learned [x, y, z] (m); "
     "leave out for an object new at test time.",
     ("objects", "test"): "Where it stands now; leave out when it has not moved.",
-    ("objects", "size"): "Box: [x, y, z] extents; cylinder, sphere: [radius, height, 0] (m). "
-    "Defaults by shape.",
+    ("objects", "size"): "Box: [x, y, z] half-extents; cylinder: [radius, height, 0]; sphere: "
+    "[radius, ...] (m), as the simulator and the collision model build them. Defaults by shape.",
     ("features", "name"): "The feature's name, used in weights and `[learner] features`.",
     ("features", "kind"): "What it measures; the kind's own fields follow.",
     ("features", "objects"): "The objects it refers to: one for `proximity`, two different "
@@ -89,6 +89,11 @@ DESCRIPTIONS = {
     ("policy", "risk"): "`strict` demands a higher level before tying a feature to a moved object.",
     ("policy", "max_tied"): "How many features may be tied to one moved object; default: any.",
     ("planner", "smoothness"): "Weight of the smoothness term of the planner's cost.",
+    ("planner", "collisions"): (
+        "Plan clear of the table and the objects where they stand now (default true)."
+    ),
+    ("planner", "margin"): "Distance (m) every link keeps from the table and the objects; 0.02.",
+    ("planner", "joint_margin"): "How far (rad) plans stay inside the joint limits; 0.05.",
 }
 
 _TABLES = {
