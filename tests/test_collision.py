@@ -217,3 +217,26 @@ def test_bad_obstacles_are_clear_errors():
         corrigible.CollisionScene(robot, "no/such.urdf", [])
     with pytest.raises(corrigible.errors.ScenarioError, match="margin"):
         S.parse(S.bundled()["vase"].replace("[human]", "[planner]\nmargin = nan\n\n[human]"))
+
+
+def test_the_iiwa_pulled_down_by_a_height_weight_stays_above_the_table():
+    """The issue's case: a height cost takes the unconstrained KUKA iiwa's end
+    effector to z = -0.33 m with joints on their limits; constrained, every link
+    keeps the margin."""
+    urdf = "kuka_iiwa/model.urdf"
+    robot = corrigible.Robot.from_urdf(urdf, "lbr_iiwa_link_7")
+    cs = corrigible.CollisionScene(robot, urdf, [C.table_obstacle()])
+    fs = corrigible.FeatureSet(robot, [corrigible.features.Height("h", 0.0, 0.5)], {})
+    a = robot.ik([0.5, -0.3, 0.3], np.zeros(7))
+    b = robot.ik([0.5, 0.3, 0.3], a)
+    lo, hi = robot.joint_limits().T
+    free = corrigible.plan(fs, [20.0], a, b, 20)
+    plan = corrigible.plan(fs, [20.0], a, b, 20, collision=cs)
+    assert plan.status != "infeasible", plan
+    with sim.Scene(urdf, "lbr_iiwa_link_7") as scene:
+        assert _truth_min(scene, free.xi)[0] < 0
+        d, link, _ = _truth_min(scene, plan.xi)
+    assert d >= cs.margin - PB_TOL, (d, link)
+    inner = plan.xi[1:-1]
+    assert np.all(inner >= lo + cs.joint_margin - 1e-9)
+    assert np.all(inner <= hi - cs.joint_margin + 1e-9)
