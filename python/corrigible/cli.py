@@ -77,6 +77,15 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load(args.scenario)
     if args.model is not None:
         scenario = dataclasses.replace(scenario, learner_model=args.model)
+    if args.interactive:
+        from .interactive import Session
+        from .runner import make_scene
+
+        if not args.gui:
+            raise SystemExit("corrigible run: --interactive needs --gui (drag the arm)")
+        with make_scene(scenario, gui=True) as scene:
+            Session(scenario, scene).run()
+        return 0
     say = _progress(args.json)
     if say:
         say(
@@ -317,6 +326,11 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("scenario", help="bundled scenario name (see `corrigible scenarios`) or path")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument("--gui", action="store_true", help="show the PyBullet GUI")
+    run.add_argument(
+        "--interactive",
+        action="store_true",
+        help="with --gui: drag the arm; each push is learned from and the arm replans",
+    )
     run.add_argument(
         "--gui-hold",
         type=float,

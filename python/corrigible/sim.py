@@ -39,9 +39,10 @@ GUI mode (needs a display)::
         scene.gui_loop(xi, lambda index, u_h: print(index, u_h.round(2)))
 
 then drag the arm with the left mouse button (in PyBullet's viewer, Ctrl + drag
-turns the camera, the wheel zooms). ``python -m corrigible.sim`` runs a fuller
-demo: the Panda over the table, a laptop and a vase, and each push deforms the
-plan with corrigible.Deformation.
+turns the camera, the wheel zooms). ``python -m corrigible.sim`` (or
+``corrigible run NAME --gui --interactive``) opens the bundled vase scenario and
+learns from each push (corrigible.interactive.Session: detection, diagnosis,
+update, replan). The mouse's picking force is sensed as it is, uncapped.
 """
 
 from __future__ import annotations
@@ -1112,41 +1113,15 @@ class _PushDetector:
 
 
 def _demo() -> None:  # pragma: no cover - needs a display
-    """``python -m corrigible.sim``: the Panda over the table; drag it to correct it."""
-    from . import Deformation
+    """``python -m corrigible.sim``: the bundled vase scenario in the GUI; drag the
+    arm and each push is learned from (corrigible.interactive.Session)."""
+    from .interactive import Session
+    from .runner import make_scene
+    from .scenario import load
 
-    scene = Scene(
-        gui=True,
-        objects=[
-            SceneObject(
-                "laptop", "box", (0.55, -0.15, 0.02), (0.15, 0.1, 0.02), (0.2, 0.2, 0.2, 1)
-            ),
-            SceneObject("vase", "cylinder", (0.48, 0.22, 0.12), (0.04, 0.24), (0.2, 0.4, 0.9, 1)),
-        ],
-    )
-    down = np.diag([1.0, -1.0, -1.0])
-    seed = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
-    robot = scene.robot
-    start = robot.ik([0.35, 0.45, 0.30], seed, orientation=down)
-    goal = robot.ik([0.62, -0.35, 0.30], start, orientation=down)
-    xi = np.linspace(start, goal, 20)
-    deform = Deformation(len(xi), 0.05, window=5)
-    state = {"xi": xi}
-
-    def on_push(index: int, u_h: np.ndarray) -> np.ndarray:
-        print(f"push at waypoint {index}: u_H = {np.round(u_h, 2).tolist()} Nm")
-        if index > deform.last_index:
-            return None
-        # The mouse's picking constraint can pull with hundreds of N; a hand pushes
-        # with tens. Cap the correction at 10 Nm so one drag cannot fling the plan.
-        norm = np.linalg.norm(u_h)
-        if norm > 10.0:
-            u_h = u_h * (10.0 / norm)
-        state["xi"] = deform.apply(state["xi"], u_h, index)
-        return state["xi"]
-
-    with scene:
-        scene.gui_loop(xi, on_push, seconds_per_segment=0.2)
+    scenario = load("vase")
+    with make_scene(scenario, gui=True) as scene:
+        Session(scenario, scene).run()
 
 
 if __name__ == "__main__":  # pragma: no cover
