@@ -63,3 +63,28 @@ def test_a_drag_is_detected_learned_from_and_replanned(offset, learns):
     else:
         assert step.decision == "missing" and step.gamma == 0.0
         assert step.theta_after == step.theta_before
+
+
+def test_a_push_against_the_world_is_not_learned_from():
+    from corrigible import scenario as S
+    from corrigible.interactive import Session
+
+    sc = S.load("vase")
+    lines = []
+    with sim.Scene(sc.urdf, sc.ee_link) as scene:
+        session = Session(sc, scene, out=lines.append)
+        theta = session.learner.theta.copy()
+        # What gui_loop's detector reports after steps in contact with the table.
+        det = sim._PushDetector(1, 1)
+        q = session.xi[5]
+        for k in range(3):
+            info = sim.StepInfo(
+                k, 0.0, q, q * 0, q[:3], q + 1, q + 1, False, 5, [("table", "panda_hand", 40.0)]
+            )
+            det(info)
+        scene.last_push_sensing = det.sensing(scene)
+        assert not scene.last_push_sensing["usable"]
+        assert session.on_push(5, np.ones(7)) is None
+    assert session.steps == [] and len(session.rejected) == 1
+    assert np.array_equal(session.learner.theta, theta)
+    assert "table" in lines[-1] and "not learned from" in lines[-1]

@@ -6,9 +6,10 @@ diagnosis on the robot's plan, and the arm goes on along the replan.
 has come and gone; the GUI and the headless tests go through it alike. Each step is
 printed unbuffered and, in the GUI, shown as debug text with the replan drawn.
 
-Not done yet (issue 12, item 3): turning the GUI mouse's pull into a capped force
-before sensing, keys to move an object, reset and quit. A push whose torques were
-not only the human's cannot be detected here (gui_loop gives the estimate only).
+A push during which the arm touched the table or an object, or a joint sat at a
+limit (``scene.last_push_sensing``, set by gui_loop), is reported and not learned
+from. Not done yet (issue 12, item 3): turning the GUI mouse's pull into a capped
+force before sensing, keys to move an object, reset and quit.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class Session:
         )
         self.history: list = []
         self.steps: list[Step] = []
+        self.rejected: list[dict] = []
         self._shown: list[int] = []
         self._show(plan.status)
 
@@ -83,6 +85,11 @@ class Session:
         repair) on the push `u_h` felt at waypoint `index`; returns the replan."""
         learner = self.learner
         u_h = np.asarray(u_h, float)
+        sensing = getattr(self.scene, "last_push_sensing", None)
+        if sensing is not None and not sensing["usable"]:
+            self.rejected.append({"index": int(index), "sensing": sensing})
+            self.out(f"push at waypoint {index} not learned from: " + "; ".join(sensing["reasons"]))
+            return None
         if index > learner.deformation.last_index:
             self.out(f"push at waypoint {index}: too close to the goal to deform the plan")
             return None

@@ -209,9 +209,13 @@ class StepInfo:
     qd: np.ndarray  # (dof,) measured velocities
     ee: np.ndarray  # (3,) end-effector position
     tau_ext: np.ndarray  # (dof,) torque estimate after the dead band
-    tau_raw: np.ndarray  # (dof,) torque estimate before the dead band
+    tau_raw: np.ndarray  # (dof,) torque estimate before the dead band, contacts removed
     pushing: bool  # a scripted push was applied during this step
     segment: int  # the waypoint most recently passed (index into the plan)
+    #: [(obstacle, link, normal force N)] of the arm's contacts in this step.
+    contacts: list = field(default_factory=list)
+    #: Chain joints within LIMIT_BAND of a limit after this step.
+    joints_at_limit: list = field(default_factory=list)
 
 
 @dataclass
@@ -409,6 +413,8 @@ class Scene:
         self.rng = np.random.default_rng(seed)
         self._p = pb = _pybullet()
         self._objects: dict[str, tuple[int, SceneObject]] = {}
+        #: Execution.sensing of the last push gui_loop handed to on_push.
+        self.last_push_sensing: dict | None = None
         with _stdout_to_stderr():
             self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
         if self.client < 0:
@@ -929,6 +935,8 @@ class Scene:
                     self._raw - self._world,
                     active,
                     min(int(t / seconds_per_segment + 1e-9), len(xi) - 1),
+                    list(self._touching),
+                    list(self._at_limit),
                 )
                 if on_step(info):
                     stopped = True
@@ -1041,6 +1049,8 @@ class Scene:
                 if not det.done:
                     break
                 index = min(offset + det.index, len(full) - 1)
+                # How the push was told from the world, for on_push to read.
+                self.last_push_sensing = det.sensing(self)
                 new = on_push(index, det.u_h)
                 if new is not None:
                     new = np.asarray(new, float)
@@ -1083,6 +1093,8 @@ class _PushDetector:
         self.min_steps, self.release_steps = min_steps, release_steps
         self.run = self.quiet = 0
         self.samples: list[np.ndarray] = []
+        self.touched: dict = {}
+        self.limited: set = set()
         self.index = 0
         self.active = self.done = False
         self.u_h: np.ndarray | None = None
@@ -1093,8 +1105,9 @@ class _PushDetector:
             if felt:
                 if self.run == 0:
                     self.index, self.samples = info.segment, []
+                    self.touched, self.limited = {}, set()
                 self.run += 1
-                self.samples.append(info.tau_raw)
+                self._note(info)
                 if self.run >= self.min_steps:
                     self.active = True
             else:
@@ -1102,7 +1115,7 @@ class _PushDetector:
             return False
         if felt:
             self.quiet = 0
-            self.samples.append(info.tau_raw)
+            self._note(info)
             return False
         self.quiet += 1
         if self.quiet >= self.release_steps:
@@ -1110,6 +1123,18 @@ class _PushDetector:
             self.done = True
             return True
         return False
+
+    def _note(self, info: StepInfo) -> None:
+        self.samples.append(info.tau_raw)
+        for obstacle, link, normal in info.contacts:
+            self.touched[(obstacle, link)] = max(self.touched.get((obstacle, link), 0.0), normal)
+        self.limited.update(info.joints_at_limit)
+
+    def sensing(self, scene) -> dict:
+        """Execution.sensing for the push this detector saw."""
+        raw = np.mean(self.samples, axis=0) if self.samples else np.zeros(scene.dof)
+        zero = np.zeros((1, scene.dof))
+        return _sensing(scene, raw, zero, self.touched, self.limited)
 
 
 def _demo() -> None:  # pragma: no cover - needs a display
