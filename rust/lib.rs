@@ -22,6 +22,7 @@
 //! outside), [`interrupt`] (Ctrl-C), [`error`] (one error type).
 
 pub mod batch;
+pub mod collision;
 pub mod confidence;
 pub mod correction;
 pub mod deformation;

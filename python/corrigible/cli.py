@@ -80,6 +80,16 @@ def _run(args: argparse.Namespace) -> int:
         scenario = dataclasses.replace(scenario, learner_model=args.model)
     if args.seed is not None:
         scenario = dataclasses.replace(scenario, seed=_count(args.seed, "--seed", 0, 2**63 - 1))
+    if args.interactive:
+        from .errors import ParameterError
+        from .interactive import Session
+        from .runner import make_scene
+
+        if not args.gui:
+            raise ParameterError("--interactive: needs --gui (the arm is dragged with the mouse)")
+        with make_scene(scenario, gui=True) as scene:
+            Session(scenario, scene).run()
+        return 0
     # Output paths are checked before the work whose results they will hold.
     if args.out is not None:
         _writable_folder(args.out)
@@ -101,6 +111,7 @@ def _run(args: argparse.Namespace) -> int:
         relevance=_relevance(args, scenario.learner_model),
         diagnosis=args.diagnosis,
         model=_share_model(args),
+        gui_hold=args.gui_hold,
     )
     if args.save is not None:
         from . import persist
@@ -358,6 +369,18 @@ def main(argv: list[str] | None = None) -> int:
         help="save the learner as the run left it (corrigible.persist.load reads it)",
     )
     run.add_argument("--gui", action="store_true", help="show the PyBullet GUI")
+    run.add_argument(
+        "--interactive",
+        action="store_true",
+        help="with --gui: drag the arm; each push is learned from and the arm replans",
+    )
+    run.add_argument(
+        "--gui-hold",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="with --gui: close the window after SECONDS at the end (default: wait until closed)",
+    )
     run.add_argument(
         "--no-sim",
         action="store_true",

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Callable, Optional
 import numpy as np
 
 from ._core import (
+    CollisionScene,
     Correction,
     Deformation,
     FeatureSet,
@@ -107,6 +108,7 @@ class Learner:
         smoothness: float = 1.0,
         theta_max: float = float("inf"),
         feature_tolerance: float = 1e-3,
+        collision: CollisionScene | None = None,
     ):
         self.feature_set = feature_set
         self.theta = np.asarray(theta, dtype=float).copy()
@@ -127,6 +129,8 @@ class Learner:
         self.smoothness = smoothness
         self.theta_max = theta_max
         self.feature_tolerance = feature_tolerance
+        #: What plans keep clear of (corrigible.collision); None: no obstacles.
+        self.collision = collision
 
     @property
     def names(self) -> list[str]:
@@ -143,11 +147,25 @@ class Learner:
         from . import plan as _plan
 
         p = _plan(
-            self.feature_set, self.theta, start, goal, n_waypoints, seed, smoothness=self.smoothness
+            self.feature_set,
+            self.theta,
+            start,
+            goal,
+            n_waypoints,
+            seed,
+            smoothness=self.smoothness,
+            collision=self.collision,
         )
         if p.status == "failed":
             raise ConvergenceError(f"the planner failed: {p!r}")
         return p
+
+    def clearance(self, xi) -> dict | None:
+        """xi's closest approach to the obstacles (CollisionScene.clearance), None
+        without a collision scene."""
+        if self.collision is None:
+            return None
+        return self.collision.clearance(self.feature_set.robot, xi)
 
     def detect(
         self, xi_r: np.ndarray, u_h: np.ndarray, index: int, feature_set: FeatureSet | None = None
@@ -245,7 +263,10 @@ def algorithm1(
 
     `human` is a SimulatedHuman (or anything with `choose_index`, `correct` and
     `true_cost`). `execute(xi, push)` runs the plan with the push in a simulator and
-    returns the u_H the robot measured; without it, u_H is the human's exact push.
+    returns the u_H the robot measured, or (u_H, sensing) with sensing a dict
+    (corrigible.sim.Execution.sensing) whose "usable" False means the torques were
+    not only the human's: that push is recorded in extra["rejected_pushes"] with
+    its reasons and not learned from. Without `execute`, u_H is the human's exact push.
 
     With `diagnoser` (corrigible.repair.Diagnoser: Algorithm 2 decided by the
     explained share) every push is judged by it; the loop applies the outcome
@@ -258,10 +279,13 @@ def algorithm1(
     say = progress or (lambda s: None)
     say("planning xi_R ...")
     plan = learner.plan(start, goal, n_waypoints)
+    _say_clearance(say, "xi_R", plan)
     xi = xi0 = plan.xi
+    first_plan = {"status": plan.status, "min_distance": plan.min_distance}
     theta0 = learner.theta_dict()
     cost0 = float(human.true_cost(xi))
     records: list[CorrectionRecord] = []
+    rejected: list[dict] = []  # pushes whose torques were not (only) the human's
     history: list = []  # (xi_R, u_H, index) of every push, for replay after learning a feature
     for i in range(corrections):
         index = human.choose_index(xi, learner.deformation)
@@ -269,13 +293,44 @@ def algorithm1(
         if np.linalg.norm(push.u) < min_push:
             say(f"correction {i + 1}: the human is satisfied, no push")
             break
-        u_h = np.asarray(execute(xi, push) if execute is not None else push.u, dtype=float)
+        sensing = None
+        out = execute(xi, push) if execute is not None else push.u
+        if isinstance(out, tuple):  # (u_H, how it was told from the world)
+            out, sensing = out
+        u_h = np.asarray(out, dtype=float)
+        if sensing is not None and not sensing.get("usable", True):
+            # The torques are not (only) the human's: nothing is learned from them.
+            say(
+                f"correction {i + 1}: push at waypoint {index} not learned from: "
+                + "; ".join(sensing["reasons"])
+            )
+            rejected.append(
+                {
+                    "index": int(index),
+                    "force": None if push.force is None else [float(v) for v in push.force],
+                    "u_h_norm": float(np.linalg.norm(u_h)),
+                    "sensing": sensing,
+                }
+            )
+            continue
         d = learner.detect(xi, u_h, index)
         say(
             f"correction {i + 1}: push at waypoint {index}, ||u_H|| = {np.linalg.norm(u_h):.3f}, "
             f"beta-hat = {d.beta:.4g}"
         )
-        extra: dict = {}
+        extra: dict = {} if sensing is None else {"sensing": sensing}
+        # Is the human's corrected trajectory physically possible? (Learned from
+        # all the same, as the paper's update does, but never silently.)
+        xi_h_clear = learner.clearance(learner.deformation.apply(xi, u_h, index))
+        if xi_h_clear is not None:
+            extra["xi_h_clearance"] = xi_h_clear
+            extra["xi_h_collides"] = not xi_h_clear["clear"]
+            if not xi_h_clear["clear"]:
+                say(
+                    f"  warning: the deformed xi_H brings {xi_h_clear['link']} to "
+                    f"{xi_h_clear['distance']:.3f} m of {xi_h_clear['obstacle']} (margin "
+                    f"{xi_h_clear['margin']} m) at waypoint {xi_h_clear['at']:.1f}"
+                )
         before = learner.theta.copy()
         names_before = learner.names
         if diagnoser is not None:
@@ -313,6 +368,9 @@ def algorithm1(
         cost_before = float(human.true_cost(xi))
         say("replanning ...")
         plan = learner.plan(start, goal, n_waypoints, seed=xi)
+        _say_clearance(say, "the replan", plan)
+        if plan.min_distance is not None:
+            extra["plan_min_distance"] = plan.min_distance
         xi = plan.xi
         records.append(
             CorrectionRecord(
@@ -342,5 +400,14 @@ def algorithm1(
         theta_after=learner.theta_dict(),
         xi_before=xi0,
         xi_after=xi,
+        extra={"first_plan": first_plan, "rejected_pushes": rejected},
         learner=learner,
     )
+
+
+def _say_clearance(say: Callable[[str], None], what: str, plan) -> None:
+    if plan.status == "infeasible":
+        say(
+            f"  warning: {what} could not keep its collision margin: closest approach "
+            f"{plan.min_distance:.3f} m (plan status 'infeasible')"
+        )

@@ -39,14 +39,18 @@ GUI mode (needs a display)::
         scene.gui_loop(xi, lambda index, u_h: print(index, u_h.round(2)))
 
 then drag the arm with the left mouse button (in PyBullet's viewer, Ctrl + drag
-turns the camera, the wheel zooms). ``python -m corrigible.sim`` runs a fuller
-demo: the Panda over the table, a laptop and a vase, and each push deforms the
-plan with corrigible.Deformation.
+turns the camera, the wheel zooms). ``python -m corrigible.sim`` (or
+``corrigible run NAME --gui --interactive``) opens the bundled vase scenario and
+learns from each push (corrigible.interactive.Session: detection, diagnosis,
+update, replan). The mouse's picking force is sensed as it is, uncapped.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -83,11 +87,50 @@ POSITION_GAIN = 0.1
 VELOCITY_GAIN = 1.0
 #: Motor force limit (N or Nm) for joints whose URDF gives no effort limit.
 DEFAULT_MAX_FORCE = 200.0
+#: A chain joint this close to a limit (rad or m) during a push may be held by
+#: the limit's reaction, which the torque estimate cannot tell from the human's:
+#: such a push is flagged as not usable (Execution.sensing).
+LIMIT_BAND = 0.01
+
+
+#: Colours of a scenario's objects, in their order (RGBA), so each can be told apart.
+OBJECT_COLORS = (
+    (0.85, 0.33, 0.10, 1.0),
+    (0.00, 0.45, 0.74, 1.0),
+    (0.47, 0.67, 0.19, 1.0),
+    (0.49, 0.18, 0.56, 1.0),
+    (0.93, 0.69, 0.13, 1.0),
+    (0.30, 0.75, 0.93, 1.0),
+)
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """File descriptor 1 pointed at 2 for the duration: PyBullet's C code prints
+    banners and GL information with printf, which would end up in a program's
+    stdout (and break `--json`). C's buffer is flushed before fd 1 comes back."""
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no real fd 1 (e.g. captured): nothing to protect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        try:
+            ctypes.CDLL(None).fflush(None)
+        except (OSError, AttributeError):  # pragma: no cover - no C library handle
+            pass
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def _pybullet():
     try:
-        import pybullet
+        with _stdout_to_stderr():
+            import pybullet
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("corrigible.sim needs pybullet: pip install 'corrigible[sim]'") from e
     return pybullet
@@ -166,22 +209,28 @@ class StepInfo:
     qd: np.ndarray  # (dof,) measured velocities
     ee: np.ndarray  # (3,) end-effector position
     tau_ext: np.ndarray  # (dof,) torque estimate after the dead band
-    tau_raw: np.ndarray  # (dof,) torque estimate before the dead band
+    tau_raw: np.ndarray  # (dof,) torque estimate before the dead band, contacts removed
     pushing: bool  # a scripted push was applied during this step
     segment: int  # the waypoint most recently passed (index into the plan)
+    #: [(obstacle, link, normal force N)] of the arm's contacts in this step.
+    contacts: list = field(default_factory=list)
+    #: Chain joints within LIMIT_BAND of a limit after this step.
+    joints_at_limit: list = field(default_factory=list)
 
 
 @dataclass
 class Execution:
     """The log of :meth:`Scene.execute`: one row per simulation step.
 
-    ``u_h`` is the **mean** of the raw (no dead band) torque estimate over the
-    steps the push was applied, ``u_h_peak`` the single step's estimate of
-    largest norm; ``u_h_model`` is the mean of ``J_v(q)^T F`` over the same
-    steps, at the measured q each step started from (what a perfect sensor
-    reads). All three are None without a push. ``waypoint_steps[k]`` is the
-    step at whose end waypoint k was due, so ``ee_path[waypoint_steps]``
-    compares with ``robot.fk(xi[k])``.
+    ``u_h`` is the **mean** of the raw (no dead band) torque estimate, less the
+    torque of the arm's contacts with the table and the objects, over the steps
+    the push was applied (``sensing`` says what was removed, and whether a joint
+    was at a limit, in which case the push is not ``usable``), ``u_h_peak`` the
+    single step's estimate of largest norm; ``u_h_model`` is the mean of
+    ``J_v(q)^T F`` over the same steps, at the measured q each step started
+    from (what a perfect sensor reads). All three are None without a push.
+    ``waypoint_steps[k]`` is the step at whose end waypoint k was due, so
+    ``ee_path[waypoint_steps]`` compares with ``robot.fk(xi[k])``.
     """
 
     times: np.ndarray  # (N,)
@@ -199,6 +248,10 @@ class Execution:
     u_h_model: np.ndarray | None = None
     stopped: bool = False  # on_step asked to stop before the end
     extra: dict = field(default_factory=dict)
+    #: (N, dof): the part of tau_raw the arm's contacts with the world account for.
+    tau_contact: np.ndarray | None = None
+    #: With a push: how u_h was separated from the world (see `_sensing`).
+    sensing: dict | None = None
 
     @property
     def ee_at_waypoints(self) -> np.ndarray:
@@ -217,6 +270,40 @@ def _vector(x, n: int, what: str) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ParameterError(f"{what} must be finite")
     return a
+
+
+def _sensing(scene, raw_mean, world, touched: dict, limited: set) -> dict:
+    """What separating the human from the world did during a push: the contacts
+    whose torque was removed from u_h, the joints at a limit, and whether the
+    push can be learned from. Not with a joint at a limit (its reaction is in
+    the estimate and cannot be removed), and not after a contact: the removal
+    uses PyBullet's reported contact forces, which came out 1-9 % off J^T F at
+    1 mm of penetration and 30-80 % at 5 mm (tests/test_sensing.py), so the
+    estimate is better than the raw one but not the human's push."""
+    names = scene.robot.joint_names
+    reasons = []
+    for (obstacle, link), f in sorted(touched.items()):
+        reasons.append(
+            f"{link} touched {obstacle} during the push (normal force up to {f:.1f} N): "
+            "its torque was removed from u_h only approximately"
+        )
+    if limited:
+        reasons.append(
+            "joint at its limit during the push ("
+            + ", ".join(names[j] for j in sorted(limited))
+            + "): its reaction is in the torque estimate"
+        )
+    return {
+        "usable": not limited and not touched,
+        "reasons": reasons,
+        "u_h_raw_norm": float(np.linalg.norm(raw_mean)),
+        "contact_torque_norm": float(np.linalg.norm(world.mean(axis=0))),
+        "contacts": [
+            {"obstacle": o, "link": link, "max_normal_force": f}
+            for (o, link), f in sorted(touched.items())
+        ],
+        "joints_at_limit": [names[j] for j in sorted(limited)],
+    }
 
 
 def _as_push(push) -> Push | None:
@@ -326,7 +413,10 @@ class Scene:
         self.rng = np.random.default_rng(seed)
         self._p = pb = _pybullet()
         self._objects: dict[str, tuple[int, SceneObject]] = {}
-        self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
+        #: Execution.sensing of the last push gui_loop handed to on_push.
+        self.last_push_sensing: dict | None = None
+        with _stdout_to_stderr():
+            self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
         if self.client < 0:
             raise RuntimeError("could not connect to PyBullet" + (" (GUI)" if gui else ""))
         try:
@@ -438,7 +528,39 @@ class Scene:
         vis = self._call(pb.createVisualShape, geom, rgbaColor=list(obj.color), **vkw)
         body = self._call(pb.createMultiBody, 0.0, col, vis, list(obj.position))
         self._objects[obj.name] = (body, obj)
+        if self.gui:
+            half = {"box": s[2], "cylinder": s[1] / 2, "sphere": s[0]}[obj.shape]
+            top = np.array(obj.position) + [0.0, 0.0, half + 0.03]
+            self._call(pb.addUserDebugText, obj.name, top.tolist(), list(obj.color[:3]), 1.2)
         return body
+
+    # ------------------------------------------------------------------ drawing
+
+    def draw_path(self, xi, color=(0.1, 0.7, 0.1), width: float = 3.0, label: str | None = None):
+        """Draw the end-effector path of the plan xi (T, dof) as lines (GUI only;
+        nothing in DIRECT mode). Returns the debug item ids."""
+        if not self.gui:
+            return []
+        xi = np.asarray(xi, float)
+        pts = [self.robot.fk(q) for q in xi]
+        ids = [
+            self._call(self._p.addUserDebugLine, a.tolist(), b.tolist(), list(color), width)
+            for a, b in zip(pts[:-1], pts[1:])
+        ]
+        if label:
+            at = (pts[len(pts) // 2] + [0.0, 0.0, 0.04]).tolist()
+            ids.append(self._call(self._p.addUserDebugText, label, at, list(color), 1.0))
+        return ids
+
+    def wait_for_close(self, seconds: float | None = None) -> None:
+        """GUI only: return when the window is closed, or after ``seconds``."""
+        if not self.gui:
+            return
+        end = None if seconds is None else time.monotonic() + float(seconds)
+        while self._p.isConnected(physicsClientId=self.client):
+            if end is not None and time.monotonic() >= end:
+                return
+            time.sleep(0.05)
 
     # ------------------------------------------------------------------ state
 
@@ -514,6 +636,9 @@ class Scene:
             self._call(self._p.resetJointState, self.body, self.movable[k], float(v), 0.0)
         self._command(q)
         self._raw = np.zeros(self.dof)
+        self._world = np.zeros(self.dof)
+        self._touching: list = []
+        self._at_limit: list = []
         self._sensed_q = q.copy()
 
     def configuration(self) -> np.ndarray:
@@ -533,6 +658,35 @@ class Scene:
             self._p.getLinkState, self.body, self._link(link), computeForwardKinematics=True
         )
         return np.array(s[4])
+
+    def closest(self, q=None, max_distance: float = 1.0) -> dict[str, tuple[float, str]]:
+        """{obstacle: (distance, link)}: PyBullet's own closest distance
+        (``getClosestPoints`` on the loaded collision shapes; negative when
+        penetrating) between the arm and the table (``"table"``) and each
+        object, with the arm's link that comes closest. With ``q`` the arm is
+        first teleported there (``reset``). Obstacles farther than
+        ``max_distance`` read (inf, "")."""
+        if q is not None:
+            self.reset(q)
+        bodies = dict(self._bodies_by_name())
+        names = {i: n for n, i in self.link_index.items()}
+        names[-1] = self._call(self._p.getBodyInfo, self.body)[0].decode()
+        out = {}
+        for name, body in bodies.items():
+            pts = self._call(self._p.getClosestPoints, self.body, body, float(max_distance))
+            if not pts:
+                out[name] = (float("inf"), "")
+                continue
+            best = min(pts, key=lambda c: c[8])
+            out[name] = (float(best[8]), names.get(best[3], str(best[3])))
+        return out
+
+    def _bodies_by_name(self):
+        if getattr(self, "table", None) is not None:
+            yield "table", self.table
+        for n, (body, obj) in self._objects.items():
+            if obj.collision:
+                yield n, body
 
     # ---------------------------------------------------------------- sensing
 
@@ -570,12 +724,52 @@ class Scene:
             raw = raw + self.rng.normal(0.0, self.torque_noise, self.dof)
         self._raw = raw
         self._sensed_q = q0[self._chain]
+        self._world, self._touching = self._contact_torque()
+        lo, hi = self.robot.joint_limits().T
+        q = self._states()[0][self._chain]
+        self._at_limit = [
+            int(j) for j in np.nonzero((q <= lo + LIMIT_BAND) | (q >= hi - LIMIT_BAND))[0]
+        ]
         return self.external_torque()
 
+    def _contact_torque(self) -> tuple[np.ndarray, list]:
+        """The chain torque of the table's and objects' contact forces on the arm
+        in the last step (PyBullet's contact points: normal force and both
+        friction forces at each point, through the point's Jacobian), and
+        [(obstacle, link, normal force N)] of the contacts."""
+        pb = self._p
+        tau = np.zeros(self.dof)
+        touching = []
+        bodies = list(self._bodies_by_name())
+        if not bodies:
+            return tau, touching
+        q, _, _ = self._states()
+        zeros = [0.0] * len(q)
+        names = {i: n for n, i in self.link_index.items()}
+        for name, body in bodies:
+            for c in self._call(pb.getContactPoints, self.body, body):
+                link, pos = c[3], np.array(c[5])
+                force = c[9] * np.array(c[7]) + c[10] * np.array(c[11]) + c[12] * np.array(c[13])
+                if link >= 0:
+                    com, orn = self._call(pb.getLinkState, self.body, link)[:2]
+                else:
+                    com, orn = self._call(pb.getBasePositionAndOrientation, self.body)
+                rot = np.array(self._call(pb.getMatrixFromQuaternion, orn)).reshape(3, 3)
+                local = rot.T @ (pos - np.array(com))
+                jac, _ = self._call(
+                    pb.calculateJacobian, self.body, link, local.tolist(), q.tolist(), zeros, zeros
+                )
+                tau += (np.array(jac).T @ force)[self._chain]
+                touching.append((name, names.get(link, "base"), float(c[9])))
+        return tau, touching
+
     def external_torque(self, dead_band: bool = True) -> np.ndarray:
-        """The torque-sensing estimate of the last step, (dof,) Nm:
-        ``tau_ext = ID(q, qd, qdd) - tau_motor`` with the per-joint dead band
-        (``|tau_i| < band_i`` -> 0) unless ``dead_band=False``. Zero before any step.
+        """The torque-sensing estimate of the human's push in the last step, (dof,) Nm:
+        ``tau_ext = ID(q, qd, qdd) - tau_motor`` less the torque of the arm's
+        contacts with the table and the objects (:meth:`contact_torque`), with the
+        per-joint dead band (``|tau_i| < band_i`` -> 0) unless ``dead_band=False``.
+        Zero before any step. Joint-limit reactions are not removed (they cannot
+        be told apart); :attr:`joints_at_limit` says when one may be in it.
 
         ``ID`` is evaluated at (q, qd) at the start of the last step, with ``qdd``
         the velocity change over the step divided by the time step; ``tau_motor``
@@ -583,10 +777,25 @@ class Scene:
         axis means the world (the human) pushes the joint that way: J_v^T F for a
         force F at the EE.
         """
-        raw = self._raw.copy()
+        raw = self._raw - self._world
         if dead_band:
             raw[np.abs(raw) < self.dead_band] = 0.0
         return raw
+
+    def contact_torque(self) -> np.ndarray:
+        """(dof,) Nm: the part of the last step's estimate that the arm's contacts
+        with the table and the objects account for."""
+        return self._world.copy()
+
+    @property
+    def contacts(self) -> list[tuple[str, str, float]]:
+        """[(obstacle, arm link, normal force N)] of the last step's contacts."""
+        return list(self._touching)
+
+    @property
+    def joints_at_limit(self) -> list[int]:
+        """Chain joints within LIMIT_BAND of a limit after the last step."""
+        return list(self._at_limit)
 
     def hold_and_push(
         self,
@@ -613,7 +822,7 @@ class Scene:
         for k in range(push_steps):
             self.step(force, link)
             if k >= push_steps - average_steps:
-                acc += self._raw
+                acc += self._raw - self._world
         est = acc / average_steps
         if dead_band:
             est[np.abs(est) < self.dead_band] = 0.0
@@ -685,6 +894,7 @@ class Scene:
         if reset:
             self.reset(xi[0])
         log_q, log_ee, log_tau, log_raw, log_target, mask, log_qs = [], [], [], [], [], [], []
+        log_world, touched, limited = [], {}, set()
         stopped = False
         wall = time.perf_counter()
         for s in range(n_steps):
@@ -701,6 +911,12 @@ class Scene:
             log_ee.append(ee)
             log_tau.append(tau)
             log_raw.append(self._raw)
+            log_world.append(self._world)
+            if active:
+                for obstacle, link, normal in self._touching:
+                    key = (obstacle, link)
+                    touched[key] = max(touched.get(key, 0.0), normal)
+                limited.update(self._at_limit)
             log_qs.append(self._sensed_q)
             log_target.append(target)
             mask.append(active)
@@ -716,9 +932,11 @@ class Scene:
                     self.velocities(),
                     ee,
                     tau,
-                    self._raw.copy(),
+                    self._raw - self._world,
                     active,
                     min(int(t / seconds_per_segment + 1e-9), len(xi) - 1),
+                    list(self._touching),
+                    list(self._at_limit),
                 )
                 if on_step(info):
                     stopped = True
@@ -735,11 +953,15 @@ class Scene:
             push=push,
             stopped=stopped,
         )
+        ex.tau_contact = np.array(log_world).reshape(-1, self.dof)
         if push is not None and ex.push_mask.any():
-            raw = ex.tau_raw[ex.push_mask]
+            world = ex.tau_contact[ex.push_mask]
+            raw = ex.tau_raw[ex.push_mask] - world
             ex.index = push.index
             ex.u_h = raw.mean(axis=0)
             ex.u_h_peak = raw[int(np.argmax(np.linalg.norm(raw, axis=1)))]
+            raw_mean = ex.tau_raw[ex.push_mask].mean(axis=0)
+            ex.sensing = _sensing(self, raw_mean, world, touched, limited)
             if push.link is None:
                 ex.u_h_model = np.mean(
                     [
@@ -827,6 +1049,8 @@ class Scene:
                 if not det.done:
                     break
                 index = min(offset + det.index, len(full) - 1)
+                # How the push was told from the world, for on_push to read.
+                self.last_push_sensing = det.sensing(self)
                 new = on_push(index, det.u_h)
                 if new is not None:
                     new = np.asarray(new, float)
@@ -869,6 +1093,8 @@ class _PushDetector:
         self.min_steps, self.release_steps = min_steps, release_steps
         self.run = self.quiet = 0
         self.samples: list[np.ndarray] = []
+        self.touched: dict = {}
+        self.limited: set = set()
         self.index = 0
         self.active = self.done = False
         self.u_h: np.ndarray | None = None
@@ -879,8 +1105,9 @@ class _PushDetector:
             if felt:
                 if self.run == 0:
                     self.index, self.samples = info.segment, []
+                    self.touched, self.limited = {}, set()
                 self.run += 1
-                self.samples.append(info.tau_raw)
+                self._note(info)
                 if self.run >= self.min_steps:
                     self.active = True
             else:
@@ -888,7 +1115,7 @@ class _PushDetector:
             return False
         if felt:
             self.quiet = 0
-            self.samples.append(info.tau_raw)
+            self._note(info)
             return False
         self.quiet += 1
         if self.quiet >= self.release_steps:
@@ -897,43 +1124,29 @@ class _PushDetector:
             return True
         return False
 
+    def _note(self, info: StepInfo) -> None:
+        self.samples.append(info.tau_raw)
+        for obstacle, link, normal in info.contacts:
+            self.touched[(obstacle, link)] = max(self.touched.get((obstacle, link), 0.0), normal)
+        self.limited.update(info.joints_at_limit)
+
+    def sensing(self, scene) -> dict:
+        """Execution.sensing for the push this detector saw."""
+        raw = np.mean(self.samples, axis=0) if self.samples else np.zeros(scene.dof)
+        zero = np.zeros((1, scene.dof))
+        return _sensing(scene, raw, zero, self.touched, self.limited)
+
 
 def _demo() -> None:  # pragma: no cover - needs a display
-    """``python -m corrigible.sim``: the Panda over the table; drag it to correct it."""
-    from . import Deformation
+    """``python -m corrigible.sim``: the bundled vase scenario in the GUI; drag the
+    arm and each push is learned from (corrigible.interactive.Session)."""
+    from .interactive import Session
+    from .runner import make_scene
+    from .scenario import load
 
-    scene = Scene(
-        gui=True,
-        objects=[
-            SceneObject(
-                "laptop", "box", (0.55, -0.15, 0.02), (0.15, 0.1, 0.02), (0.2, 0.2, 0.2, 1)
-            ),
-            SceneObject("vase", "cylinder", (0.48, 0.22, 0.12), (0.04, 0.24), (0.2, 0.4, 0.9, 1)),
-        ],
-    )
-    down = np.diag([1.0, -1.0, -1.0])
-    seed = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
-    robot = scene.robot
-    start = robot.ik([0.35, 0.45, 0.30], seed, orientation=down)
-    goal = robot.ik([0.62, -0.35, 0.30], start, orientation=down)
-    xi = np.linspace(start, goal, 20)
-    deform = Deformation(len(xi), 0.05, window=5)
-    state = {"xi": xi}
-
-    def on_push(index: int, u_h: np.ndarray) -> np.ndarray:
-        print(f"push at waypoint {index}: u_H = {np.round(u_h, 2).tolist()} Nm")
-        if index > deform.last_index:
-            return None
-        # The mouse's picking constraint can pull with hundreds of N; a hand pushes
-        # with tens. Cap the correction at 10 Nm so one drag cannot fling the plan.
-        norm = np.linalg.norm(u_h)
-        if norm > 10.0:
-            u_h = u_h * (10.0 / norm)
-        state["xi"] = deform.apply(state["xi"], u_h, index)
-        return state["xi"]
-
-    with scene:
-        scene.gui_loop(xi, on_push, seconds_per_segment=0.2)
+    scenario = load("vase")
+    with make_scene(scenario, gui=True) as scene:
+        Session(scenario, scene).run()
 
 
 if __name__ == "__main__":  # pragma: no cover
