@@ -373,7 +373,10 @@ def test_a_joint_verdict_is_checked_with_the_joint_share():
     its moved end does together with the others (a joint verdict). Its repair
     is checked by that same measure, so it is applied, not reported failed."""
     found = None
-    for seed in range(60):
+    # Seeds 60-99: under the current rules dev seeds 0-59 hold no joint
+    # misaligned first push (measured), and every joint verdict is a case: its
+    # winner's single share is under the threshold by construction.
+    for seed in range(60, 100):
         spec = generate("multi_object", seed)
         if spec.assumption1 or spec.human != "rational" or spec.sensed:
             continue
@@ -384,7 +387,7 @@ def test_a_joint_verdict_is_checked_with_the_joint_share():
         if out.verdict.joint and out.verdict.decision == "misaligned":
             found = out
             break
-    assert found is not None, "no joint misaligned verdict in 60 multi-object dev scenes"
+    assert found is not None, "no joint misaligned verdict in multi-object dev seeds 60-99"
     assert found.decision == "misaligned", found.reason
     assert found.share_repaired >= ShareModel().threshold
     assert found.verdict.best.feature in found.realigned

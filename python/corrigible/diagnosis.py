@@ -94,8 +94,11 @@ class ShareModel:
     #: A feature whose largest value on the moved waypoints is below this share
     #: of its largest along the trajectory is untouched by the push
     #: (FeatureShare.relative_activity). Dev split (offline re-judging of the
-    #: full preset's first pushes): 1e-3 to 5e-2 tried, 0.01-0.03 a plateau.
-    min_relative_activity: float = 0.01
+    #: full preset's first pushes, the final rules): 2e-3 to 1e-2 all give 89.7 %,
+    #: 1e-3 and 2e-2 89.5 %. The least restrictive end of that plateau that
+    #: still rejects far tails: a dragged push at a waypoint where the vase
+    #: feature is 0.6 % of its peak (tests/test_interactive.py) is touched.
+    min_relative_activity: float = 3e-3
     #: Explanations whose unexplained part (1 - share) is within this factor of
     #: the best's are told apart by strength, and the verdict is ambiguous when
     #: they are different hypotheses. A ratio, not a difference: a rational
