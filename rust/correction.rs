@@ -309,6 +309,19 @@ impl<'a> CorrectionProblem<'a> {
         active: &[usize],
         lambda: &DVector<f64>,
     ) -> DMatrix<f64> {
+        let h = self.lagrangian_hessian_raw(u, jac, active, lambda);
+        self.convexified(h, jac, active)
+    }
+
+    /// The difference-quotient Lagrangian Hessian above, symmetrised but not
+    /// convexified.
+    fn lagrangian_hessian_raw(
+        &mut self,
+        u: &DVector<f64>,
+        jac: &DMatrix<f64>,
+        active: &[usize],
+        lambda: &DVector<f64>,
+    ) -> DMatrix<f64> {
         let n = u.len();
         let m = self.n_constraints();
         let mut h = DMatrix::identity(n, n).scale(2.0);
@@ -326,7 +339,7 @@ impl<'a> CorrectionProblem<'a> {
                 }
             }
         }
-        self.convexified(h, jac, active)
+        (&h + h.transpose()) * 0.5
     }
 
     /// Make the Lagrangian Hessian model positive definite (see below).
@@ -437,8 +450,21 @@ impl<'a> CorrectionProblem<'a> {
                 problem: "Phi_S or its gradient is not finite on xi_base".into(),
             });
         }
+        let free = self.solve_equalities(target, opts, u.clone(), phi.clone(), jac.clone());
         if !constrained {
-            return Ok(self.solve_equalities(target, opts, u, phi, jac));
+            return Ok(free);
+        }
+        // A local minimum without the bounds that meets them is one with
+        // them (the feasible set only shrank around it): the bounded QP path
+        // is needed only when the free answer breaks a bound or failed.
+        let inside = free
+            .u
+            .iter()
+            .enumerate()
+            .all(|(j, &v)| bounds.as_ref().is_none_or(|b| v >= b[j].0 && v <= b[j].1))
+            && opts.u_norm_max.is_none_or(|r| free.norm() <= r);
+        if free.converged() && inside {
+            return Ok(free);
         }
         let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
         // Model of the Lagrangian's Hessian; 2I at the start makes the first
@@ -580,12 +606,20 @@ impl<'a> CorrectionProblem<'a> {
 }
 
 impl CorrectionProblem<'_> {
-    /// The SQP for equality constraints alone, globalised by a trust region
-    /// on the l2 merit ||u||^2 + rho ||g|| (Byrd-Omojokun composite steps;
-    /// Nocedal & Wright, sec. 18.5). A trust region, rather than a line search
-    /// along the least-norm step, keeps the iterates where the linearisation
-    /// holds: with nearly parallel feature gradients that step can be a
-    /// hundred times longer than the answer.
+    /// Equality constraints alone, by a feasible-path trust-region method in
+    /// two phases. Restoration: from an infeasible u, Levenberg-Marquardt
+    /// steps on ||g||^2 (each the least-norm step of the linearised
+    /// constraints inside the radius) until g = 0 to the tolerance; a
+    /// stationary point of ||g||^2 with g != 0 is `Infeasible`. Optimality:
+    /// from a feasible u, each step minimises the quadratic model of the
+    /// Lagrangian in the null space of J inside the radius and is then
+    /// projected back onto g = 0 by Gauss-Newton least-norm corrections; it
+    /// is accepted only if the projected point is feasible and shorter. So
+    /// from a feasible point ||u|| never grows: started at a known feasible
+    /// point (the human's push) the answer is never longer than it, and the
+    /// iterates cannot wander off where the linearisation means nothing,
+    /// which the merit-function SQP this replaces did with nearly parallel
+    /// feature gradients. Stops at a KKT point (u in the row space of J).
     fn solve_equalities(
         &mut self,
         target: &[f64],
@@ -597,19 +631,19 @@ impl CorrectionProblem<'_> {
         let m = self.n_constraints();
         let n = self.dof();
         let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
-        // Model of the Lagrangian's Hessian; 2I at the start makes the first
-        // step (inside the radius) the closed-form least-norm one.
-        let mut hess = DMatrix::identity(n, n).scale(2.0);
         let exact = self.fs.has_hessian(&self.subset);
         let mut try_u = DVector::zeros(n);
         let mut try_jac = DMatrix::zeros(m, n);
         let mut try_g = DVector::zeros(m);
         let mut try_hess = DMatrix::zeros(n, n);
+        // The Lagrangian Hessian at u, once known (optimality phase).
+        let mut hess = DMatrix::zeros(n, n);
+        let mut have_hess = false;
         // The first radius: the length of the Cauchy step of the linearised
-        // infeasibility (the minimiser of ||g + J d|| along -J^T g). With one
-        // feature it is the least-norm step; with nearly parallel gradients
-        // it stays at the scale of the well-conditioned directions, where the
-        // least-norm step can be a hundred times too long.
+        // infeasibility (the minimiser of ||g + J d|| along -J^T g), at least
+        // 1 + ||u||. With nearly parallel gradients it stays at the scale of
+        // the well-conditioned directions, where the least-norm step can be a
+        // hundred times too long.
         let mut radius = {
             let jtg = jac.transpose() * &g;
             let jjtg = &jac * &jtg;
@@ -620,6 +654,10 @@ impl CorrectionProblem<'_> {
                 1.0 + u.norm()
             }
         };
+        let mut feasible = false;
+        // The Hessian of the scaled residuals' sum sum_k g_k H_k at u
+        // (restoration, analytic features).
+        let mut rhess: Option<DMatrix<f64>> = None;
         let mut iterations = 0;
         let mut stall = StallWatch::default();
 
@@ -628,77 +666,85 @@ impl CorrectionProblem<'_> {
             if active.is_empty() {
                 break met;
             }
-            let ja = jac.select_rows(&active);
-            let ga = g.select_rows(&active);
-            let res = ga.amax();
-            if res <= opts.tolerance && in_row_space(&u, &ja) {
+            let res = g.select_rows(&active).amax();
+            // Each row scaled to a unit gradient: the same constraints, but a
+            // feature with a weak gradient no longer looks like a direction
+            // the constraints leave free (J's numerical rank is judged on
+            // J J^T's eigenvalues).
+            let (ja, ga, row_scale) = scaled_rows(&jac, &g, &active);
+            if !feasible && res <= opts.tolerance {
+                // Optimality from here on; its steps are on the scale of u.
+                feasible = true;
+                radius = u.norm().max(1e-300);
+            }
+            if feasible && in_row_space(&u, &ja) {
                 break met;
             }
-            // Kinked (learned) features: constraints met while ||u|| stops shrinking.
-            if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
+            // Kinked (learned) features have no smooth KKT point: a feasible u
+            // whose norm stops shrinking is the answer.
+            if feasible && !exact && stall.stalled(true, u.norm_squared()) {
                 break met;
             }
             if iterations >= opts.max_iterations || interrupt::requested() {
                 break Status::MaxIterations;
             }
-            // The radius collapsed: no step of any length improves the merit.
             if radius <= 1e-14 * (1.0 + u.norm()) {
-                break if res <= opts.tolerance {
-                    met
+                // No step of any length improves: a least-squares fit that
+                // misses the target, or (feasible) a point where the
+                // optimality measure is below what rounding lets us resolve.
+                break if feasible {
+                    Status::MaxIterations
                 } else {
                     Status::Infeasible
                 };
             }
-            let Some(step) = composite_step(&ja, &ga, &u, &hess, radius) else {
+            let Some(gram) = Gram::new(&ja) else {
                 break Status::Infeasible;
             };
-            let d_norm = step.d.norm();
-            if !(d_norm.is_finite() && step.lambda.iter().all(|v| v.is_finite())) {
-                // Targets far outside any feature's range blow the step up.
-                break Status::Infeasible;
-            }
-            let g_norm = ga.norm();
-            // The linearised constraints cannot be moved any closer: a
-            // stationary point of the least-squares fit.
-            // (A NaN vpred, from an absurd target, counts as no progress.)
-            if res > opts.tolerance && (step.vpred.is_nan() || step.vpred <= 1e-14 * g_norm) {
-                break Status::Infeasible;
-            }
-            let d = &step.d;
-            let model_obj = 2.0 * u.dot(d) + 0.5 * d.dot(&(&hess * d));
-            // rho large enough that the model predicts a decrease of the merit
-            // of at least half rho times the infeasibility removed (N&W 18.36
-            // with sigma = 1/2: a margin that keeps the ratio test meaningful),
-            // and above the multipliers (the l2 merit is exact there). It is
-            // set afresh each iteration: one early overestimate (a nearly
-            // singular J gives huge multipliers) would otherwise make every
-            // later 1e-12 of constraint error outweigh all progress in ||u||.
-            let mut rho = 1.1 * step.lambda.norm() + 1e-8;
-            if step.vpred > 0.0 {
-                rho = rho.max(2.0 * model_obj / step.vpred);
-            }
-            let pred = -model_obj + rho * step.vpred;
-            if pred <= 0.0 {
-                // The model sees no decrease anywhere in the region.
-                break if res <= opts.tolerance {
-                    met
-                } else {
-                    Status::Infeasible
+            iterations += 1;
+            if !feasible {
+                // Restoration: a trust-region step on 1/2 ||g||^2 (rows
+                // scaled). Gauss-Newton's model J^T J misses the constraints'
+                // curvature, which dominates along the directions where J is
+                // weak (nearly parallel gradients) and makes it crawl; with
+                // analytic Hessians the model is Newton's, J^T J + sum g_k H_k.
+                // On the raw rows: scaling would blow up the residual of a
+                // feature whose gradient fades (a proximity feature far away).
+                let (ja, ga) = (jac.select_rows(&active), g.select_rows(&active));
+                let Some(gram) = Gram::new(&ja) else {
+                    break Status::Infeasible;
                 };
-            }
-            let mut weights = vec![0.0; m];
-            for (a, &k) in active.iter().enumerate() {
-                weights[k] = step.lambda[a];
-            }
-            let merit = u.norm_squared() + rho * g_norm;
-            // Trial u + d, then (if refused) u + d with a second-order
-            // correction back onto the constraints against the Maratos effect.
-            let mut accepted = None;
-            let mut shift = DVector::zeros(n);
-            for attempt in 0..2 {
+                let jtg = ja.transpose() * &ga;
+                let (d, pred) = match &rhess {
+                    Some(s) => {
+                        let h = ja.transpose() * &ja + s;
+                        let d = tangent_minimiser(&h, &jtg, radius);
+                        let pred = -(jtg.dot(&d) + 0.5 * d.dot(&(&h * &d)));
+                        (d, pred)
+                    }
+                    None => {
+                        let (d, pred) = normal_step(&gram, &ja, &ga, radius);
+                        (d, 0.5 * pred)
+                    }
+                };
+                if !(pred.is_finite() && d.iter().all(|v| v.is_finite())) {
+                    // Targets far outside any feature's range blow the step up.
+                    break Status::Infeasible;
+                }
+                // The constraints cannot be moved any closer: a stationary
+                // point of the least-squares fit.
+                if pred <= 1e-14 * ga.norm_squared() {
+                    break Status::Infeasible;
+                }
+                // The residual's Hessian at the trial, weighted by its
+                // predicted (linearised, scaled) residual.
+                let predicted = &ga + &ja * &d;
+                let mut weights = vec![0.0; m];
+                for (a, &k) in active.iter().enumerate() {
+                    weights[k] = predicted[a];
+                }
                 try_u.copy_from(&u);
-                try_u += d;
-                try_u += &shift;
+                try_u += &d;
                 let finite = self.evaluate_trial(
                     &try_u,
                     target,
@@ -707,39 +753,126 @@ impl CorrectionProblem<'_> {
                     &mut try_jac,
                     &mut try_g,
                 );
-                let try_ga = try_g.select_rows(&active);
+                let actual = 0.5 * (ga.norm_squared() - try_g.select_rows(&active).norm_squared());
+                let ratio = if finite { actual / pred } else { f64::NEG_INFINITY };
+                let d_norm = d.norm();
+                if ratio < ACCEPT_RATIO {
+                    radius = 0.5 * d_norm.min(radius);
+                    continue;
+                }
+                update_radius(&mut radius, ratio, d_norm);
+                std::mem::swap(&mut u, &mut try_u);
+                std::mem::swap(&mut g, &mut try_g);
+                std::mem::swap(&mut jac, &mut try_jac);
+                rhess = exact.then(|| {
+                    let mut s = &try_hess + try_hess.transpose();
+                    s *= 0.5;
+                    for j in 0..n {
+                        s[(j, j)] -= 2.0;
+                    }
+                    s
+                });
+                have_hess = false;
+                continue;
+            }
+
+            // Optimality. Least-squares multipliers: J^T lambda ~ -2u.
+            let lambda = &ja * gram.pinv_mul(&(&u * -2.0));
+            let mut weights = vec![0.0; m];
+            for (a, &k) in active.iter().enumerate() {
+                weights[k] = lambda[a] / row_scale[a];
+            }
+            if !have_hess {
+                if exact {
+                    self.evaluate_trial(
+                        &u,
+                        target,
+                        Some((&weights[..], &mut hess)),
+                        &mut phi,
+                        &mut try_jac,
+                        &mut try_g,
+                    );
+                    hess = (&hess + hess.transpose()) * 0.5;
+                } else {
+                    hess = self.lagrangian_hessian_raw(&u, &jac, &active, &lambda);
+                }
+                have_hess = true;
+            }
+            if gram.null.is_empty() {
+                // The constraints fix u locally; in_row_space held above
+                // unless rounding kept it from it.
+                break met;
+            }
+            let z = DMatrix::from_columns(
+                &gram
+                    .null
+                    .iter()
+                    .map(|&i| gram.eig.eigenvectors.column(i))
+                    .collect::<Vec<_>>(),
+            );
+            let hz = z.transpose() * &hess * &z;
+            let cz = z.transpose() * (&u * 2.0);
+            // KKT: no component of u along the constraints' null space (with
+            // dependent rows this is stabler than projecting with J's pinv).
+            if cz.norm() <= 2e-9 * (1.0 + u.norm()) {
+                break met;
+            }
+            let t = tangent_minimiser(&hz, &cz, radius);
+            let pred = -(cz.dot(&t) + 0.5 * t.dot(&(&hz * &t)));
+            let d = &z * &t;
+            let d_norm = d.norm();
+            if !(pred > 0.0 && d.iter().all(|v| v.is_finite())) {
+                break Status::MaxIterations;
+            }
+            try_u.copy_from(&u);
+            try_u += &d;
+            let mut back_on = false;
+            let mut last = f64::INFINITY;
+            for round in 0..=MAX_PROJECTIONS {
+                let finite = self.evaluate_trial(
+                    &try_u,
+                    target,
+                    exact.then_some((&weights[..], &mut try_hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
                 if !finite {
                     break;
                 }
-                let ratio = (merit - try_u.norm_squared() - rho * try_ga.norm()) / pred;
-                let feasible_and_shorter =
-                    try_ga.amax() <= opts.tolerance && try_u.norm_squared() <= u.norm_squared() + 1e-14;
-                if ratio >= 0.05 || feasible_and_shorter {
-                    accepted = Some(ratio);
+                let tga = try_g.select_rows(&active);
+                let r = tga.amax();
+                // Gauss-Newton converges quadratically near g = 0: correct
+                // until it stops halving the residual (rounding), so that the
+                // accepted point lies well inside the tolerance rather than
+                // on its edge, where every later trial would fall outside.
+                if r <= opts.tolerance || r > 0.5 * last || round == MAX_PROJECTIONS {
+                    back_on = r <= opts.tolerance;
                     break;
                 }
-                if attempt == 0 {
-                    shift = -step.projector.least_norm(&ja, &try_ga);
-                }
+                last = r;
+                let (tja, tgs, _) = scaled_rows(&try_jac, &try_g, &active);
+                let Some(p) = projector_of(&tja) else { break };
+                try_u -= p.least_norm(&tja, &tgs);
             }
-            iterations += 1;
-            let Some(ratio) = accepted else {
+            // ||u||^2 - ||u + s||^2 = -(2u + s).s, exact to the size of s.
+            let s = &try_u - &u;
+            let actual = -(&u * 2.0 + &s).dot(&s);
+            let ratio = if back_on { actual / pred } else { f64::NEG_INFINITY };
+            if !(ratio >= ACCEPT_RATIO && actual > 0.0) {
                 radius = 0.5 * d_norm.min(radius);
                 continue;
-            };
-            if ratio < 0.25 {
-                radius = 0.5 * d_norm;
-            } else if ratio > RADIUS_GROWTH_RATIO && d_norm >= 0.8 * radius {
-                radius *= 2.0;
             }
+            update_radius(&mut radius, ratio, d_norm);
             std::mem::swap(&mut u, &mut try_u);
             std::mem::swap(&mut g, &mut try_g);
             std::mem::swap(&mut jac, &mut try_jac);
-            hess = if exact {
-                self.convexified(try_hess.clone(), &jac, &active)
+            if exact {
+                std::mem::swap(&mut hess, &mut try_hess);
+                hess = (&hess + hess.transpose()) * 0.5;
             } else {
-                self.lagrangian_hessian(&u, &jac, &active, &step.lambda)
-            };
+                have_hess = false;
+            }
         };
         Correction {
             residual: g.amax(),
@@ -748,6 +881,110 @@ impl CorrectionProblem<'_> {
             iterations,
         }
     }
+}
+
+/// A trial that achieves less than this share of the predicted decrease is
+/// refused (Nocedal & Wright's eta, Algorithm 4.1).
+const ACCEPT_RATIO: f64 = 0.05;
+
+/// Gauss-Newton corrections that bring a tangential trial back onto g = 0.
+const MAX_PROJECTIONS: usize = 8;
+
+/// Nocedal & Wright's radius update (Algorithm 4.1): shrink after a poor
+/// step, grow after a good one that reached the boundary.
+fn update_radius(radius: &mut f64, ratio: f64, d_norm: f64) {
+    if ratio < 0.25 {
+        *radius = 0.25 * d_norm;
+    } else if ratio > 0.75 && d_norm >= 0.8 * *radius {
+        *radius *= 2.0;
+    }
+}
+
+/// The active rows of J and g, each divided by its row's gradient norm (and
+/// those norms).
+fn scaled_rows(
+    jac: &DMatrix<f64>,
+    g: &DVector<f64>,
+    active: &[usize],
+) -> (DMatrix<f64>, DVector<f64>, Vec<f64>) {
+    let mut ja = jac.select_rows(active);
+    let mut ga = g.select_rows(active);
+    let mut norms = Vec::with_capacity(active.len());
+    for a in 0..active.len() {
+        let s = ja.row(a).norm();
+        ja.row_mut(a).unscale_mut(s);
+        ga[a] /= s;
+        norms.push(s);
+    }
+    (ja, ga, norms)
+}
+
+/// Least-norm solves with J: Cholesky of J J^T when the rows are independent.
+fn projector_of(ja: &DMatrix<f64>) -> Option<Projector> {
+    if ja.nrows() <= ja.ncols() {
+        if let Some(c) = (ja * ja.transpose()).cholesky() {
+            return Some(Projector::Rows(c));
+        }
+    }
+    Gram::new(ja).map(Projector::Gram)
+}
+
+/// The Levenberg-Marquardt step on ||g + J d|| with ||d|| <= radius (the
+/// least-norm Gauss-Newton step when it fits), by the eigenvectors of J^T J
+/// and the secular equation, and its predicted decrease of ||g||^2.
+fn normal_step(gram: &Gram, ja: &DMatrix<f64>, ga: &DVector<f64>, radius: f64) -> (DVector<f64>, f64) {
+    let (eig, range) = (&gram.eig, &gram.range);
+    let jtg = ja.transpose() * ga;
+    let a: Vec<f64> = range
+        .iter()
+        .map(|&i| eig.eigenvectors.column(i).dot(&jtg))
+        .collect();
+    let s: Vec<f64> = range.iter().map(|&i| eig.eigenvalues[i]).collect();
+    let nu = secular_shift(&a, &s, radius);
+    let mut d = DVector::zeros(ja.ncols());
+    for (k, &i) in range.iter().enumerate() {
+        d -= eig.eigenvectors.column(i) * (a[k] / (s[k] + nu));
+    }
+    let pred = ga.norm_squared() - (ga + ja * &d).norm_squared();
+    (d, pred)
+}
+
+/// `min_x 1/2 x^T H x + c^T x  s.t. ||x|| <= r` for a symmetric H that may be
+/// indefinite (Moré-Sorensen, by the eigenvectors of H): the shift nu of
+/// (H + nu I) x = -c is at least -lambda_min(H); in the hard case a multiple
+/// of the lowest eigenvector takes x to the boundary.
+fn tangent_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64> {
+    let eig = h.clone().symmetric_eigen();
+    let k = c.len();
+    let a: Vec<f64> = (0..k).map(|i| eig.eigenvectors.column(i).dot(c)).collect();
+    let (low, smin) = eig
+        .eigenvalues
+        .iter()
+        .copied()
+        .enumerate()
+        .fold((0, f64::INFINITY), |b, (i, v)| if v < b.1 { (i, v) } else { b });
+    let scale = eig.eigenvalues.amax().max(1e-300);
+    let floor = 1e-12 * scale;
+    let shift = if smin > floor { 0.0 } else { floor - smin };
+    let s: Vec<f64> = eig.eigenvalues.iter().map(|v| v + shift).collect();
+    let nu = secular_shift(&a, &s, r);
+    let mut x = DVector::zeros(k);
+    for i in 0..k {
+        x -= eig.eigenvectors.column(i) * (a[i] / (s[i] + nu));
+    }
+    if shift > 0.0 {
+        // Negative curvature: the minimiser lies on the boundary.
+        let left = r * r - x.norm_squared();
+        if left > 0.0 {
+            let e = eig.eigenvectors.column(low);
+            let sign = if e.dot(&x) >= 0.0 { 1.0 } else { -1.0 };
+            // Solve ||x + tau e|| = r for tau of the sign that grows x.
+            let b = e.dot(&x);
+            let tau = -b + sign * (b * b + left).sqrt();
+            x += e * tau;
+        }
+    }
+    x
 }
 
 /// A step that reached the trust-region boundary and got at least this share
