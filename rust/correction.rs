@@ -2,19 +2,18 @@
 //!
 //!   u* = argmin ||u||^2  s.t.  Phi_S(xi_base + deform(u, index)) = target
 //!
-//! for any subset S of features, by sequential quadratic programming. Each
-//! step linearises Phi_S in u and models the Lagrangian's curvature (2I plus
-//! the constraints' curvature, analytic or by differences of their Jacobian).
-//! With equalities only, a trust region on the l2 merit ||u||^2 + rho ||g||
-//! globalises it: the step is the closed-form SQP step (a Schur-complement
-//! solve; the first one is the least-norm step J^T (J J^T)^-1 r) when it fits
-//! in the radius, else a composite step (Levenberg-Marquardt normal step plus
-//! a tangential step in the null space of J), so that nearly parallel feature
-//! gradients cannot send the iterates far away. With a bound on ||u|| or the
-//! joint limits of the deformed trajectory, the step is a small QP solved by
+//! for any subset S of features. With equalities only, a feasible-path
+//! trust-region method: a restoration phase (Newton or Gauss-Newton steps on
+//! ||g||^2 in the row space of J) until the targets are met, then steps along
+//! the null space of J on the Lagrangian's quadratic model, each projected
+//! back onto the constraints and accepted only if ||u|| shrank. From a
+//! feasible start (the human's own push) the answer is thus never longer than
+//! the start. A stationary least-squares fit that misses the targets is
+//! `Infeasible`. With a bound on ||u|| or the joint limits of the deformed
+//! trajectory, the free solve is tried first (a free local minimum inside the
+//! bounds is a bounded one); otherwise each step is a small QP solved by
 //! Clarabel, globalised by a backtracking line search on the l1 merit
-//! ||u||^2 + rho ||g||_1. Only the equality-only path tries a second-order
-//! correction against the Maratos effect (it could leave the bounds).
+//! ||u||^2 + rho ||g||_1.
 //!
 //! Only the waypoints the deformation moves change with u, so the features of
 //! every other waypoint are summed once, up front.
@@ -671,7 +670,7 @@ impl CorrectionProblem<'_> {
             // feature with a weak gradient no longer looks like a direction
             // the constraints leave free (J's numerical rank is judged on
             // J J^T's eigenvalues).
-            let (ja, ga, row_scale) = scaled_rows(&jac, &g, &active);
+            let (ja, _, row_scale) = scaled_rows(&jac, &g, &active);
             if !feasible && res <= opts.tolerance {
                 // Optimality from here on; its steps are on the scale of u.
                 feasible = true;
@@ -717,10 +716,22 @@ impl CorrectionProblem<'_> {
                 let jtg = ja.transpose() * &ga;
                 let (d, pred) = match &rhess {
                     Some(s) => {
-                        let h = ja.transpose() * &ja + s;
-                        let d = tangent_minimiser(&h, &jtg, radius);
-                        let pred = -(jtg.dot(&d) + 0.5 * d.dot(&(&h * &d)));
-                        (d, pred)
+                        // In the row space of J only: along its null space
+                        // g does not change to first order, and the faint
+                        // curvature sum g_k H_k there would send the step to
+                        // the boundary for nothing (a least-norm restoration).
+                        let y = DMatrix::from_columns(
+                            &gram
+                                .range
+                                .iter()
+                                .map(|&i| gram.eig.eigenvectors.column(i))
+                                .collect::<Vec<_>>(),
+                        );
+                        let hy = y.transpose() * (ja.transpose() * &ja + s) * &y;
+                        let cy = y.transpose() * &jtg;
+                        let t = tangent_minimiser(&hy, &cy, radius);
+                        let pred = -(cy.dot(&t) + 0.5 * t.dot(&(&hy * &t)));
+                        (&y * t, pred)
                     }
                     None => {
                         let (d, pred) = normal_step(&gram, &ja, &ga, radius);
@@ -842,10 +853,8 @@ impl CorrectionProblem<'_> {
                 }
                 let tga = try_g.select_rows(&active);
                 let r = tga.amax();
-                // Gauss-Newton converges quadratically near g = 0: correct
-                // until it stops halving the residual (rounding), so that the
-                // accepted point lies well inside the tolerance rather than
-                // on its edge, where every later trial would fall outside.
+                // Gauss-Newton converges quadratically near g = 0; a residual
+                // that does not halve means the trial left that neighbourhood.
                 if r <= opts.tolerance || r > 0.5 * last || round == MAX_PROJECTIONS {
                     back_on = r <= opts.tolerance;
                     break;
@@ -859,6 +868,7 @@ impl CorrectionProblem<'_> {
             let s = &try_u - &u;
             let actual = -(&u * 2.0 + &s).dot(&s);
             let ratio = if back_on { actual / pred } else { f64::NEG_INFINITY };
+            // Accepted only if shorter: from a feasible start ||u|| never grows.
             if !(ratio >= ACCEPT_RATIO && actual > 0.0) {
                 radius = 0.5 * d_norm.min(radius);
                 continue;
@@ -987,10 +997,6 @@ fn tangent_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64>
     x
 }
 
-/// A step that reached the trust-region boundary and got at least this share
-/// of its predicted merit decrease doubles the radius.
-const RADIUS_GROWTH_RATIO: f64 = 0.25;
-
 /// Feasible iterations without any decrease of ||u|| after which a point is
 /// accepted as the (nonsmooth) minimum.
 const STALL_ITERATIONS: usize = 5;
@@ -1111,14 +1117,6 @@ impl Projector {
             Projector::Gram(g) => g.pinv_mul(&(ja.transpose() * r)),
         }
     }
-
-    /// The minimum-norm lambda with J^T lambda closest to y.
-    fn multipliers(&self, ja: &DMatrix<f64>, y: &DVector<f64>) -> DVector<f64> {
-        match self {
-            Projector::Rows(c) => c.solve(&(ja * y)),
-            Projector::Gram(g) => ja * g.pinv_mul(y),
-        }
-    }
 }
 
 /// x(nu) = -sum_i e_i a_i / (s_i + nu) over an orthonormal basis e_i with
@@ -1159,121 +1157,6 @@ fn secular_shift(a: &[f64], s: &[f64], r: f64) -> f64 {
         nu += step;
     }
     nu
-}
-
-/// `min_x 1/2 x^T H x + c^T x  s.t. ||x|| <= r` for a positive definite H, by
-/// its eigenvectors and the secular equation above.
-fn trust_region_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64> {
-    let eig = h.clone().symmetric_eigen();
-    let a: Vec<f64> = (0..c.len()).map(|i| eig.eigenvectors.column(i).dot(c)).collect();
-    let s: Vec<f64> = eig.eigenvalues.iter().map(|v| v.max(1e-300)).collect();
-    let nu = secular_shift(&a, &s, r);
-    let mut x = DVector::zeros(c.len());
-    for i in 0..c.len() {
-        x -= eig.eigenvectors.column(i) * (a[i] / (s[i] + nu));
-    }
-    x
-}
-
-/// One composite (Byrd-Omojokun) trust-region step for
-/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g,  ||d|| <= radius.
-struct CompositeStep {
-    d: DVector<f64>,
-    /// Least-squares multipliers at u + d: J^T lambda ~ -2(u + d).
-    lambda: DVector<f64>,
-    /// ||g|| - ||g + J d||: the linearised infeasibility the step removes.
-    vpred: f64,
-    /// Least-norm solves with J, for the second-order correction.
-    projector: Projector,
-}
-
-/// The normal step is the Levenberg-Marquardt step on ||g + J v|| inside 0.8
-/// radius: along directions where J is weak it is damped instead of growing
-/// without bound, which a plain least-norm step does when features have
-/// nearly parallel gradients. The tangential step then minimises the model
-/// in the null space of J within what is left of the radius. When the
-/// radius is inactive this is exactly the SQP step.
-fn composite_step(
-    ja: &DMatrix<f64>,
-    ga: &DVector<f64>,
-    u: &DVector<f64>,
-    hess: &DMatrix<f64>,
-    radius: f64,
-) -> Option<CompositeStep> {
-    let n = u.len();
-    let finish = |d: DVector<f64>, projector: Projector| {
-        let vpred = ga.norm() - (ga + ja * &d).norm();
-        // Least-squares multipliers of the gradient 2(u + d) at the trial point,
-        // J^T lambda ~ -2(u + d) (minimum-norm when J has dependent rows). Not
-        // those of the model, -(2u + B d): B carries the previous multipliers,
-        // and on a nearly singular J that feedback makes them grow without bound.
-        let lambda = projector.multipliers(ja, &((u + &d) * -2.0));
-        CompositeStep {
-            d,
-            lambda,
-            vpred,
-            projector,
-        }
-    };
-    // Inside the radius the composite step is the plain SQP step: take the
-    // closed form when it is there.
-    if let Some(rows) = (ja * ja.transpose()).cholesky() {
-        if let Some(d) = newton_step(ja, ga, u, hess) {
-            if d.norm() <= radius {
-                return Some(finish(d, Projector::Rows(rows)));
-            }
-        }
-    }
-    let gram = Gram::new(ja)?;
-    let (eig, range) = (&gram.eig, &gram.range);
-    let jtg = ja.transpose() * ga;
-    let a: Vec<f64> = range
-        .iter()
-        .map(|&i| eig.eigenvectors.column(i).dot(&jtg))
-        .collect();
-    let s: Vec<f64> = range.iter().map(|&i| eig.eigenvalues[i]).collect();
-    let nu = secular_shift(&a, &s, 0.8 * radius);
-    let mut v = DVector::zeros(n);
-    for (k, &i) in range.iter().enumerate() {
-        v -= eig.eigenvectors.column(i) * (a[k] / (s[k] + nu));
-    }
-    let mut d = v.clone();
-    let left = (radius * radius - v.norm_squared()).max(0.0).sqrt();
-    if !gram.null.is_empty() && left > 0.0 {
-        let z = DMatrix::from_columns(
-            &gram
-                .null
-                .iter()
-                .map(|&i| eig.eigenvectors.column(i))
-                .collect::<Vec<_>>(),
-        );
-        let hz = z.transpose() * hess * &z;
-        let cz = z.transpose() * (u * 2.0 + hess * &v);
-        d += &z * trust_region_minimiser(&hz, &cz, left);
-    }
-    Some(finish(d, Projector::Gram(gram)))
-}
-
-/// The SQP step with equalities only, in closed form:
-/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g (None if B or the Schur
-/// complement is not positive definite).
-fn newton_step(
-    ja: &DMatrix<f64>,
-    ga: &DVector<f64>,
-    u: &DVector<f64>,
-    hess: &DMatrix<f64>,
-) -> Option<DVector<f64>> {
-    let b = hess.clone().cholesky()?;
-    let binv_u = b.solve(u);
-    if ja.nrows() == 0 {
-        return None;
-    }
-    // With B = 2I (the first step) this is the least-norm step.
-    let binv_jt = b.solve(&ja.transpose());
-    let schur = ja * &binv_jt;
-    let lambda = schur.cholesky()?.solve(&(ga - ja * &binv_u * 2.0));
-    let d = -(binv_u * 2.0) - binv_jt * &lambda;
-    Some(d)
 }
 
 /// The SQP step with bounds, by Clarabel, over x = u + d:
