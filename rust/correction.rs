@@ -1460,6 +1460,66 @@ mod tests {
         );
     }
 
+    /// The scene of benches/batch.rs: two proximity features off a 20-waypoint
+    /// line, 64 pushes u_H = J_v^T F of 20 N turning around the vertical at
+    /// waypoints 4 to 8. Under the merit-function SQP one of them ended
+    /// `max_iterations` at ||u|| 12.9 (issue 14).
+    fn batch_bench_problems() -> (FeatureSet, Trajectory, Deformation, Vec<(Vec<f64>, usize)>) {
+        let robot = crate::test_support::panda();
+        let q_a = crate::test_support::PANDA_HOME;
+        let mut q_b = q_a;
+        q_b[0] += 1.0;
+        q_b[1] += 0.3;
+        let xi = Trajectory::straight_line(&q_a, &q_b, 20).unwrap();
+        let mut features = Vec::new();
+        let mut objects = Vec::new();
+        for (k, (s, r, angle)) in [(0.3, 0.06, 0.0), (0.7, 0.08, 2.4_f64)].into_iter().enumerate() {
+            let q: Vec<f64> = q_a.iter().zip(&q_b).map(|(a, b)| a + s * (b - a)).collect();
+            let p = robot.ee_pose(&q).unwrap().translation.vector;
+            let name = format!("object{k}");
+            features.push(Feature::proximity(&name, &name, 0.15 + 0.02 * k as f64, false));
+            objects.push((name, [p.x + r * angle.cos(), p.y + r * angle.sin(), p.z - 0.03]));
+        }
+        let fs = FeatureSet::new(robot, features, objects).unwrap();
+        let pushes = (0..64)
+            .map(|k| {
+                let index = 4 + k % 5;
+                let angle = 2.0 * std::f64::consts::PI * k as f64 / 64.0;
+                let (fx, fy) = (20.0 * angle.cos(), 20.0 * angle.sin());
+                let jac = fs.robot().jacobian(xi.waypoint(index)).unwrap();
+                let u = (0..7).map(|j| jac[(0, j)] * fx + jac[(1, j)] * fy).collect();
+                (u, index)
+            })
+            .collect();
+        (fs, xi, Deformation::windowed(20, 0.05, 5).unwrap(), pushes)
+    }
+
+    #[test]
+    fn every_push_of_the_batch_bench_converges_no_longer_than_u_h() {
+        let (fs, xi, d, pushes) = batch_bench_problems();
+        let opts = CorrectionOptions::default();
+        for (k, (u_h, index)) in pushes.iter().enumerate() {
+            let target = fs.phi(&d.apply(&xi, u_h, *index).unwrap()).unwrap();
+            let norm_h = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let mut p = CorrectionProblem::new(&fs, &xi, &d, *index, &[0, 1]).unwrap();
+            for initial in [None, Some(&u_h[..])] {
+                let c = p.solve_from(&target, &opts, initial).unwrap();
+                assert!(c.converged(), "push {k} from {initial:?}: {c:?}");
+                assert!(c.residual <= 1e-10, "push {k}: {c:?}");
+                // A feasible start bounds the answer.
+                if initial.is_some() {
+                    assert!(c.norm() <= norm_h, "push {k}: {} > {norm_h}", c.norm());
+                }
+                // Independent check of the targets through the public deformation.
+                let got = fs.phi(&d.apply(&xi, &c.u, *index).unwrap()).unwrap();
+                for i in 0..2 {
+                    assert!((got[i] - target[i]).abs() < 1e-8, "push {k}");
+                }
+                kkt_check(&fs, &xi, &d, *index, &[0, 1], &c);
+            }
+        }
+    }
+
     #[test]
     fn target_already_met_gives_zero() {
         let (fs, xi) = scene();

@@ -353,3 +353,54 @@ def test_an_infeasible_bounded_solve_returns_the_best_fit_in_the_ball(feature_se
         options={"ftol": 1e-14, "maxiter": 500},
     )
     assert misfit(c.u) <= 1.01 * fit.fun + 1e-12, (c, misfit(c.u), fit.fun)
+
+
+def _laptop_moved_push():
+    """compare.py's setting: the laptop_moved scenario's first plan and the simulated
+    human's push on it (|u_H| about 12.2 Nm)."""
+    from corrigible.runner import make_human, make_learner
+    from corrigible.scenario import endpoints, load
+
+    s = load("laptop_moved")
+    robot = corrigible.Robot.from_urdf(s.urdf, s.ee_link)
+    start, goal = endpoints(s, robot)
+    learner = make_learner(s, robot)
+    human = make_human(s, robot, np.random.default_rng(s.seed))
+    xi = np.ascontiguousarray(learner.plan(start, goal, s.waypoints).xi)
+    index = human.choose_index(xi, learner.deformation)
+    u_h = np.asarray(human.correct(xi, learner.deformation, index=index).u, dtype=float)
+    return robot, learner.deformation, xi, index, u_h
+
+
+@pytest.mark.parametrize("m", [2, 5, 10])
+def test_the_full_push_with_many_nearly_parallel_features_converges_within_u_h(m):
+    # compare.py's M scan with the full push: M proximity features 6-10 cm off the
+    # end-effector path. The merit-function SQP ended max_iterations at |u| 22.4
+    # (M = 5) and 15.3 (M = 10), longer than u_H, which meets every target (issue 14).
+    robot, deform, xi, index, u_h = _laptop_moved_push()
+    ee = np.array([robot.fk(q) for q in xi])
+    feats, objs = [], {}
+    for k in range(m):
+        at = (0.3 + 0.6 * k / (m - 1)) * (len(xi) - 1)
+        p = np.array([np.interp(at, np.arange(len(xi)), ee[:, c]) for c in range(3)])
+        a, r = 2.4 * k, 0.06 + 0.04 * ((k % 3) / 2)
+        objs[f"o{k}"] = p + [r * np.cos(a), r * np.sin(a), -0.03 + 0.02 * (k % 4)]
+        feats.append(F.Proximity(f"o{k}", f"o{k}", 0.15 + 0.02 * (k % 3)))
+    fs = corrigible.FeatureSet(robot, feats, objs)
+    target = fs.phi(deform.apply(xi, u_h, index))
+    norm_h = np.linalg.norm(u_h)
+    for initial in (None, u_h):
+        c = corrigible.optimal_correction(fs, xi, target, deform, index, initial=initial)
+        if initial is None and m > DOF and not c.converged:
+            # More targets than joints: from 0 the restoration needs 72 iterations
+            # here (the default limit is 50), and must say it has not arrived.
+            assert c.status == "max_iterations" and c.residual > 1e-10, c
+            continue
+        assert c.converged, (initial is None, c)
+        got = fs.phi(deform.apply(xi, c.u, index))
+        assert np.abs(got - target).max() <= 1e-8
+        if initial is not None:
+            assert c.norm <= norm_h
+        j = du_jacobian(fs, deform, xi, c.u, index)
+        if m < DOF:  # with M >= dof the row space is everything
+            assert row_space_residual(j, c.u) < 1e-6
