@@ -26,10 +26,9 @@ use crate::correction::{optimal_correction, Correction, CorrectionOptions, Statu
 use crate::deformation::Deformation;
 use crate::error::{check_finite, Error, Num, Result};
 use crate::features::{Feature, FeatureSet};
-use crate::interrupt;
-use crate::kinematics::{Frames, Goal, IkOptions, IkWorkspace, Robot};
+use crate::kinematics::{Goal, IkOptions, IkWorkspace, Robot};
 use crate::trajectory::Trajectory;
-use nalgebra::{Isometry3, Matrix6, Matrix6xX, Vector3, Vector6};
+use nalgebra::{Isometry3, Vector3, Vector6};
 
 /// A trajectory moved by `Delta` in the end-effector's position.
 #[derive(Debug, Clone)]
@@ -100,10 +99,10 @@ fn check_dof(robot: &Robot, xi: &Trajectory, arg: &'static str) -> Result<()> {
 /// unshifted waypoint could land anywhere on its self-motion manifold).
 ///
 /// A waypoint that IK cannot reach from either seed is listed in
-/// [`Shifted::unreachable`]; the trajectory then holds the best iterate of a
-/// damped least-squares descent on the same cost from the better seed, so that
-/// the trajectory is complete, but it must not be taken for `xi + Delta`
-/// there: check [`Shifted::reachable`].
+/// [`Shifted::unreachable`]; the trajectory then holds the best iterate
+/// `Robot::ik` found from either seed and its restarts (the same IK, not a
+/// second descent), so that the trajectory is complete, but it must not be
+/// taken for `xi + Delta` there: check [`Shifted::reachable`].
 ///
 /// # Errors
 /// [`Error::Shape`] if `xi` does not have one column per joint,
@@ -145,6 +144,7 @@ fn shift(
     // One IK workspace for every waypoint: no allocation per solve.
     let mut ws = IkWorkspace::new(robot);
     let mut predicted = vec![0.0; dof];
+    let mut best = vec![0.0; dof];
     let mut errors = Vec::with_capacity(n);
 
     for t in 0..n {
@@ -218,12 +218,20 @@ fn shift(
             }
         }
 
+        // Each seed in turn (IK restarts near it and across the joint ranges
+        // when it stalls); if none reaches the pose, the waypoint keeps the
+        // best iterate IK found from any of them.
         let mut solved = false;
+        let mut best_cost = f64::INFINITY;
         for (k, seed) in seeds.iter().flatten().enumerate() {
             let outcome = robot.ik_in(&goal, seed, opts, &mut ws, k == 0 && first_forwarded);
             if outcome.converged {
                 solved = true;
                 break;
+            }
+            if outcome.cost < best_cost {
+                best_cost = outcome.cost;
+                best.copy_from_slice(&ws.q);
             }
         }
         let ee = if solved {
@@ -231,9 +239,8 @@ fn shift(
             ws.frames.ee()
         } else {
             unreachable.push(t);
-            let q_new = best_effort(robot, &target, seeds[0].unwrap_or(q), opts, &mut frames);
-            out.waypoint_mut(t).copy_from_slice(&q_new);
-            robot.forward(&q_new, &mut frames);
+            out.waypoint_mut(t).copy_from_slice(&best);
+            robot.forward(&best, &mut frames);
             frames.ee()
         };
         // Errors of the returned waypoint, from its forward kinematics.
@@ -259,78 +266,6 @@ fn pose_error(ee: &Isometry3<f64>, target: &Isometry3<f64>, w: f64) -> (Vector6<
     let r = (target.rotation * ee.rotation.inverse()).scaled_axis() * w;
     let e = Vector6::new(p.x, p.y, p.z, r.x, r.y, r.z);
     (e, e.norm_squared())
-}
-
-/// The best configuration a damped least-squares descent on the IK cost finds
-/// from `seed` (clamped into the limits), for a target IK could not reach.
-/// `Robot::ik` does not hand back its failed iterate, hence this.
-fn best_effort(
-    robot: &Robot,
-    target: &Isometry3<f64>,
-    seed: &[f64],
-    opts: &IkOptions,
-    frames: &mut Frames,
-) -> Vec<f64> {
-    const MAX_POSITION_STEP: f64 = 0.2;
-    const MAX_ROTATION_STEP: f64 = 0.5;
-    const MAX_JOINT_STEP: f64 = 0.5;
-    let n = robot.dof();
-    let w = opts.orientation_weight;
-    let mut q = seed.to_vec();
-    robot.clamp_to_limits(&mut q);
-    let mut trial = q.clone();
-    let mut jac = Matrix6xX::zeros(n);
-    robot.forward(&q, frames);
-    let (mut err, mut cost) = pose_error(frames.ee(), target, w);
-    let mut lambda = opts.damping.max(1e-6);
-    for _ in 0..opts.max_iterations {
-        if interrupt::requested() {
-            break;
-        }
-        frames.jacobian_into(robot, &mut jac);
-        for c in 0..n {
-            for r in 3..6 {
-                jac[(r, c)] *= w;
-            }
-        }
-        let mut e = err;
-        let (pn, rn) = (e.fixed_rows::<3>(0).norm(), e.fixed_rows::<3>(3).norm());
-        if pn > MAX_POSITION_STEP {
-            e.fixed_rows_mut::<3>(0).scale_mut(MAX_POSITION_STEP / pn);
-        }
-        if rn > MAX_ROTATION_STEP * w {
-            e.fixed_rows_mut::<3>(3).scale_mut(MAX_ROTATION_STEP * w / rn);
-        }
-        let a: Matrix6<f64> = &jac * jac.transpose() + Matrix6::identity() * (lambda * lambda);
-        let Some(chol) = a.cholesky() else { break };
-        let dq = jac.transpose() * chol.solve(&e);
-        let largest = dq.amax();
-        let scale = if largest > MAX_JOINT_STEP {
-            MAX_JOINT_STEP / largest
-        } else {
-            1.0
-        };
-        for (i, v) in trial.iter_mut().enumerate() {
-            *v = q[i] + scale * dq[i];
-        }
-        robot.clamp_to_limits(&mut trial);
-        robot.forward(&trial, frames);
-        let (e_trial, c_trial) = pose_error(frames.ee(), target, w);
-        if c_trial.is_finite() && c_trial < cost {
-            std::mem::swap(&mut q, &mut trial);
-            err = e_trial;
-            cost = c_trial;
-            lambda = (lambda * 0.5).max(1e-6);
-        } else {
-            // Leave `frames` at the current iterate for the next Jacobian.
-            robot.forward(&q, frames);
-            lambda *= 4.0;
-            if lambda > 1e3 {
-                break;
-            }
-        }
-    }
-    q
 }
 
 /// Options of [`diagnose`].

@@ -569,7 +569,7 @@ impl Robot {
     /// The body of [`Robot::ik`] on validated inputs, in a reused workspace
     /// (no heap allocation). On success `ws.q` holds the solution and
     /// `ws.frames` its forward kinematics; on failure the outcome carries the
-    /// best attempt's errors. `seed_forwarded` says that `ws.frames` already
+    /// best attempt's errors and `ws.q` / `ws.frames` its final iterate. `seed_forwarded` says that `ws.frames` already
     /// holds the forward kinematics of `seed`, which is then within the limits.
     pub(crate) fn ik_in(
         &self,
@@ -605,7 +605,15 @@ impl Robot {
             }
             if best.as_ref().is_none_or(|b| out.cost < b.cost) {
                 best = Some(out);
+                ws.best.copy_from_slice(&ws.q);
             }
+        }
+        // Hand back the best attempt's iterate (and its forward kinematics),
+        // so that a caller that must place an unreachable waypoint somewhere
+        // uses this IK's own best effort rather than a second descent.
+        if best.is_some() {
+            ws.q.copy_from_slice(&ws.best);
+            self.forward(&ws.q, &mut ws.frames);
         }
         let mut out = best.unwrap_or(IkOutcome {
             converged: false,
@@ -1128,7 +1136,7 @@ impl TaskError {
 pub(crate) struct IkOutcome {
     pub(crate) converged: bool,
     pub(crate) iterations: usize,
-    cost: f64,
+    pub(crate) cost: f64,
     pub(crate) position_error: f64,
     pub(crate) orientation_error: f64,
 }
@@ -1145,6 +1153,8 @@ pub(crate) struct IkWorkspace {
     dq: Vec<f64>,
     seed: Vec<f64>,
     start: Vec<f64>,
+    /// The final iterate of the best failed attempt so far.
+    best: Vec<f64>,
 }
 
 impl IkWorkspace {
@@ -1159,6 +1169,7 @@ impl IkWorkspace {
             dq: vec![0.0; n],
             seed: vec![0.0; n],
             start: vec![0.0; n],
+            best: vec![0.0; n],
         }
     }
 }
