@@ -14,7 +14,8 @@ move a flat feature (an object 100 m away: must be `degenerate`).
 For each feasible problem u* is solved from 0 and from u_H (`initial`), and checked
 independently of the solver: the residual by `FeatureSet.phi` of the deformed
 trajectory, KKT stationarity (u in the row space of dPhi_S/du, the Jacobian chained
-through `Deformation.shape`), and ||u*|| against ||u_H||. On a sample of the problems
+through `Deformation.shape`, its rows scaled to unit norm; bounded problems are
+exempt, an active bound takes u out of it), and ||u*|| against ||u_H||. On a sample of the problems
 with M <= dof, scipy's SLSQP with restarts (from 0, from u_H and from random points
 on the sphere of radius ||u_H||) is the reference; Phi and its Jacobian come from
 corrigible's `FeatureSet` (compare.py checks those against PyBullet). Prints the
@@ -154,7 +155,11 @@ def check(p: dict, c) -> tuple[float, float]:
     phi = p["fs"].phi(p["D"].apply(p["xi"], u, p["index"]))
     res = float(np.abs(phi - p["target"]).max())
     _, J = phi_and_jac(p, u)
-    J = J[np.linalg.norm(J, axis=1) > 1e-12]
+    # corrigible's flat rows (gradient norm <= 1e-12) are no constraints; the
+    # others are scaled to unit norm (the same row space), so that the rank of J
+    # is not decided by how steep each feature happens to be.
+    norms = np.linalg.norm(J, axis=1)
+    J = J[norms > 1e-12] / norms[norms > 1e-12, None]
     if len(J) == 0:
         return res, 0.0
     proj = J.T @ np.linalg.lstsq(J.T, u, rcond=1e-12)[0]
@@ -274,12 +279,17 @@ def main() -> None:
                 continue
             stats[f"converged {tag}"] += 1
             res, stat = check(p, c)
-            worst_res, worst_stat = max(worst_res, res), max(worst_stat, stat)
+            worst_res = max(worst_res, res)
             # With bounds, an active one makes u leave J's row space legitimately.
+            if not p["bounded"]:
+                worst_stat = max(worst_stat, stat)
             if res > RESIDUAL or (stat > STATIONARITY and not p["bounded"]):
                 failures.append((i, f"{tag}: residual {res:.1e}, stationarity {stat:.1e}: {c}"))
+            else:
+                stats[f"converged and checked {tag}"] += 1
             if c.norm > mag * (1 + 1e-9):
                 stats[f"longer than u_H {tag}"] += 1
+                failures.append((i, f"{tag}: longer than |u_H| {mag:.6g}: {c}"))
                 worst_longer = max(worst_longer, c.norm / mag - 1)
         if c0.converged and c1.converged and c1.norm < c0.norm * (1 - 1e-6):
             stats["from u_H shorter than from 0 (other local minimum)"] += 1
@@ -300,7 +310,9 @@ def main() -> None:
         print(f"  {k}: {stats[k]}")
     print(
         f"  converged share of the feasible ones: from 0 {stats['converged from 0'] / n:.4%}, "
-        f"from u_H {stats['converged from u_H'] / n:.4%}"
+        f"from u_H {stats['converged from u_H'] / n:.4%}; converged and passing the "
+        f"checks: from 0 {stats['converged and checked from 0'] / n:.4%}, "
+        f"from u_H {stats['converged and checked from u_H'] / n:.4%}"
     )
     print(
         f"  worst residual of a converged answer {worst_res:.1e}, "
