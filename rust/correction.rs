@@ -605,6 +605,230 @@ impl<'a> CorrectionProblem<'a> {
 }
 
 impl CorrectionProblem<'_> {
+    /// The merit-function SQP this crate used first (trust region on the
+    /// l2 merit ||u||^2 + rho ||g||, Byrd-Omojokun composite steps; Nocedal &
+    /// Wright, sec. 18.5): fast (about 7 iterations on ordinary problems) but
+    /// it can wander with nearly parallel gradients. It is the fast path of
+    /// [`Self::solve_equalities`], which keeps its answer only when it ended
+    /// at a verified KKT point (`true` in the pair), not by a stall.
+    fn solve_equalities_sqp(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        mut u: DVector<f64>,
+        mut phi: Vec<f64>,
+        mut jac: DMatrix<f64>,
+    ) -> (Correction, bool) {
+        let m = self.n_constraints();
+        let n = self.dof();
+        let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
+        // Model of the Lagrangian's Hessian; 2I at the start makes the first
+        // step (inside the radius) the closed-form least-norm one.
+        let mut hess = DMatrix::identity(n, n).scale(2.0);
+        let exact = self.fs.has_hessian(&self.subset);
+        let mut try_u = DVector::zeros(n);
+        let mut try_jac = DMatrix::zeros(m, n);
+        let mut try_g = DVector::zeros(m);
+        let mut try_hess = DMatrix::zeros(n, n);
+        // The first radius: the length of the Cauchy step of the linearised
+        // infeasibility (the minimiser of ||g + J d|| along -J^T g). With one
+        // feature it is the least-norm step; with nearly parallel gradients
+        // it stays at the scale of the well-conditioned directions, where the
+        // least-norm step can be a hundred times too long.
+        let mut radius = {
+            let jtg = jac.transpose() * &g;
+            let jjtg = &jac * &jtg;
+            let cauchy = jtg.norm_squared() * jtg.norm() / jjtg.norm_squared();
+            if cauchy.is_finite() {
+                cauchy.max(1.0 + u.norm())
+            } else {
+                1.0 + u.norm()
+            }
+        };
+        let mut iterations = 0;
+        let mut stall = StallWatch::default();
+        let mut kkt = false;
+
+        let status = loop {
+            let (active, met) = active_rows(&jac, &g, opts);
+            if active.is_empty() {
+                break met;
+            }
+            let ja = jac.select_rows(&active);
+            let ga = g.select_rows(&active);
+            let res = ga.amax();
+            if res <= opts.tolerance && in_row_space(&u, &ja) {
+                kkt = true;
+                break met;
+            }
+            // Kinked (learned) features: constraints met while ||u|| stops shrinking.
+            if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
+                break met;
+            }
+            if iterations >= opts.max_iterations || interrupt::requested() {
+                break Status::MaxIterations;
+            }
+            // The radius collapsed: no step of any length improves the merit.
+            if radius <= 1e-14 * (1.0 + u.norm()) {
+                break if res <= opts.tolerance {
+                    met
+                } else {
+                    Status::Infeasible
+                };
+            }
+            let Some(step) = composite_step(&ja, &ga, &u, &hess, radius) else {
+                break Status::Infeasible;
+            };
+            let d_norm = step.d.norm();
+            if !(d_norm.is_finite() && step.lambda.iter().all(|v| v.is_finite())) {
+                // Targets far outside any feature's range blow the step up.
+                break Status::Infeasible;
+            }
+            let g_norm = ga.norm();
+            // The linearised constraints cannot be moved any closer: a
+            // stationary point of the least-squares fit.
+            // (A NaN vpred, from an absurd target, counts as no progress.)
+            if res > opts.tolerance && (step.vpred.is_nan() || step.vpred <= 1e-14 * g_norm) {
+                break Status::Infeasible;
+            }
+            let d = &step.d;
+            let model_obj = 2.0 * u.dot(d) + 0.5 * d.dot(&(&hess * d));
+            // rho large enough that the model predicts a decrease of the merit
+            // of at least half rho times the infeasibility removed (N&W 18.36
+            // with sigma = 1/2: a margin that keeps the ratio test meaningful),
+            // and above the multipliers (the l2 merit is exact there). It is
+            // set afresh each iteration: one early overestimate (a nearly
+            // singular J gives huge multipliers) would otherwise make every
+            // later 1e-12 of constraint error outweigh all progress in ||u||.
+            let mut rho = 1.1 * step.lambda.norm() + 1e-8;
+            if step.vpred > 0.0 {
+                rho = rho.max(2.0 * model_obj / step.vpred);
+            }
+            let pred = -model_obj + rho * step.vpred;
+            if pred <= 0.0 {
+                // The model sees no decrease anywhere in the region.
+                break if res <= opts.tolerance {
+                    met
+                } else {
+                    Status::Infeasible
+                };
+            }
+            let mut weights = vec![0.0; m];
+            for (a, &k) in active.iter().enumerate() {
+                weights[k] = step.lambda[a];
+            }
+            let merit = u.norm_squared() + rho * g_norm;
+            // Trial u + d, then (if refused) u + d with a second-order
+            // correction back onto the constraints against the Maratos effect.
+            let mut accepted = None;
+            let mut shift = DVector::zeros(n);
+            for attempt in 0..2 {
+                try_u.copy_from(&u);
+                try_u += d;
+                try_u += &shift;
+                let finite = self.evaluate_trial(
+                    &try_u,
+                    target,
+                    exact.then_some((&weights[..], &mut try_hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
+                let try_ga = try_g.select_rows(&active);
+                if !finite {
+                    break;
+                }
+                let ratio = (merit - try_u.norm_squared() - rho * try_ga.norm()) / pred;
+                let feasible_and_shorter =
+                    try_ga.amax() <= opts.tolerance && try_u.norm_squared() <= u.norm_squared() + 1e-14;
+                if ratio >= 0.05 || feasible_and_shorter {
+                    accepted = Some(ratio);
+                    break;
+                }
+                if attempt == 0 {
+                    shift = -step.projector.least_norm(&ja, &try_ga);
+                }
+            }
+            iterations += 1;
+            let Some(ratio) = accepted else {
+                radius = 0.5 * d_norm.min(radius);
+                continue;
+            };
+            if ratio < 0.25 {
+                radius = 0.5 * d_norm;
+            } else if ratio > RADIUS_GROWTH_RATIO && d_norm >= 0.8 * radius {
+                radius *= 2.0;
+            }
+            std::mem::swap(&mut u, &mut try_u);
+            std::mem::swap(&mut g, &mut try_g);
+            std::mem::swap(&mut jac, &mut try_jac);
+            hess = if exact {
+                self.convexified(try_hess.clone(), &jac, &active)
+            } else {
+                self.lagrangian_hessian(&u, &jac, &active, &step.lambda)
+            };
+        };
+        let c = Correction {
+            residual: g.amax(),
+            u: u.iter().copied().collect(),
+            status,
+            iterations,
+        };
+        (c, kkt)
+    }
+
+    /// Equality constraints alone: the merit-function SQP first, with half
+    /// the iteration budget, its answer kept only if it ended at a verified
+    /// KKT point no longer than a feasible start; otherwise the feasible-path
+    /// method below, with the rest of the budget, from where the SQP stopped
+    /// if that is on the constraints (and no longer than a feasible start),
+    /// else from the same start.
+    /// The SQP is the fast path (7 iterations where the feasible path takes
+    /// 12 on the criterion scene); the feasible path is the guarantee.
+    fn solve_equalities(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        u: DVector<f64>,
+        phi: Vec<f64>,
+        jac: DMatrix<f64>,
+    ) -> Correction {
+        let start_res = phi
+            .iter()
+            .zip(target)
+            .fold(0.0_f64, |r, (p, t)| r.max((p - t).abs()));
+        let feasible_start = (start_res <= opts.tolerance).then(|| u.norm());
+        let fast_opts = CorrectionOptions {
+            max_iterations: opts.max_iterations / 2,
+            ..opts.clone()
+        };
+        let (fast, kkt) = self.solve_equalities_sqp(target, &fast_opts, u.clone(), phi.clone(), jac.clone());
+        if kkt && fast.converged() && feasible_start.is_none_or(|n| fast.norm() <= n) {
+            return fast;
+        }
+        let rest = CorrectionOptions {
+            max_iterations: opts.max_iterations - fast.iterations,
+            ..opts.clone()
+        };
+        // Where the SQP stopped on the constraints (not longer than a feasible
+        // start), the feasible path goes on from there: its descent is
+        // monotone, and restoring from scratch would waste the budget.
+        let (u, phi, jac) = if fast.residual <= opts.tolerance
+            && fast.u.iter().all(|v| v.is_finite())
+            && feasible_start.is_none_or(|n| fast.norm() <= n)
+        {
+            let uf = DVector::from_column_slice(&fast.u);
+            let (mut pf, mut jf) = (phi, jac);
+            self.evaluate(uf.as_slice(), &mut pf, &mut jf);
+            (uf, pf, jf)
+        } else {
+            (u, phi, jac)
+        };
+        let mut c = self.solve_equalities_feasible(target, &rest, u, phi, jac);
+        c.iterations += fast.iterations;
+        c
+    }
+
     /// Equality constraints alone, by a feasible-path trust-region method in
     /// two phases. Restoration: from an infeasible u, Levenberg-Marquardt
     /// steps on ||g||^2 (each the least-norm step of the linearised
@@ -619,7 +843,7 @@ impl CorrectionProblem<'_> {
     /// iterates cannot wander off where the linearisation means nothing,
     /// which the merit-function SQP this replaces did with nearly parallel
     /// feature gradients. Stops at a KKT point (u in the row space of J).
-    fn solve_equalities(
+    fn solve_equalities_feasible(
         &mut self,
         target: &[f64],
         opts: &CorrectionOptions,
@@ -997,6 +1221,10 @@ fn tangent_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64>
     x
 }
 
+/// A step that reached the trust-region boundary and got at least this share
+/// of its predicted merit decrease doubles the radius.
+const RADIUS_GROWTH_RATIO: f64 = 0.25;
+
 /// Feasible iterations without any decrease of ||u|| after which a point is
 /// accepted as the (nonsmooth) minimum.
 const STALL_ITERATIONS: usize = 5;
@@ -1117,6 +1345,14 @@ impl Projector {
             Projector::Gram(g) => g.pinv_mul(&(ja.transpose() * r)),
         }
     }
+
+    /// The minimum-norm lambda with J^T lambda closest to y.
+    fn multipliers(&self, ja: &DMatrix<f64>, y: &DVector<f64>) -> DVector<f64> {
+        match self {
+            Projector::Rows(c) => c.solve(&(ja * y)),
+            Projector::Gram(g) => ja * g.pinv_mul(y),
+        }
+    }
 }
 
 /// x(nu) = -sum_i e_i a_i / (s_i + nu) over an orthonormal basis e_i with
@@ -1157,6 +1393,121 @@ fn secular_shift(a: &[f64], s: &[f64], r: f64) -> f64 {
         nu += step;
     }
     nu
+}
+
+/// `min_x 1/2 x^T H x + c^T x  s.t. ||x|| <= r` for a positive definite H, by
+/// its eigenvectors and the secular equation above.
+fn trust_region_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64> {
+    let eig = h.clone().symmetric_eigen();
+    let a: Vec<f64> = (0..c.len()).map(|i| eig.eigenvectors.column(i).dot(c)).collect();
+    let s: Vec<f64> = eig.eigenvalues.iter().map(|v| v.max(1e-300)).collect();
+    let nu = secular_shift(&a, &s, r);
+    let mut x = DVector::zeros(c.len());
+    for i in 0..c.len() {
+        x -= eig.eigenvectors.column(i) * (a[i] / (s[i] + nu));
+    }
+    x
+}
+
+/// One composite (Byrd-Omojokun) trust-region step for
+/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g,  ||d|| <= radius.
+struct CompositeStep {
+    d: DVector<f64>,
+    /// Least-squares multipliers at u + d: J^T lambda ~ -2(u + d).
+    lambda: DVector<f64>,
+    /// ||g|| - ||g + J d||: the linearised infeasibility the step removes.
+    vpred: f64,
+    /// Least-norm solves with J, for the second-order correction.
+    projector: Projector,
+}
+
+/// The normal step is the Levenberg-Marquardt step on ||g + J v|| inside 0.8
+/// radius: along directions where J is weak it is damped instead of growing
+/// without bound, which a plain least-norm step does when features have
+/// nearly parallel gradients. The tangential step then minimises the model
+/// in the null space of J within what is left of the radius. When the
+/// radius is inactive this is exactly the SQP step.
+fn composite_step(
+    ja: &DMatrix<f64>,
+    ga: &DVector<f64>,
+    u: &DVector<f64>,
+    hess: &DMatrix<f64>,
+    radius: f64,
+) -> Option<CompositeStep> {
+    let n = u.len();
+    let finish = |d: DVector<f64>, projector: Projector| {
+        let vpred = ga.norm() - (ga + ja * &d).norm();
+        // Least-squares multipliers of the gradient 2(u + d) at the trial point,
+        // J^T lambda ~ -2(u + d) (minimum-norm when J has dependent rows). Not
+        // those of the model, -(2u + B d): B carries the previous multipliers,
+        // and on a nearly singular J that feedback makes them grow without bound.
+        let lambda = projector.multipliers(ja, &((u + &d) * -2.0));
+        CompositeStep {
+            d,
+            lambda,
+            vpred,
+            projector,
+        }
+    };
+    // Inside the radius the composite step is the plain SQP step: take the
+    // closed form when it is there.
+    if let Some(rows) = (ja * ja.transpose()).cholesky() {
+        if let Some(d) = newton_step(ja, ga, u, hess) {
+            if d.norm() <= radius {
+                return Some(finish(d, Projector::Rows(rows)));
+            }
+        }
+    }
+    let gram = Gram::new(ja)?;
+    let (eig, range) = (&gram.eig, &gram.range);
+    let jtg = ja.transpose() * ga;
+    let a: Vec<f64> = range
+        .iter()
+        .map(|&i| eig.eigenvectors.column(i).dot(&jtg))
+        .collect();
+    let s: Vec<f64> = range.iter().map(|&i| eig.eigenvalues[i]).collect();
+    let nu = secular_shift(&a, &s, 0.8 * radius);
+    let mut v = DVector::zeros(n);
+    for (k, &i) in range.iter().enumerate() {
+        v -= eig.eigenvectors.column(i) * (a[k] / (s[k] + nu));
+    }
+    let mut d = v.clone();
+    let left = (radius * radius - v.norm_squared()).max(0.0).sqrt();
+    if !gram.null.is_empty() && left > 0.0 {
+        let z = DMatrix::from_columns(
+            &gram
+                .null
+                .iter()
+                .map(|&i| eig.eigenvectors.column(i))
+                .collect::<Vec<_>>(),
+        );
+        let hz = z.transpose() * hess * &z;
+        let cz = z.transpose() * (u * 2.0 + hess * &v);
+        d += &z * trust_region_minimiser(&hz, &cz, left);
+    }
+    Some(finish(d, Projector::Gram(gram)))
+}
+
+/// The SQP step with equalities only, in closed form:
+/// min 1/2 d^T B d + 2 u^T d  s.t.  J d = -g (None if B or the Schur
+/// complement is not positive definite).
+fn newton_step(
+    ja: &DMatrix<f64>,
+    ga: &DVector<f64>,
+    u: &DVector<f64>,
+    hess: &DMatrix<f64>,
+) -> Option<DVector<f64>> {
+    let b = hess.clone().cholesky()?;
+    let binv_u = b.solve(u);
+    if ja.nrows() == 0 {
+        return None;
+    }
+    // With B = 2I (the first step) this is the least-norm step.
+    let binv_jt = b.solve(&ja.transpose());
+    let schur = ja * &binv_jt;
+    let lambda = schur.cholesky()?.solve(&(ga - ja * &binv_u * 2.0));
+    let d = -(binv_u * 2.0) - binv_jt * &lambda;
+    Some(d)
 }
 
 /// The SQP step with bounds, by Clarabel, over x = u + d:
