@@ -205,7 +205,10 @@ def test_detect_a_push_the_features_explain_exactly(vase_world, index, seed):
     d = learner.detect(xi, u_h, index)
     assert d.u_star.converged
     assert np.allclose(d.u_star.u, u_h, atol=1e-6)
-    assert d.beta_kind == "capped" and d.beta == 1e6
+    # Two solves of the same problem agree to ~3e-8 relative (the feasible-path
+    # u* of issue 14), which can leave ||u_H||^2 - ||u*||^2 above the exact-tie
+    # tolerance (1e-9 relative): the kind may say "finite", beta is at its cap.
+    assert d.beta_kind in ("capped", "finite") and d.beta == 1e6
     assert d.p_relevant > 0.99 and d.explained
     assert np.allclose(d.phi_h, fs.phi(deform.apply(xi, u_h, index)))
 
