@@ -162,3 +162,18 @@ def test_share_model_files_round_trip_and_foreign_files_are_refused(tmp_path):
         load_model(tmp_path / "bad.json")
     with pytest.raises(cg.errors.ParameterError, match="cannot read"):
         load_model(tmp_path / "missing.json")
+
+
+def test_every_method_plans_around_the_obstacles_the_scene_was_checked_with():
+    """The generator checks a scene's label on plans that keep clear of the
+    table and objects; a method's learner that dropped them would plan another
+    path and see pushes the label was never checked on."""
+    from corrigible.evaluate import methods as M
+    from corrigible.evaluate.scenes import generate
+
+    spec = generate("moved", 0)
+    base = M.base_learner(spec)
+    assert base.collision is not None
+    assert M._fresh(base).collision is base.collision
+    oracle = M._oracle_learner(spec.scenario(), base.feature_set.robot, base)
+    assert oracle.collision is base.collision

@@ -79,6 +79,7 @@ def _oracle_learner(scenario, robot, learner):
         alpha=learner.alpha,
         effort=learner.effort,
         smoothness=learner.smoothness,
+        collision=learner.collision,
     )
 
 
@@ -170,6 +171,8 @@ def _fresh(template):
         effort=t.effort,
         smoothness=t.smoothness,
         theta_max=t.theta_max,
+        # The same obstacles: the scene's label was checked on plans that keep clear of them.
+        collision=t.collision,
     )
 
 
