@@ -327,6 +327,37 @@ def test_templates_leave_out_what_the_robot_already_has(panda):
     assert len(templates(now)) == 1 + 2 * len(now) * len(TEMPLATE_WIDTHS)
 
 
+def test_only_features_that_read_an_object_may_follow_it(panda):
+    """Eq. 14 realigns phi(R, o) as phi(R, o - Delta): a feature that does not
+    read the moved object is unchanged by it, so it has no "moved" hypothesis
+    for that object (as a displaced end effector it would be a different,
+    meaningless function); one that reads it has, and so has a learned one,
+    which reads every object."""
+    from corrigible.diagnosis import Candidate, can_follow, hypothesis_sets, objects_read
+
+    laptop, vase = [0.6, -0.3, 0.1], [0.2, -0.5, 0.1]
+    prox = cg.features.Proximity("vase", "vase", 0.12)
+    other = cg.features.Proximity("laptop", "laptop", 0.12)
+    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
+    height = cg.features.Height("h", 0.0, 0.5)
+    shifted = cg.Feature.shifted("vase2", prox, np.array([0.1, 0.0, 0.0]))
+    assert objects_read(prox) == {"vase"} and objects_read(gap) == {"laptop", "vase"}
+    assert objects_read(height) == frozenset() and objects_read(shifted) == {"vase"}
+    assert can_follow(gap, "vase") and not can_follow(other, "vase")
+    assert not can_follow(height, "vase")
+    fs = cg.FeatureSet(panda, [prox, other, gap, height], {"laptop": laptop, "vase": vase})
+    moved = Candidate(
+        "vase", "moved", "vase", np.array([0.0, 0.3, 0.0]), np.array([0.2, -0.2, 0.1])
+    )
+    followers = sorted(
+        name
+        for set_, meta in hypothesis_sets(fs, [moved])
+        for name, kind, _ in meta
+        if kind == "moved"
+    )
+    assert followers == ["gap", "vase"]
+
+
 def test_a_moved_object_realigns_every_feature_that_reads_it(panda, endpoints):
     """The vase moved onto the path; the push is about the vase's proximity.
     The gap between laptop and vase reads the vase too, so it follows as well

@@ -354,6 +354,33 @@ def covered(feature_set: FeatureSet, candidates: list[Candidate]) -> list:
     return out
 
 
+def objects_read(feature: Feature) -> frozenset | None:
+    """The objects whose positions `feature` depends on: a proximity its one, a
+    `between` its two, height, uprightness and efficiency none. None for a
+    learned feature, which reads the whole task state (a black box). A shift
+    (a realignment) keeps what its inner feature reads."""
+    d = feature.to_dict()
+    while d["kind"] == "shifted":
+        d = d["inner"]
+    if d["kind"] == "learned":
+        return None
+    if d["kind"] == "proximity":
+        return frozenset([d["object"]])
+    if d["kind"] == "between":
+        return frozenset(d["objects"])
+    return frozenset()
+
+
+def can_follow(feature: Feature, source: str) -> bool:
+    """Whether `feature` can be misaligned by object `source` moving: it reads
+    that object's position. Eq. 14 realigns phi(R, o) as phi(R, o - Delta),
+    which for a feature that does not read o_source is phi itself: the same
+    hypothesis as the feature as it is, not a second one (evaluated as a
+    displaced end effector it would be a different, meaningless function)."""
+    read = objects_read(feature)
+    return read is None or source in read
+
+
 def follow(feature: Feature, name: str, source: str, alias: str, delta) -> tuple[Feature, bool]:
     """`feature` as it would be if it followed object `source` to where the
     object `alias` names (eq. 14, phi~(R, o~) = phi(R, o - Delta)), and whether
@@ -386,6 +413,8 @@ def hypothesis_sets(
     objects_now_named: dict = {}
     for c in candidates:
         for f in feature_set.features:
+            if not can_follow(f, c.source):
+                continue
             g, reads_now = follow(f, f"{f.name}@{c.object}/{c.source}", c.source, c.alias, c.delta)
             (now if reads_now else own).append(g)
             (now_meta if reads_now else own_meta).append((f.name, c.kind, c))

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._core import RelevanceModel
+from .diagnosis import objects_read
 from .errors import Error, ParameterError
 
 
@@ -451,18 +452,14 @@ class Repairer:
 
 def _reads_every_object(feature) -> bool:
     """A learned feature (possibly shifted) reads the whole task state."""
-    d = feature.to_dict()
-    while d["kind"] == "shifted":
-        d = d["inner"]
-    return d["kind"] == "learned"
+    return objects_read(feature) is None
 
 
 def _reads_object(feature, name: str) -> bool:
-    """An analytic feature (proximity, between) that reads object `name`."""
-    d = feature.to_dict()
-    if d["kind"] == "proximity":
-        return d["object"] == name
-    return d["kind"] == "between" and name in d["objects"]
+    """An analytic feature (proximity, between; possibly shifted) that reads
+    object `name`."""
+    read = objects_read(feature)
+    return read is not None and name in read
 
 
 def with_feature(fs, feature, objects: dict | None = None):
