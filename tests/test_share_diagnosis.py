@@ -377,6 +377,32 @@ def test_a_moved_object_realigns_every_feature_that_reads_it(panda, endpoints):
     assert np.allclose(out.feature_set.waypoint_values(xi), true_fs.waypoint_values(xi), atol=1e-9)
 
 
+@pytest.mark.parametrize("index", [6, 8, 10])
+@pytest.mark.parametrize("human_theta", [(0.2, 1.0), (3.0, 0.1)])
+def test_a_realignment_credits_the_feature_the_human_weighs(panda, endpoints, index, human_theta):
+    """Both the vase's proximity and the gap read the moved vase; the human
+    (several features at once, Assumption 1 off) weighs one of them more than
+    the robot does. The push is credited to the feature of the human's largest
+    weighted change, whatever the robot's weights, and the realignment moves
+    both and is checked as one claim."""
+    laptop, vase_train, vase_now = [0.60, -0.30, 0.1], [0.2, -0.5, 0.1], [0.48, 0.10, 0.26]
+    prox = cg.features.Proximity("vase", "vase", 0.12)
+    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
+    fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_train})
+    learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
+    xi = np.linspace(*endpoints, 20)
+    true_fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_now})
+    human = cg.SimulatedHuman(true_fs, list(human_theta), effort=0.01)
+    push = human.correct(xi, learner.deformation, index=index)
+    xi_h = learner.deformation.apply(xi, push.u, index)
+    weighted = np.asarray(human_theta) * (true_fs.phi(xi) - true_fs.phi(xi_h))
+    about = true_fs.names[int(np.argmax(weighted))]
+    out = Diagnoser({"laptop": laptop, "vase": vase_now})(learner, xi, push.u, index)
+    assert out.decision == "misaligned", out.reason
+    assert out.verdict.best.feature == about, (weighted, out.verdict.best.key)
+    assert sorted(out.realigned) == ["gap", "vase"]
+
+
 def test_relative_activity_is_the_value_near_the_push_over_the_largest(panda, endpoints):
     """A feature small all along the path is touched where it is largest; one
     whose core the path passes elsewhere is not touched by a push far from it."""

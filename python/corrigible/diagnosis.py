@@ -41,7 +41,11 @@ sensitivity. Then:
 * with unknown identities, a position that pairs with a training object no
   longer where it was is that object, moved, before a copy of one still there;
 * a missing feature of a known kind wins only over as-is explanations, beyond
-  the tie (perception backs a realigned feature).
+  the tie (perception backs a realigned feature);
+* only a feature that reads an object can follow it (:func:`can_follow`), and
+  when several follow the moved object (its proximity, a gap it bounds) the
+  push is credited to the one with the human's largest weighted change, the
+  weights estimated from the push itself (:func:`_credit`).
 
 When another hypothesis is within the tie, the verdict says ``ambiguous``: the
 robot acts on the winner and reports that it could ask.
@@ -466,8 +470,67 @@ def judge(
             if jv.best is not None or jv.suggested is not None:
                 jv.hypotheses = hyps + joint
                 jv.joint = True
-                return jv
-    return v
+                v = jv
+    return _credit(v, hyps, model, shares.y)
+
+
+def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
+    """Which of the features that follow the moved object the push is about.
+
+    A realignment moves every feature that reads the object (the repair does),
+    so "object j moved" is one claim and the push is credited to one of its
+    features. A rational human's push is stationary, theta*^T g(xi_H) + 2
+    lambda y = 0, so the non-negative fit of the push on the followers'
+    gradients (with the robot's other touched features as they are) has
+    coefficients c_i = theta*_i / (2 lambda): the human's own weights, up to
+    the common lambda. The push is about the follower with the largest
+    c_i x (its lowering -Delta Phi_i), the human's weighted change, the
+    measure that defines what a push is about. The robot's weights would
+    credit what it weighed in training, not what the human does now (dev,
+    first pushes: multi_object 82 -> 92 %, all 92.7 -> 94.3 %)."""
+    from dataclasses import replace
+
+    from .explain import joint_share
+
+    best = v.best
+    if best is None or best.kind != "moved" or y is None:
+        return v
+    group, seen = [], set()
+    for h in hyps:
+        if (
+            h.kind == "moved"
+            and h.object == best.object
+            and h.gradient is not None
+            and model.touched(h.score)
+            and h.feature not in seen
+        ):
+            group.append(h)
+            seen.add(h.feature)
+    rest = [
+        h
+        for h in hyps
+        if h.kind == "as-is"
+        and h.feature not in seen
+        and h.gradient is not None
+        and model.touched(h.score)
+    ]
+    if len(group) < 2 or len(group) + len(rest) > 12:
+        return v
+    g = np.array([h.gradient for h in group + rest])
+    _, parts = joint_share(g, y)
+    along = -(g @ y)  # parts_i = c_i * along_i / |y|^2
+    c = np.divide(parts * float(y @ y), along, out=np.zeros_like(parts), where=along > 0.0)
+    weighted = c[: len(group)] * np.array([max(-h.score.change, 0.0) for h in group])
+    if weighted.max() <= 0.0:
+        return v
+    credited = group[int(np.argmax(weighted))]
+    if credited.feature == best.feature:
+        return v
+    # Scored as the verdict was: jointly (appended last) when it was a joint one.
+    pool = v.hypotheses[::-1] if v.joint else v.hypotheses
+    credited = next((h for h in pool if h.key == credited.key), credited)
+    near = [credited, *(h for h in v.near if h.key not in (credited.key, best.key))]
+    return replace(v, best=credited, near=near)
 
 
 def _joint_hypotheses(hyps: list, model: ShareModel, y) -> list:

@@ -760,7 +760,14 @@ class Diagnoser:
         # the measure the verdict used (alone, or with the other touched
         # features as they are when the verdict was a joint one).
         pushed = explained_shares(fs, xi_r, u_h, learner.deformation, index, basis)
-        after = pushed.by_name()[name]
+        # A realignment is one claim about the object, made by every feature it
+        # moved: it explains the push when one of them does (the push is
+        # credited to one by the human's weighted change, which need not be
+        # the one explaining most alone).
+        after = max(
+            (pushed.by_name()[n] for n in out.realigned or [name]),
+            key=lambda f: (self.model.explains(f), f.share),
+        )
         if v.joint and pushed.gradients is not None and self.model.touched(after):
             from dataclasses import replace
 
@@ -769,7 +776,7 @@ class Diagnoser:
             rows = [
                 g
                 for f, g in zip(pushed.features, pushed.gradients)
-                if f.name == name or self.model.touched(f)
+                if f.name == after.name or self.model.touched(f)
             ]
             if len(rows) <= 12:  # joint_share's bound (the verdict's too)
                 after = replace(after, share=joint_share(np.array(rows), pushed.y)[0])
@@ -777,7 +784,7 @@ class Diagnoser:
         if not self.model.explains(after):
             out.decision = "repair_failed"
             out.reason = (
-                f"after the repair, '{name}' explains a share {after.share:.3f} of the push "
+                f"after the repair, '{after.name}' explains a share {after.share:.3f} of the push "
                 f"{'with the others ' if v.joint else ''}(relative activity "
                 f"{after.relative_activity:.3g}); the threshold is {self.model.threshold}"
             )
