@@ -403,6 +403,32 @@ def test_a_realignment_credits_the_feature_the_human_weighs(panda, endpoints, in
     assert sorted(out.realigned) == ["gap", "vase"]
 
 
+@pytest.mark.parametrize("width", [0.07, 0.14, 0.3])
+def test_a_missing_proximity_is_explained_at_its_own_width(panda, endpoints, width):
+    """The robot knows a missing feature's kind, not its width: the template's
+    share is maximised over the width, so a rational push about a proximity
+    whose width lies between the grid's points is explained exactly, and the
+    width is recovered. (The robot has only a height feature, so the cup can
+    be no copy of an object it knows.)"""
+    from corrigible.diagnosis import TEMPLATE_WIDTHS
+
+    assert width not in TEMPLATE_WIDTHS
+    cup = [0.5, 0.3, 0.2]
+    height = cg.features.Height("height", 0.0, 0.5)
+    learner = Learner(cg.FeatureSet(panda, [height], {}), [1.0], cg.Deformation(20, 0.05, window=5))
+    xi = np.linspace(*endpoints, 20)
+    true_fs = cg.FeatureSet(
+        panda, [height, cg.features.Proximity("cup", "cup", width)], {"cup": cup}
+    )
+    human = cg.SimulatedHuman(true_fs, [0.0, 3.0], effort=0.01)
+    push = human.correct(xi, learner.deformation, index=6)
+    out = Diagnoser({"cup": cup})(learner, xi, push.u, 6)
+    assert out.decision == "missing"
+    s = out.verdict.suggested
+    assert s.feature == "proximity to cup" and s.score.share > 1 - 1e-6
+    assert float(s.score.name.rsplit("@", 1)[1]) == pytest.approx(width, rel=0.01)
+
+
 def test_relative_activity_is_the_value_near_the_push_over_the_largest(panda, endpoints):
     """A feature small all along the path is touched where it is largest; one
     whose core the path passes elsewhere is not touched by a push far from it."""

@@ -459,7 +459,10 @@ def judge(
     hyps = []
     for fs, meta in hypothesis_sets(feature_set, candidates, objects_now):
         shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
-        hyps += _hypotheses(meta, shares, model, weights)
+        found = _hypotheses(meta, shares, model, weights)
+        if PROFILE_WIDTHS and any(h.kind == "missing" for h in found):
+            found += _profiled(fs, found, (xi_r, u_h, deformation, index, basis), model)
+        hyps += found
     v = _verdict(hyps, model, shares)
     if v.best is None:
         # No single feature explains the push: a human who weighs several at
@@ -531,6 +534,95 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
     credited = next((h for h in pool if h.key == credited.key), credited)
     near = [credited, *(h for h in v.near if h.key not in (credited.key, best.key))]
     return replace(v, best=credited, near=near)
+
+
+#: Refine each missing proximity's width beyond TEMPLATE_WIDTHS (:func:`_profiled`).
+PROFILE_WIDTHS = True
+#: Golden-section steps in log width: the bracket shrinks by 0.618 per step, so
+#: 16 steps take a factor-of-16 bracket to within 0.03 % of a width.
+PROFILE_STEPS = 16
+
+
+def _profiled(fs: FeatureSet, hyps: list, push: tuple, model: ShareModel) -> list:
+    """A missing proximity at the width that explains the push best: the share
+    maximised over the unknown width (a profile over the template's parameter),
+    by golden section in log width around the best of :data:`TEMPLATE_WIDTHS`.
+    The grid alone leaves a rational push about a missing feature a residue
+    (its width is between grid points) that a robot's feature passing nearby
+    can undercut; at the best width it is explained as exactly as a feature the
+    robot has. Returns one hypothesis per template that improved."""
+    from dataclasses import replace
+
+    groups: dict = {}
+    for h in hyps:
+        if h.kind != "missing" or not model.touched(h.score):
+            continue
+        groups.setdefault(h.feature, []).append(h)
+    todo = []
+    by_name = {f.name: f for f in fs.features}
+    for label, members in groups.items():
+        probe = by_name.get(members[0].score.name)
+        if probe is None or probe.to_dict()["kind"] != "proximity":
+            continue
+        d = probe.to_dict()
+        widths = np.array(TEMPLATE_WIDTHS, float)
+        scores = np.zeros(len(widths))
+        for m in members:
+            w = by_name[m.score.name].to_dict()["sigma"]
+            scores[int(np.argmin(np.abs(widths - w)))] = m.score.share
+        i = int(np.argmax(scores))
+        lo = np.log(widths[i - 1] if i > 0 else widths[0] / 2)
+        hi = np.log(widths[i + 1] if i + 1 < len(widths) else widths[-1] * 2)
+        best = max(members, key=lambda m: m.score.share)
+        todo.append([label, d, lo, hi, best])
+    if not todo:
+        return []
+    xi_r, u_h, deformation, index, basis = push
+    golden = (np.sqrt(5.0) - 1.0) / 2.0
+
+    def shares_at(log_widths):
+        feats = [
+            Feature.proximity(
+                f"template:{t[0]}@{np.exp(lw):.4g}",
+                t[1]["object"],
+                float(np.exp(lw)),
+                t[1]["planar"],
+            )
+            for t, lw in zip(todo, log_widths)
+        ]
+        out = explained_shares(FeatureSet(fs.robot, feats, fs.objects), *push)
+        return out.features, out.gradients
+
+    a = np.array([t[2] for t in todo])
+    b = np.array([t[3] for t in todo])
+    c, e = b - golden * (b - a), a + golden * (b - a)
+    fc, _ = shares_at(c)
+    fe, _ = shares_at(e)
+    for _ in range(PROFILE_STEPS):
+        sc = np.array([f.share if model.touched(f) else 0.0 for f in fc])
+        se = np.array([f.share if model.touched(f) else 0.0 for f in fe])
+        left = sc >= se  # the maximum is in [a, e]
+        b = np.where(left, e, b)
+        a = np.where(left, a, c)
+        c, e = b - golden * (b - a), a + golden * (b - a)
+        fc, _ = shares_at(c)
+        fe, _ = shares_at(e)
+    mid = (a + b) / 2.0
+    fm, gm = shares_at(mid)
+    out = []
+    for j, (t, f) in enumerate(zip(todo, fm)):
+        best = t[4]
+        if not model.touched(f) or f.share <= best.score.share:
+            continue
+        out.append(
+            replace(
+                best,
+                score=f,
+                explains=model.explains(f),
+                gradient=None if gm is None else gm[j],
+            )
+        )
+    return out
 
 
 def _joint_hypotheses(hyps: list, model: ShareModel, y) -> list:
