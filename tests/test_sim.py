@@ -276,17 +276,17 @@ def test_move_to(scene):
 
 
 class DraggedScene(sim.Scene):
-    """A mouse drag stand-in: PyBullet's picking holds the link with a point-to-point
-    constraint of bounded force; here one holds the EE 8 cm above where it was, with
-    at most 40 N per axis, between two given steps."""
+    """An external pull of another kind than the GUI's spring (Scene.grab): a
+    point-to-point constraint holds the EE 8 cm above where it was, with at most
+    40 N per axis, between two given steps; gui_loop detects any force."""
 
     def __init__(self, *args, drag=(300, 400), **kw):
         super().__init__(*args, **kw)
-        self.drag, self.n, self.cid, self.constraint_forces = drag, 0, None, []
+        self.drag_steps, self.n, self.cid, self.constraint_forces = drag, 0, None, []
 
     def step(self, force=None, link=None):
         self.n += 1
-        if self.n == self.drag[0]:
+        if self.n == self.drag_steps[0]:
             pivot = (self.ee_position() + [0.0, 0.0, 0.08]).tolist()
             self.cid = p.createConstraint(
                 self.body,
@@ -300,7 +300,7 @@ class DraggedScene(sim.Scene):
                 physicsClientId=self.client,
             )
             p.changeConstraint(self.cid, maxForce=40.0, physicsClientId=self.client)
-        if self.n == self.drag[1]:
+        if self.n == self.drag_steps[1]:
             p.removeConstraint(self.cid, physicsClientId=self.client)
             self.cid = None
         out = super().step(force, link)

@@ -91,6 +91,24 @@ DEFAULT_MAX_FORCE = 200.0
 #: the limit's reaction, which the torque estimate cannot tell from the human's:
 #: such a push is flagged as not usable (Execution.sensing).
 LIMIT_BAND = 0.01
+#: The GUI's mouse drag (Scene.grab, drag_to, release; gui_loop reads the mouse):
+#: a spring F = DRAG_STIFFNESS * (target - point) from the grabbed point on the
+#: arm to where the mouse ray is at the grab's depth, its norm capped at
+#: MAX_DRAG_FORCE and applied with applyExternalForce before each step, so the
+#: torque estimate feels a force of known size (J^T F at that point). 30 N is
+#: what a person uses to guide a cobot by hand and the size of the scripted
+#: pushes the sensing is tested at (25-30 N): J^T F is then well above the 2 Nm
+#: dead band at the hand, and well inside the motors' effort limits (12 Nm on
+#: the Panda's wrist), so the arm stays on its plan instead of being held by a
+#: saturated motor or a joint limit whose reaction the estimate cannot remove.
+#: PyBullet's own picking constraint pulled with ~115 Nm of joint torque.
+MAX_DRAG_FORCE = 30.0
+#: N/m: the cap is reached 10 cm from the grabbed point, a short mouse move.
+DRAG_STIFFNESS = 300.0
+#: getMouseEvents(): (event type, x, y, button index, button state); the types.
+MOUSE_MOVE_EVENT = 1
+MOUSE_BUTTON_EVENT = 2
+LEFT_BUTTON = 0
 
 
 #: Colours of a scenario's objects, in their order (RGBA), so each can be told apart.
@@ -134,6 +152,63 @@ def _pybullet():
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("corrigible.sim needs pybullet: pip install 'corrigible[sim]'") from e
     return pybullet
+
+
+def drag_force(point, target, stiffness: float = DRAG_STIFFNESS, cap: float = MAX_DRAG_FORCE):
+    """The mouse drag's force (3,) N: ``stiffness * (target - point)``, scaled down
+    to norm ``cap`` when larger."""
+    if not (np.isfinite(stiffness) and stiffness >= 0 and np.isfinite(cap) and cap >= 0):
+        raise ParameterError(f"drag: need stiffness >= 0 and cap >= 0, got {stiffness}, {cap}")
+    f = float(stiffness) * (_vector(target, 3, "drag target") - _vector(point, 3, "drag point"))
+    n = float(np.linalg.norm(f))
+    return f * (cap / n) if n > cap else f
+
+
+def mouse_ray(camera, x: float, y: float) -> tuple[np.ndarray, np.ndarray]:
+    """(from, to): the world ray through pixel (x, y), from the camera's eye
+    10 km out, given ``camera`` = ``getDebugVisualizerCamera()`` (width, height,
+    view, projection, up, forward, horizontal, vertical, yaw, pitch, distance,
+    target). PyBullet's horizontal and vertical span the far plane (10 km) over
+    the window, as in its examples' getRayFromTo."""
+    width, height = float(camera[0]), float(camera[1])
+    if width <= 0 or height <= 0:
+        raise ParameterError("mouse_ray: the camera has no window (width or height 0)")
+    forward, horizontal, vertical = (np.asarray(camera[k], float) for k in (5, 6, 7))
+    distance, target = float(camera[10]), np.asarray(camera[11], float)
+    eye = target - distance * forward
+    unit = forward / np.linalg.norm(forward)
+    centre = eye + 10000.0 * unit
+    to = centre - 0.5 * horizontal + 0.5 * vertical
+    to = to + float(x) / width * horizontal - float(y) / height * vertical
+    return eye, to
+
+
+def mouse_actions(events, dragging: bool = False) -> list[tuple]:
+    """What getMouseEvents()' tuples ask of the drag: ("grab", x, y) on a left
+    press, ("drag", x, y) for the last move while the button is held (or
+    ``dragging``), ("release",) when it is let go; other buttons are left to
+    the viewer (the camera)."""
+    from_pb = {"down": 1, "triggered": 2, "released": 4}  # KEY_IS_DOWN, _WAS_TRIGGERED, _RELEASED
+    out: list[tuple] = []
+    move = None
+    for e in events:
+        kind, x, y, button, state = e[:5]
+        if kind == MOUSE_MOVE_EVENT:
+            if dragging:
+                move = ("drag", float(x), float(y))
+        elif kind == MOUSE_BUTTON_EVENT and button == LEFT_BUTTON:
+            if move is not None:
+                out.append(move)
+                move = None
+            if state & from_pb["triggered"]:
+                out.append(("grab", float(x), float(y)))
+                dragging = True
+            if state & from_pb["released"]:
+                out.append(("release",))
+                dragging = False
+    if move is not None:
+        out.append(move)
+    return out
 
 
 def jacobian_transpose_force(robot: Robot, q, force) -> np.ndarray:
@@ -197,6 +272,22 @@ class Push:
     force: Sequence[float]
     duration: float = 0.5
     link: str | None = None
+
+
+@dataclass
+class Drag:
+    """The mouse's hold on the arm (Scene.grab): PyBullet ``link`` index, the grabbed
+    point in that link's URDF frame (``local``, so it moves with the link), its
+    distance from the camera at the grab (``depth``: the target stays at that
+    depth along the mouse ray), the spring's world ``target``, and the capped
+    force (N) and world point it was applied at in the last step."""
+
+    link: int
+    local: np.ndarray
+    depth: float
+    target: np.ndarray
+    force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    point: np.ndarray | None = None
 
 
 @dataclass
@@ -413,6 +504,7 @@ class Scene:
         self.rng = np.random.default_rng(seed)
         self._p = pb = _pybullet()
         self._objects: dict[str, tuple[int, SceneObject]] = {}
+        self._drag: Drag | None = None
         #: Execution.sensing of the last push gui_loop handed to on_push.
         self.last_push_sensing: dict | None = None
         with _stdout_to_stderr():
@@ -451,6 +543,9 @@ class Scene:
         self._call(pb.setPhysicsEngineParameter, numSolverIterations=self.solver_iterations)
         if self.gui:
             self._call(pb.configureDebugVisualizer, pb.COV_ENABLE_GUI, 0)
+            # PyBullet's picking holds a link with a constraint of unknown, large
+            # force (~115 Nm felt at the joints): gui_loop's capped drag replaces it.
+            self._call(pb.configureDebugVisualizer, pb.COV_ENABLE_MOUSE_PICKING, 0)
             self._call(pb.resetDebugVisualizerCamera, 1.6, 50.0, -30.0, [0.4, 0.0, 0.3])
         try:
             self.body = self._call(pb.loadURDF, path, [0, 0, 0], [0, 0, 0, 1], useFixedBase=True)
@@ -696,18 +791,14 @@ class Scene:
         q0, qd0, _ = self._states()
         if force is not None:
             index = self._link(link)
-            link_state = self._call(
-                self._p.getLinkState, self.body, index, computeForwardKinematics=True
-            )
-            pos = link_state[4]
-            self._call(
-                self._p.applyExternalForce,
-                self.body,
-                index,
-                [float(f) for f in force],
-                pos,
-                self._p.WORLD_FRAME,
-            )
+            self._apply_force(index, force, self._frame(index)[0])
+        if self._drag is not None:
+            # The mouse's spring, capped, at the grabbed point: a force of known
+            # size that the estimate below feels as J^T F.
+            d = self._drag
+            d.point = self.drag_point()
+            d.force = drag_force(d.point, d.target)
+            self._apply_force(d.link, d.force, d.point)
         self._call(self._p.stepSimulation)
         _, qd, tau_motor = self._states()
         qdd = (qd - qd0) / self.time_step
@@ -732,6 +823,18 @@ class Scene:
         ]
         return self.external_torque()
 
+    def _apply_force(self, link: int, force, point) -> None:
+        """applyExternalForce of `force` (3,) N at the world `point` on PyBullet
+        `link`, for the next step."""
+        self._call(
+            self._p.applyExternalForce,
+            self.body,
+            link,
+            [float(f) for f in force],
+            [float(x) for x in point],
+            self._p.WORLD_FRAME,
+        )
+
     def _contact_torque(self) -> tuple[np.ndarray, list]:
         """The chain torque of the table's and objects' contact forces on the arm
         in the last step (PyBullet's contact points: normal force and both
@@ -750,18 +853,38 @@ class Scene:
             for c in self._call(pb.getContactPoints, self.body, body):
                 link, pos = c[3], np.array(c[5])
                 force = c[9] * np.array(c[7]) + c[10] * np.array(c[11]) + c[12] * np.array(c[13])
-                if link >= 0:
-                    com, orn = self._call(pb.getLinkState, self.body, link)[:2]
-                else:
-                    com, orn = self._call(pb.getBasePositionAndOrientation, self.body)
-                rot = np.array(self._call(pb.getMatrixFromQuaternion, orn)).reshape(3, 3)
-                local = rot.T @ (pos - np.array(com))
-                jac, _ = self._call(
-                    pb.calculateJacobian, self.body, link, local.tolist(), q.tolist(), zeros, zeros
-                )
-                tau += (np.array(jac).T @ force)[self._chain]
+                tau += self._point_jacobian(link, pos, q, zeros).T @ force
                 touching.append((name, names.get(link, "base"), float(c[9])))
         return tau, touching
+
+    def _point_jacobian(self, link: int, pos, q, zeros) -> np.ndarray:
+        """(3, dof): the chain's positional Jacobian of the world point `pos` fixed
+        to PyBullet `link` (-1: the base), at the movable joints' positions q.
+        calculateJacobian takes the point in the link's URDF frame (its docs say
+        the centre of mass frame, but a force at the iiwa's link 7 origin, 2 cm
+        from its COM, is sensed as J^T F only with the URDF frame)."""
+        pb = self._p
+        if link >= 0:
+            s = self._call(pb.getLinkState, self.body, link, computeForwardKinematics=True)
+            com, orn = s[4], s[5]
+        else:
+            com, orn = self._call(pb.getBasePositionAndOrientation, self.body)
+        rot = np.array(self._call(pb.getMatrixFromQuaternion, orn)).reshape(3, 3)
+        local = rot.T @ (np.asarray(pos, float) - np.array(com))
+        jac, _ = self._call(
+            pb.calculateJacobian, self.body, link, local.tolist(), q.tolist(), zeros, zeros
+        )
+        return np.array(jac)[:, self._chain]
+
+    def point_torque(self, force, point, link: str | None = None) -> np.ndarray:
+        """(dof,) Nm: ``J_p(q)^T F``, the chain torque of the force ``F`` (3,) N at
+        the world ``point`` on ``link`` (default the EE), at the arm's current
+        configuration: what a perfect sensor reads of that force (the drag's
+        reference, as :func:`jacobian_transpose_force` is at the EE's origin)."""
+        q = self._states()[0]
+        index = self._link(link)
+        jac = self._point_jacobian(index, _vector(point, 3, "point"), q, [0.0] * len(q))
+        return jac.T @ _vector(force, 3, "force")
 
     def external_torque(self, dead_band: bool = True) -> np.ndarray:
         """The torque-sensing estimate of the human's push in the last step, (dof,) Nm:
@@ -979,6 +1102,79 @@ class Scene:
 
     # -------------------------------------------------------------------- GUI
 
+    @property
+    def drag(self) -> Drag | None:
+        """The mouse's current hold on the arm (None when not dragging)."""
+        return self._drag
+
+    def _frame(self, link: int) -> tuple[np.ndarray, np.ndarray]:
+        s = self._call(self._p.getLinkState, self.body, link, computeForwardKinematics=True)
+        rot = np.array(self._call(self._p.getMatrixFromQuaternion, s[5])).reshape(3, 3)
+        return np.array(s[4]), rot
+
+    def grab(self, ray_from, ray_to) -> str | None:
+        """Start a drag where the ray from ``ray_from`` to ``ray_to`` first hits the
+        arm (PyBullet's rayTest); returns the link's name, or None (and no drag)
+        when the ray hits something else, nothing, or the fixed base (a force on
+        it moves nothing). The spring's target starts at the hit point."""
+        a, b = _vector(ray_from, 3, "ray_from"), _vector(ray_to, 3, "ray_to")
+        hit = self._call(self._p.rayTest, a.tolist(), b.tolist())[0]
+        body, link, pos = hit[0], hit[1], np.array(hit[3])
+        if body != self.body or link < 0:
+            self._drag = None
+            return None
+        frame, rot = self._frame(link)
+        self._drag = Drag(link, rot.T @ (pos - frame), float(np.linalg.norm(pos - a)), pos)
+        return {i: n for n, i in self.link_index.items()}[link]
+
+    def drag_to(self, ray_from, ray_to) -> None:
+        """Move the spring's target to the ray's point at the grab's depth (no-op
+        without a drag)."""
+        if self._drag is None:
+            return
+        a, b = _vector(ray_from, 3, "ray_from"), _vector(ray_to, 3, "ray_to")
+        d = b - a
+        self._drag.target = a + self._drag.depth * d / np.linalg.norm(d)
+
+    def release(self) -> None:
+        """End the drag: no force from the next step on."""
+        self._drag = None
+
+    def drag_point(self) -> np.ndarray:
+        """World position of the grabbed point now."""
+        if self._drag is None:
+            raise ParameterError("drag_point: nothing is grabbed")
+        frame, rot = self._frame(self._drag.link)
+        return frame + rot @ self._drag.local
+
+    def handle_mouse(self, events, camera=None) -> list[tuple]:
+        """Turn getMouseEvents() tuples into grab / drag_to / release (see
+        :func:`mouse_actions`), the rays through ``camera`` (default: the
+        viewer's, getDebugVisualizerCamera); returns the actions taken."""
+        actions = mouse_actions(events, self._drag is not None)
+        if actions and camera is None:
+            camera = self.camera()
+        for a in actions:
+            if a[0] == "grab":
+                self.grab(*mouse_ray(camera, a[1], a[2]))
+            elif a[0] == "drag":
+                self.drag_to(*mouse_ray(camera, a[1], a[2]))
+            else:
+                self.release()
+        return actions
+
+    def camera(self) -> tuple:
+        """The viewer's camera, ``getDebugVisualizerCamera()`` (all zeros in DIRECT
+        mode): what :func:`mouse_ray` turns a pixel into a ray with."""
+        return self._call(self._p.getDebugVisualizerCamera)
+
+    def _events(self):
+        """The viewer's (keyboard, mouse) events since the last call."""
+        return (
+            self._call(self._p.getKeyboardEvents),
+            self._call(self._p.getMouseEvents),
+        )
+
     def gui_loop(
         self,
         xi,
@@ -988,64 +1184,150 @@ class Scene:
         min_push_steps: int = 12,
         release_steps: int = 24,
         max_loops: int | None = None,
+        on_keys: Callable[[dict], Any] | None = None,
+        events: Callable[[], tuple[dict, list]] | None = None,
     ) -> np.ndarray:
-        """Repeat the plan ``xi`` until the window is closed (or ``max_loops`` passes);
-        drag the arm with the mouse to correct it.
+        """Repeat the plan ``xi`` until the window is closed (or ``max_loops`` passes,
+        or ``on_keys`` says "quit"); drag the arm with the mouse to correct it.
 
-        PyBullet's mouse picking holds the clicked link with a constraint force,
-        which the torque estimate feels like any other. A push starts when the
-        dead-banded estimate is non-zero for ``min_push_steps`` consecutive steps
-        and ends after ``release_steps`` steps of zeros. Then
-        ``on_push(index, u_h)`` is called with the waypoint passed when the push
-        started and u_h the mean raw estimate over the push; if it returns a
-        plan (T', dof), the arm continues along it from the next waypoint and
-        repeats it from then on. Between passes the arm drives back to the
-        plan's start. Returns the last plan. Needs ``Scene(gui=True)`` (in DIRECT
-        mode it still runs, with a scripted push the only way to trigger it).
+        Every step, ``events()`` gives (getKeyboardEvents(), getMouseEvents())
+        (default: the viewer's in GUI mode, none in DIRECT mode). The mouse
+        drives :meth:`handle_mouse`: a left press on the arm grabs it, and while
+        the button is held a spring pulls the grabbed point towards the mouse,
+        capped at MAX_DRAG_FORCE (Ctrl or Alt held: the press is the viewer's,
+        to turn the camera). The keys go to ``on_keys(keys)``, which returns
+        None, "quit" (gui_loop returns), or a plan (T', dof) that replaces the
+        current one (the arm drives to its start and repeats it).
+
+        A push starts when the dead-banded estimate is non-zero for
+        ``min_push_steps`` consecutive steps and ends after ``release_steps``
+        steps of zeros. Then ``on_push(index, u_h)`` is called with the waypoint
+        passed when the push started and u_h the mean raw estimate over the push;
+        if it returns a plan (T', dof), the arm continues along it from the next
+        waypoint and repeats it from then on. Between passes the arm drives back
+        to the plan's start. Returns the last plan. In DIRECT mode it runs the
+        same way, with scripted forces or ``events`` the only input.
         """
         full = np.asarray(xi, float)
         if full.ndim != 2 or full.shape[1] != self.dof or len(full) < 2:
             raise ShapeError(f"xi must have shape (T >= 2, {self.dof}), got {full.shape}")
+        if events is None and self.gui:
+            events = self._events
+        if self.gui and on_keys is not None:
+            # Our keys, not the viewer's shortcuts (w: wireframe, g: its GUI, ...).
+            self._call(self._p.configureDebugVisualizer, self._p.COV_ENABLE_KEYBOARD_SHORTCUTS, 0)
         try:
             return self._gui_loop(
-                full, on_push, seconds_per_segment, min_push_steps, release_steps, max_loops
+                full,
+                on_push,
+                seconds_per_segment,
+                min_push_steps,
+                release_steps,
+                max_loops,
+                on_keys,
+                events,
             )
         except self._p.error:
             if self._p.isConnected(physicsClientId=self.client):
                 raise
             return full  # the window was closed mid-step
+        finally:
+            self._drag = None
+
+    def _plan_from(self, new, what: str) -> np.ndarray:
+        new = np.asarray(new, float)
+        if new.ndim != 2 or new.shape[1] != self.dof or len(new) < 2:
+            raise ShapeError(f"{what} must return (T >= 2, {self.dof}), got {new.shape}")
+        return new
 
     def _gui_loop(
-        self, full, on_push, seconds_per_segment, min_push_steps, release_steps, max_loops
+        self,
+        full,
+        on_push,
+        seconds_per_segment,
+        min_push_steps,
+        release_steps,
+        max_loops,
+        on_keys,
+        events,
     ):
+        pb = self._p
+        command: dict = {}
+
+        def poll(info=None) -> bool:
+            """Read the events; True (stop this execution) when a key asked for
+            something the loop must act on."""
+            if events is None:
+                return False
+            keys, mouse = events()
+            camera_keys = (pb.B3G_CONTROL, pb.B3G_ALT)
+            turning = any(keys.get(k, 0) & pb.KEY_IS_DOWN for k in camera_keys)
+            if turning:  # the viewer turns the camera: no grab
+                mouse = [
+                    m for m in mouse if m[0] != MOUSE_BUTTON_EVENT or m[4] & pb.KEY_WAS_RELEASED
+                ]
+            self.handle_mouse(mouse)
+            if on_keys is not None and keys:
+                result = on_keys(keys)
+                if result is not None:
+                    command["result"] = result
+                    return True
+            return False
+
+        def act() -> bool:
+            """Apply a key's command; True when the loop must end."""
+            result = command.pop("result", None)
+            if isinstance(result, str):
+                if result != "quit":
+                    raise ParameterError(f"on_keys returned '{result}'; only 'quit' is known")
+                return True
+            nonlocal full
+            full = self._plan_from(result, "on_keys")
+            return False
+
         loops = 0
         while max_loops is None or loops < max_loops:
             if not self._p.isConnected(physicsClientId=self.client):
                 break
             if np.linalg.norm(self.configuration() - full[0]) > 1e-3:
-                self.move_to(full[0], 1.0, real_time=self.gui)
+                self.move_to(full[0], 1.0, real_time=self.gui, on_step=poll)
+                if command:
+                    if act():
+                        return full
+                    continue
             # seg[j] stands for full[offset + j] (seg[0] may be the current state instead).
             seg, offset = full, 0
+            restart = False
             while True:
                 det = _PushDetector(min_push_steps, release_steps)
+
+                def on_step(info, det=det):
+                    return poll(info) or det(info)
+
                 self.execute(
                     seg,
                     seconds_per_segment,
-                    on_step=det,
+                    on_step=on_step,
                     reset=False,
                     hold_seconds=release_steps * self.time_step,
                     real_time=self.gui,
                 )
                 # A push still going on when the plan ends: hold the end until released.
-                while det.active and not det.done:
+                while det.active and not det.done and not command:
                     self.execute(
                         seg[-1:],
                         seconds_per_segment,
-                        on_step=det,
+                        on_step=on_step,
                         reset=False,
                         hold_seconds=1.0,
                         real_time=self.gui,
                     )
+                if command:
+                    # A key (reset, a moved object, quit): any push under way is dropped.
+                    if act():
+                        return full
+                    restart = True
+                    break
                 if not det.done:
                     break
                 index = min(offset + det.index, len(full) - 1)
@@ -1053,18 +1335,14 @@ class Scene:
                 self.last_push_sensing = det.sensing(self)
                 new = on_push(index, det.u_h)
                 if new is not None:
-                    new = np.asarray(new, float)
-                    if new.ndim != 2 or new.shape[1] != self.dof or len(new) < 2:
-                        raise ShapeError(
-                            f"on_push must return (T >= 2, {self.dof}), got {new.shape}"
-                        )
-                    full = new
+                    full = self._plan_from(new, "on_push")
                 # Go on from the current state towards the waypoint after the push.
                 nxt = index + 1
                 if nxt >= len(full):
                     break
                 seg, offset = np.vstack([self.configuration(), full[nxt:]]), nxt - 1
-            loops += 1
+            if not restart:
+                loops += 1
         return full
 
     # -------------------------------------------------------------- lifecycle
