@@ -372,7 +372,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument(
         "--interactive",
         action="store_true",
-        help="with --gui: drag the arm; each push is learned from and the arm replans",
+        help="with --gui: drag the arm (a spring, at most 30 N); each push is learned from and "
+        "the arm replans; keys: n next object, arrows or i/j/k/l, u/o move it, r reset, q quit",
     )
     run.add_argument(
         "--gui-hold",

@@ -36,6 +36,7 @@ from .errors import ParameterError, UnknownNameError
 from .loop import _update_with
 from .runner import appearance, make_learner
 from .scenario import Scenario, endpoints
+from .sim import MAX_DRAG_FORCE
 
 __all__ = ["KEY_MAP", "OBJECT_STEP", "Controls", "Session", "Step"]
 
@@ -66,7 +67,8 @@ SELECT, RESET, QUIT = ord("n"), ord("r"), ord("q")
 
 #: What the keys do, as printed at the start and shown in the window.
 KEY_MAP = (
-    "left drag on the arm: push it (a spring, at most 30 N); Ctrl + drag: turn the camera",
+    f"left drag on the arm: push it (a spring, at most {MAX_DRAG_FORCE:.0f} N); "
+    "Ctrl + drag: turn the camera",
     "n: select the next object",
     f"arrows or i/k, j/l: move it {OBJECT_STEP * 100:.0f} cm along x, y; u/o: up, down",
     "r: reset the robot and the objects to the scenario's start",

@@ -39,10 +39,15 @@ GUI mode (needs a display)::
         scene.gui_loop(xi, lambda index, u_h: print(index, u_h.round(2)))
 
 then drag the arm with the left mouse button (in PyBullet's viewer, Ctrl + drag
-turns the camera, the wheel zooms). ``python -m corrigible.sim`` (or
-``corrigible run NAME --gui --interactive``) opens the bundled vase scenario and
-learns from each push (corrigible.interactive.Session: detection, diagnosis,
-update, replan). The mouse's picking force is sensed as it is, uncapped.
+turns the camera, the wheel zooms). PyBullet's own picking is off: a press on
+the arm (``rayTest`` along the mouse ray) grabs that point, and while the button
+is held a spring pulls it towards the mouse, its force capped at
+:data:`MAX_DRAG_FORCE` and applied before each step (:func:`drag_force`,
+:meth:`Scene.grab`), so the torque estimate reads J^T F of a known force.
+``python -m corrigible.sim`` opens the bundled vase scenario (``corrigible run
+NAME --gui --interactive`` any scenario) and learns from each push
+(corrigible.interactive.Session: detection, diagnosis, update, replan; keys move
+an object, reset, quit).
 """
 
 from __future__ import annotations
