@@ -474,3 +474,54 @@ def test_a_joint_verdict_is_checked_with_the_joint_share():
     assert found.decision == "misaligned", found.reason
     assert found.share_repaired >= ShareModel().threshold
     assert found.verdict.best.feature in found.realigned
+
+
+@pytest.mark.parametrize("k", [3, 7])
+def test_the_push_likelihood_is_the_integral_over_push_size_and_noise(k):
+    """diagnosis.log_likelihood against the double integral it stands for:
+    y = s d + e, flat prior on s >= 0, 1/sigma on the noise's size, both
+    integrated out numerically. Ratios between directions must agree (the
+    common constant cancels), and they do not depend on ||y||."""
+    from corrigible.diagnosis import log_likelihood
+    from scipy import integrate
+
+    def marginal(cos, norm):
+        y = np.zeros(k)
+        y[0] = norm
+        d = np.zeros(k)
+        d[0], d[1] = cos, np.sqrt(1.0 - cos * cos)
+
+        def f(s, log_sigma):
+            sigma = np.exp(log_sigma)
+            r2 = float(np.sum((y - s * d) ** 2))
+            return (2 * np.pi * sigma**2) ** (-k / 2) * np.exp(-r2 / (2 * sigma**2))
+
+        lo = np.log(norm) - 12.0
+        return integrate.dblquad(f, lo, np.log(norm) + 4.0, 0.0, 50.0 * norm, epsrel=1e-9)[0]
+
+    for c1, c2 in [(0.995, 0.98), (0.99, 0.9), (0.3, -0.2)]:
+        want = np.log(marginal(c1, 1.0) / marginal(c2, 1.0))
+        assert log_likelihood(c1, k) - log_likelihood(c2, k) == pytest.approx(want, rel=1e-3)
+        again = np.log(marginal(c1, 2.0) / marginal(c2, 2.0))
+        assert again == pytest.approx(want, rel=1e-3)
+    if k == 3:  # the closed form 1 / (1 - c)
+        assert log_likelihood(0.9, 3) - log_likelihood(0.5, 3) == pytest.approx(np.log(0.5 / 0.1))
+
+
+def test_a_push_goes_to_the_most_likely_explanation_given_its_strength():
+    """Two explaining hypotheses: a residual three times smaller does not outweigh
+    a push that took 50x more cost off through the other feature; with equal
+    strengths the smaller residual wins (k = 3: likelihood 1 / (1 - cos))."""
+    from corrigible.diagnosis import Hypothesis, _pick
+    from corrigible.explain import FeatureShare
+
+    def hyp(name, share, change):
+        c = float(np.sqrt(share))
+        s = FeatureShare(name, share, c, 1.0, 0.5, change, 0.5)
+        return Hypothesis(name, "as-is", None, None, None, s, True, 1.0)
+
+    model = ShareModel()
+    close, strong = hyp("close", 0.997, -0.01), hyp("strong", 0.99, -0.5)
+    assert _pick([close, strong], model, 3)[0].feature == "strong"
+    even = hyp("even", 0.99, -0.01)
+    assert _pick([close, even], model, 3)[0].feature == "close"

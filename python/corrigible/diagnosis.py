@@ -262,16 +262,52 @@ class Verdict:
         }
 
 
-def _pick(explaining: list[Hypothesis], model: ShareModel):
+def log_likelihood(cosine: float, k: int) -> float:
+    """log P(y | the push is along direction d), up to a constant common to
+    every hypothesis of one push, with `cosine` = cos(y, d) and k the dimension
+    of the push space.
+
+    The push is y = s d + e: a size s >= 0 along the hypothesis' descent
+    direction d, and isotropic noise e of unknown size sigma. With a flat prior
+    on s and the scale-free 1/sigma on sigma, integrating both out gives
+    (1 - c^2)^(-(k-1)/2) * int_{-asin c}^{pi/2} cos^(k-2)(t) dt, which does
+    not depend on ||y|| (so neither on the push's size nor on its units); for
+    a force at the end effector (k = 3) it is 1 / (1 - c). Checked against
+    numerical integration in tests/test_share_diagnosis.py.
+    """
+    c = min(max(float(cosine), -1.0), 1.0)
+    r = max(1.0 - c * c, RESIDUAL_FLOOR)
+    x, w = _LEGENDRE
+    lo, hi = -math.asin(c), math.pi / 2.0
+    t = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)
+    integral = 0.5 * (hi - lo) * float(np.sum(w * np.cos(t) ** (k - 2)))
+    return -0.5 * (k - 1) * math.log(r) + math.log(max(integral, 1e-300))
+
+
+_LEGENDRE = np.polynomial.legendre.leggauss(64)
+
+
+def evidence(h: Hypothesis, k: int) -> float:
+    """How well `h` accounts for the push: log of its strength (weight x
+    lowering, the module doc: a push that takes more cost off through a
+    feature is more likely about it) plus the push's :func:`log_likelihood`
+    under it. Between two hypotheses the likelihood counts the ratio of their
+    residuals (to the power (k-1)/2), not the difference of their shares. No
+    constant is chosen here."""
+    return math.log(max(h.strength, 1e-300)) + log_likelihood(h.score.cosine, k)
+
+
+def _pick(explaining: list[Hypothesis], model: ShareModel, k: int = 3):
     """(winner, runner-up, ambiguous) among the explaining hypotheses (module doc)."""
     if not explaining:
         return None, None, False, []
     top = max(h.score.share for h in explaining)
     near = [h for h in explaining if model.tied(h.score.share, top)]
-    # Within the tie, the strongest (the least change of weight needed); as-is
-    # first on exact ties.
-    near.sort(key=lambda h: (-h.strength, h.kind != "as-is"))
-    best = near[0]
+    # The most likely explanation given its strength (:func:`evidence`); as-is
+    # first on exact ties. The others within the tie make the verdict ambiguous.
+    best = max(explaining, key=lambda h: (evidence(h, k), h.kind == "as-is"))
+    if best not in near:
+        near = [best, *near]
     if best.kind == "as-is":
         # The robot sees its objects move: a feature that explains the push as it
         # is and as following a moved object is taken to follow the object.
@@ -463,6 +499,13 @@ def judge(
         if PROFILE_WIDTHS and any(h.kind == "missing" for h in found):
             found += _profiled(fs, found, (xi_r, u_h, deformation, index, basis), model)
         hyps += found
+    return decide(hyps, model, shares)
+
+
+def decide(hyps: list, model: ShareModel, shares) -> Verdict:
+    """The verdict from scored hypotheses (:func:`judge`'s second half: the
+    rules of the module doc). `shares`: the push's PushShares (its size, rank
+    and coordinates y)."""
     v = _verdict(hyps, model, shares)
     if v.best is None:
         # No single feature explains the push: a human who weighs several at
@@ -679,7 +722,7 @@ def _hypotheses(meta, shares, model, weights: dict) -> list:
 
 def _verdict(hyps, model, shares) -> Verdict:
     mine = [h for h in hyps if h.kind != "missing"]
-    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model)
+    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model, shares.k)
     unknown = max(
         (h for h in hyps if h.kind == "missing" and h.explains),
         key=lambda h: h.score.share,
