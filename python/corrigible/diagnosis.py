@@ -21,19 +21,20 @@ Hypotheses, scored with the same measure (:mod:`corrigible.explain`):
 A hypothesis *explains* the push when its feature is touched by the push
 (its value near the push is at least ``min_relative_activity`` of its largest
 along the trajectory) and the push lies along its descent direction
-(share >= the :class:`ShareModel` threshold). The explaining hypothesis with
-the largest share wins (a rational push about the feature has share 1). Shares
-whose unexplained parts (1 - share) are within ``tie_ratio`` of each other are
-told apart by strength, the robot's weight times how much the push lowered
-the feature: the push is about the feature whose weighted cost it lowered
-most. At first order this is theta_i * sensitivity * ||u||, and a rational
-push has size theta_i * sensitivity / (2 lambda) with lambda common to all
-hypotheses of one push, so the strongest explanation needs the smallest
-change of weight (for one feature, as-is or moved, the weight is the same and
-the steeper explanation wins); the finite change also holds where a feature
-saturates (inside a gap) and its gradient at the reached point fades.
-Dev split, first pushes re-judged offline: 89.1 -> 89.7 % against weight x
-sensitivity. Then:
+(share >= the :class:`ShareModel` threshold). Among the explaining
+hypotheses the most likely one wins (:func:`evidence`): the log of its
+strength, the robot's weight times how much the push lowered the feature (the
+push is about the feature whose weighted cost it lowered most; at first order
+theta_i * sensitivity * ||u||, and a rational push has size theta_i *
+sensitivity / (2 lambda) with lambda common to all hypotheses of one push, so
+the strongest explanation needs the smallest change of weight; the finite
+change also holds where a feature saturates, inside a gap, and its gradient at
+the reached point fades), plus the push's marginal likelihood under it
+(:func:`log_likelihood`: its size along the direction and the noise's size
+integrated out, so residuals count by their ratio). Before, a hard
+tie (residuals within ``tie_ratio``) was broken by strength and the largest
+share won outside it; dev, 250 scenes per family, first pushes: 92.7 -> 93.3 %.
+Earlier, weight x lowering against weight x sensitivity: 89.1 -> 89.7 %. Then:
 
 * a feature that explains the push both as it is and following an object the
   robot sees elsewhere is taken to follow the object (a stale feature must not
