@@ -260,3 +260,31 @@ def test_bad_input_is_a_corrigible_error(panda, xi, feature_set):
     with pytest.raises(ParameterError) as err:
         corrigible.realign(efficiency, ["e"], "laptop", good)
     assert isinstance(err.value, corrigible.Error)
+
+
+def test_a_verdict_on_an_unreachable_shift_is_not_reached(laptop_case):
+    """Algorithm 2 with the paper's beta_Delta: when the trajectory shifted by
+    Delta cannot be reached where the push moved the arm, beta_Delta compares
+    other poses, so the Repairer decides nothing (no realignment, no learned
+    feature), says why, and the text report shows it."""
+    from corrigible.repair import Repairer
+
+    sc, robot, _, human, xi_r, laptop = laptop_case
+    learner = runner.make_learner(sc, robot)  # repaired below: not the shared one
+    push = human.correct(xi_r, learner.deformation, features=["laptop"])
+    detection = learner.detect(xi_r, push.u, push.index)
+    far = {"laptop": laptop.train + np.array([0.0, 2.5, 0.0]), "vase": sc.object("vase").test}
+    names_before = list(learner.feature_set.names)
+    context = {"xi_r": xi_r, "extra": {}}
+    out = Repairer(far)(learner, detection, context)
+    assert out is None
+    extra = context["extra"]
+    assert extra["decision"] == "undecided" and "unreachable" in extra["undecided"]
+    assert extra["realigned"] == [] and extra["learned"] == []
+    assert list(learner.feature_set.names) == names_before
+    lines = runner._diagnosis_lines(extra)
+    assert any(line.startswith("  no verdict:") for line in lines)
+    # The same push with the laptop where it really is does decide.
+    context = {"xi_r": xi_r, "extra": {}}
+    Repairer({"laptop": laptop.test, "vase": sc.object("vase").test})(learner, detection, context)
+    assert context["extra"]["decision"] == "misaligned"

@@ -78,7 +78,7 @@ class FeatureVerdict:
 
 @dataclass
 class Repair:
-    decision: str  # "misaligned" | "missing"
+    decision: str  # "misaligned" | "missing" | "undecided"
     moved_object: str | None
     delta: list | None
     features: list[FeatureVerdict] = field(default_factory=list)
@@ -89,6 +89,9 @@ class Repair:
     kind: str | None = None  # "moved" or "new:<object>"
     pairings: list | None = None  # P(o~ = o^i) when the pairing was inferred
     added: list[str] = field(default_factory=list)  # shifted copies for new objects
+    #: Why no verdict was reached (the shifted trajectory could not be reached
+    #: where the push moved the arm), or None.
+    undecided: str | None = None
 
     def to_json(self) -> dict:
         return {
@@ -105,6 +108,7 @@ class Repair:
             "added": self.added,
             "learned": self.learned,
             "beta_after": self.beta_after,
+            "undecided": self.undecided,
         }
 
 
@@ -294,9 +298,25 @@ class Repairer:
         xi_r = context["xi_r"]
         result = Repair(decision="missing", moved_object=None, delta=None)
         fs = learner.feature_set
+        window = set(np.flatnonzero(np.asarray(learner.deformation.shape(detection.index))))
         for obj, o_train, o_now, kind, pairings in self._candidates(learner, detection, xi_r):
             delta = o_train - o_now
             verdicts, diag = self._diagnose(learner, fs, detection, xi_r, delta)
+            unreachable = sorted(set(diag.unreachable_r) | set(diag.unreachable_h))
+            blind = [i for i in unreachable if i in window]
+            if blind:
+                # beta_Delta compares Phi on xi_R + Delta and xi_H + Delta; where
+                # IK could not reach those, it compares other poses, so the test
+                # says nothing about this object: no verdict rests on it.
+                result.undecided = (
+                    f"the trajectory shifted for '{obj}' is unreachable at waypoints "
+                    f"{blind}, where the push moved the arm"
+                )
+                if result.moved_object is None:
+                    result.moved_object, result.delta = obj, [float(x) for x in delta]
+                    result.features, result.unreachable = verdicts, unreachable
+                    result.kind, result.pairings = kind, pairings
+                continue
             tied = sorted((v for v in verdicts if v.explains), key=lambda v: -v.beta_delta)
             if self.policy.max_tied is not None:
                 tied = tied[: self.policy.max_tied]
@@ -325,6 +345,12 @@ class Repairer:
         if result.realigned or result.added:
             result.decision = "misaligned"
             learner.feature_set = fs
+        elif result.undecided is not None:
+            # Lower confidence instead of deciding: nothing is realigned or
+            # learned, and the update keeps Algorithm 1's beta-hat.
+            result.decision = "undecided"
+            context["extra"].update(result.to_json())
+            return None
         elif self.teacher is not None:
             self._learn(learner, detection, context, result)
         context["extra"].update(result.to_json())

@@ -496,6 +496,8 @@ def _diagnosis_lines(extra: dict) -> list[str]:
             )
         if diag.get("unreachable_waypoints"):
             out.append(f"  waypoints IK could not shift: {diag['unreachable_waypoints']}")
+        if extra.get("undecided"):
+            out.append(f"  no verdict: {extra['undecided']}; confidence kept at beta-hat")
     verdict = extra.get("verdict")
     if verdict:
         best = verdict.get("best")
