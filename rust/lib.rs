@@ -37,6 +37,7 @@ pub mod mlp;
 pub mod planner;
 #[cfg(feature = "python")]
 mod python;
+mod rng;
 #[cfg(test)]
 mod robustness;
 #[cfg(test)]

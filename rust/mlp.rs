@@ -9,6 +9,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::error::{check_finite, Error, Num, Result};
 use crate::limits::check_magnitude;
+use crate::rng::SplitMix64;
 
 #[derive(Debug, Clone, PartialEq)]
 struct Layer {
@@ -43,32 +44,6 @@ pub struct MlpWorkspace {
     pre: Vec<DVector<f64>>,
     /// Derivative of the raw output with respect to each layer's input.
     delta: Vec<DVector<f64>>,
-}
-
-/// SplitMix64 (Steele, Lea & Flood 2014): tiny, deterministic, good enough
-/// for weight initialisation.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `[0, 1)` with 53 random bits.
-    fn next_f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Standard normal by Box-Muller.
-    fn next_normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.next_f64(); // (0, 1]
-        let u2 = self.next_f64();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
 }
 
 fn shape_err(expected: String, got: String) -> Error {

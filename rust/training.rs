@@ -50,6 +50,7 @@ use crate::limits::{
     MAX_NETWORK_WEIGHTS, MAX_TRAINING_BATCH, MAX_TRAINING_PAIRS,
 };
 use crate::mlp::Mlp;
+use crate::rng::SplitMix64;
 use nalgebra::{DMatrix, DVector};
 
 /// Slope of the hidden LeakyReLUs (as `torch.nn.LeakyReLU` and [`Mlp::random`]).
@@ -710,32 +711,6 @@ impl Adam {
                 self.m.b[l].as_mut_slice(),
                 self.v.b[l].as_mut_slice(),
             );
-        }
-    }
-}
-
-/// SplitMix64 (Steele, Lea & Flood 2014) for shuffling.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (n >= 1) by Lemire's multiply-shift (bias < n / 2^64).
-    fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() as u128 * n as u128) >> 64) as usize
-    }
-
-    /// Fisher-Yates.
-    fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            let j = self.below(i + 1);
-            v.swap(i, j);
         }
     }
 }
