@@ -1,8 +1,13 @@
-//! Shared helpers for unit tests: the arms shipped in pybullet_data.
+//! Shared helpers for unit tests: the arms shipped in pybullet_data, random
+//! configurations and rotations.
 
 use crate::features::{Feature, FeatureSet};
 use crate::kinematics::Robot;
 use crate::trajectory::Trajectory;
+use nalgebra::{Matrix3, Matrix6xX};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::f64::consts::PI;
 use std::path::PathBuf;
 
 /// The pybullet_data folder: $PYBULLET_DATA, else asked from Python. Panics
@@ -28,6 +33,78 @@ pub fn panda() -> Robot {
         "panda_grasptarget",
     )
     .unwrap()
+}
+
+pub fn kuka() -> Robot {
+    Robot::from_urdf_file(&pybullet_data().join("kuka_iiwa/model.urdf"), "lbr_iiwa_link_7").unwrap()
+}
+
+/// Random configuration within the limits (unlimited joints in [-pi, pi]).
+pub fn random_q(robot: &Robot, rng: &mut StdRng) -> Vec<f64> {
+    robot
+        .joint_limits()
+        .iter()
+        .map(|&(lo, hi)| {
+            let lo = if lo.is_finite() { lo } else { -PI };
+            let hi = if hi.is_finite() { hi } else { PI };
+            if hi > lo {
+                rng.random_range(lo..hi)
+            } else {
+                lo
+            }
+        })
+        .collect()
+}
+
+pub fn rot_x(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
+}
+
+pub fn rot_y(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+}
+
+pub fn rot_z(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+}
+
+/// `Robot::jacobian` and `Frames::jacobian_into` agree exactly and match
+/// central differences of `Robot::ee_pose` at `configs` random configurations.
+pub fn check_jacobian_fd(robot: &Robot, configs: usize, seed: u64) {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let h = 1e-6;
+    let mut frames = robot.new_frames();
+    let mut jac_into = Matrix6xX::zeros(robot.dof());
+    let mut worst: f64 = 0.0;
+    for _ in 0..configs {
+        let q = random_q(robot, &mut rng);
+        let jac = robot.jacobian(&q).unwrap();
+        robot.forward(&q, &mut frames);
+        frames.jacobian_into(robot, &mut jac_into);
+        assert_eq!(jac, jac_into);
+        for i in 0..robot.dof() {
+            let mut qp = q.clone();
+            let mut qm = q.clone();
+            qp[i] += h;
+            qm[i] -= h;
+            let tp = robot.ee_pose(&qp).unwrap();
+            let tm = robot.ee_pose(&qm).unwrap();
+            let lin = (tp.translation.vector - tm.translation.vector) / (2.0 * h);
+            let ang = (tp.rotation * tm.rotation.inverse()).scaled_axis() / (2.0 * h);
+            let col = jac.column(i);
+            for r in 0..3 {
+                worst = worst.max((col[r] - lin[r]).abs());
+                worst = worst.max((col[r + 3] - ang[r]).abs());
+            }
+        }
+    }
+    assert!(
+        worst < 1e-6,
+        "Jacobian vs finite differences: max error {worst:e}"
+    );
 }
 
 /// A Panda configuration well inside the limits with the gripper over the table.
