@@ -1,0 +1,642 @@
+//! u* with equality constraints alone: the feasible-path trust-region
+//! method (restoration, then null-space steps projected back onto g = 0).
+
+use super::*;
+use crate::interrupt;
+use nalgebra::{DMatrix, DVector};
+
+impl CorrectionProblem<'_> {
+    /// Equality constraints alone, by a feasible-path trust-region method in
+    /// two phases. Restoration: from an infeasible u, Levenberg-Marquardt
+    /// steps on ||g||^2 (each the least-norm step of the linearised
+    /// constraints inside the radius) until g = 0 to the tolerance; a
+    /// stationary point of ||g||^2 with g != 0 is `Infeasible`. Optimality:
+    /// from a feasible u, each step minimises the quadratic model of the
+    /// Lagrangian in the null space of J inside the radius and is then
+    /// projected back onto g = 0 by Gauss-Newton least-norm corrections; it
+    /// is accepted only if the projected point is feasible and shorter. So
+    /// from a feasible point ||u|| never grows: started at a known feasible
+    /// point (the human's push) the answer is never longer than it, and the
+    /// iterates cannot wander off where the linearisation means nothing,
+    /// which the merit-function SQP this replaces did with nearly parallel
+    /// feature gradients. Stops at a KKT point (u in the row space of J).
+    pub(super) fn solve_equalities(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        mut u: DVector<f64>,
+        mut phi: Vec<f64>,
+        mut jac: DMatrix<f64>,
+    ) -> Correction {
+        let m = self.n_constraints();
+        let n = self.dof();
+        let mut g = DVector::from_iterator(m, phi.iter().zip(target).map(|(p, t)| p - t));
+        let exact = self.fs.has_hessian(&self.subset);
+        let mut try_u = DVector::zeros(n);
+        let mut try_jac = DMatrix::zeros(m, n);
+        let mut try_g = DVector::zeros(m);
+        let mut try_hess = DMatrix::zeros(n, n);
+        // The Lagrangian Hessian at u, once known (optimality phase).
+        let mut hess = DMatrix::zeros(n, n);
+        let mut have_hess = false;
+        // The first radius: the length of the Cauchy step of the linearised
+        // infeasibility (the minimiser of ||g + J d|| along -J^T g), at least
+        // 1 + ||u||. With nearly parallel gradients it stays at the scale of
+        // the well-conditioned directions, where the least-norm step can be a
+        // hundred times too long.
+        let mut radius = {
+            let jtg = jac.transpose() * &g;
+            let jjtg = &jac * &jtg;
+            let cauchy = jtg.norm_squared() * jtg.norm() / jjtg.norm_squared();
+            if cauchy.is_finite() {
+                cauchy.max(1.0 + u.norm())
+            } else {
+                1.0 + u.norm()
+            }
+        };
+        let mut feasible = false;
+        // The Hessian of the scaled residuals' sum sum_k g_k H_k at u
+        // (restoration, analytic features).
+        let mut rhess: Option<DMatrix<f64>> = None;
+        let mut iterations = 0;
+        let mut stall = StallWatch::default();
+
+        let status = loop {
+            let (active, met) = active_rows(&jac, &g, opts);
+            if active.is_empty() {
+                break met;
+            }
+            let res = g.select_rows(&active).amax();
+            // Each row scaled to a unit gradient: the same constraints, but a
+            // feature with a weak gradient no longer looks like a direction
+            // the constraints leave free (J's numerical rank is judged on
+            // J J^T's eigenvalues).
+            let (ja, _, row_scale) = scaled_rows(&jac, &g, &active);
+            if !feasible && res <= opts.tolerance {
+                // Optimality from here on; its steps are on the scale of u.
+                feasible = true;
+                radius = u.norm().max(1e-300);
+            }
+            if feasible && in_row_space(&u, &ja) {
+                break met;
+            }
+            // Kinked (learned) features have no smooth KKT point: a feasible u
+            // whose norm stops shrinking is the answer.
+            if feasible && !exact && stall.stalled(true, u.norm_squared()) {
+                break met;
+            }
+            if iterations >= opts.max_iterations || interrupt::requested() {
+                break Status::MaxIterations;
+            }
+            if radius <= 1e-14 * (1.0 + u.norm()) {
+                // No step of any length improves: a least-squares fit that
+                // misses the target, or (feasible) a point where the
+                // optimality measure is below what rounding lets us resolve.
+                break if feasible {
+                    Status::MaxIterations
+                } else {
+                    Status::Infeasible
+                };
+            }
+            let Some(gram) = Gram::new(&ja) else {
+                break Status::Infeasible;
+            };
+            iterations += 1;
+            if !feasible {
+                // Restoration: a trust-region step on 1/2 ||g||^2 (rows
+                // scaled). Gauss-Newton's model J^T J misses the constraints'
+                // curvature, which dominates along the directions where J is
+                // weak (nearly parallel gradients) and makes it crawl; with
+                // analytic Hessians the model is Newton's, J^T J + sum g_k H_k.
+                // On the raw rows: scaling would blow up the residual of a
+                // feature whose gradient fades (a proximity feature far away).
+                let (ja, ga) = (jac.select_rows(&active), g.select_rows(&active));
+                let Some(gram) = Gram::new(&ja) else {
+                    break Status::Infeasible;
+                };
+                let jtg = ja.transpose() * &ga;
+                let (d, pred) = match &rhess {
+                    Some(s) => {
+                        // In the row space of J only: along its null space
+                        // g does not change to first order, and the faint
+                        // curvature sum g_k H_k there would send the step to
+                        // the boundary for nothing (a least-norm restoration).
+                        let y = DMatrix::from_columns(
+                            &gram
+                                .range
+                                .iter()
+                                .map(|&i| gram.eig.eigenvectors.column(i))
+                                .collect::<Vec<_>>(),
+                        );
+                        let hy = y.transpose() * (ja.transpose() * &ja + s) * &y;
+                        let cy = y.transpose() * &jtg;
+                        let t = tangent_minimiser(&hy, &cy, radius);
+                        let pred = -(cy.dot(&t) + 0.5 * t.dot(&(&hy * &t)));
+                        (&y * t, pred)
+                    }
+                    None => {
+                        let (d, pred) = normal_step(&gram, &ja, &ga, radius);
+                        (d, 0.5 * pred)
+                    }
+                };
+                if !(pred.is_finite() && d.iter().all(|v| v.is_finite())) {
+                    // Targets far outside any feature's range blow the step up.
+                    break Status::Infeasible;
+                }
+                // The constraints cannot be moved any closer: a stationary
+                // point of the least-squares fit.
+                if pred <= 1e-14 * ga.norm_squared() {
+                    break Status::Infeasible;
+                }
+                // The residual's Hessian at the trial, weighted by its
+                // predicted (linearised, scaled) residual.
+                let predicted = &ga + &ja * &d;
+                let mut weights = vec![0.0; m];
+                for (a, &k) in active.iter().enumerate() {
+                    weights[k] = predicted[a];
+                }
+                try_u.copy_from(&u);
+                try_u += &d;
+                let finite = self.evaluate_trial(
+                    &try_u,
+                    target,
+                    exact.then_some((&weights[..], &mut try_hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
+                let actual = 0.5 * (ga.norm_squared() - try_g.select_rows(&active).norm_squared());
+                let ratio = if finite { actual / pred } else { f64::NEG_INFINITY };
+                let d_norm = d.norm();
+                if ratio < ACCEPT_RATIO {
+                    radius = 0.5 * d_norm.min(radius);
+                    continue;
+                }
+                update_radius(&mut radius, ratio, d_norm);
+                std::mem::swap(&mut u, &mut try_u);
+                std::mem::swap(&mut g, &mut try_g);
+                std::mem::swap(&mut jac, &mut try_jac);
+                rhess = exact.then(|| {
+                    let mut s = &try_hess + try_hess.transpose();
+                    s *= 0.5;
+                    for j in 0..n {
+                        s[(j, j)] -= 2.0;
+                    }
+                    s
+                });
+                have_hess = false;
+                continue;
+            }
+
+            // Optimality. Least-squares multipliers: J^T lambda ~ -2u.
+            let lambda = &ja * gram.pinv_mul(&(&u * -2.0));
+            let mut weights = vec![0.0; m];
+            for (a, &k) in active.iter().enumerate() {
+                weights[k] = lambda[a] / row_scale[a];
+            }
+            if !have_hess {
+                if exact {
+                    self.evaluate_trial(
+                        &u,
+                        target,
+                        Some((&weights[..], &mut hess)),
+                        &mut phi,
+                        &mut try_jac,
+                        &mut try_g,
+                    );
+                    hess = (&hess + hess.transpose()) * 0.5;
+                } else {
+                    hess = self.lagrangian_hessian_raw(&u, &jac, &active, &lambda);
+                }
+                have_hess = true;
+            }
+            if gram.null.is_empty() {
+                // The constraints fix u locally; in_row_space held above
+                // unless rounding kept it from it.
+                break met;
+            }
+            let z = DMatrix::from_columns(
+                &gram
+                    .null
+                    .iter()
+                    .map(|&i| gram.eig.eigenvectors.column(i))
+                    .collect::<Vec<_>>(),
+            );
+            let hz = z.transpose() * &hess * &z;
+            let cz = z.transpose() * (&u * 2.0);
+            // KKT: no component of u along the constraints' null space (with
+            // dependent rows this is stabler than projecting with J's pinv).
+            if cz.norm() <= 2e-9 * (1.0 + u.norm()) {
+                break met;
+            }
+            let t = tangent_minimiser(&hz, &cz, radius);
+            let pred = -(cz.dot(&t) + 0.5 * t.dot(&(&hz * &t)));
+            let d = &z * &t;
+            let d_norm = d.norm();
+            if !(pred > 0.0 && d.iter().all(|v| v.is_finite())) {
+                break Status::MaxIterations;
+            }
+            try_u.copy_from(&u);
+            try_u += &d;
+            let mut back_on = false;
+            let mut last = f64::INFINITY;
+            for round in 0..=MAX_PROJECTIONS {
+                let finite = self.evaluate_trial(
+                    &try_u,
+                    target,
+                    exact.then_some((&weights[..], &mut try_hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
+                if !finite {
+                    break;
+                }
+                let tga = try_g.select_rows(&active);
+                let r = tga.amax();
+                // Gauss-Newton converges quadratically near g = 0; a residual
+                // that does not halve means the trial left that neighbourhood.
+                if r <= opts.tolerance || r > 0.5 * last || round == MAX_PROJECTIONS {
+                    back_on = r <= opts.tolerance;
+                    break;
+                }
+                last = r;
+                let (tja, tgs, _) = scaled_rows(&try_jac, &try_g, &active);
+                let Some(p) = projector_of(&tja) else { break };
+                try_u -= p.least_norm(&tja, &tgs);
+            }
+            // ||u||^2 - ||u + s||^2 = -(2u + s).s, exact to the size of s.
+            let s = &try_u - &u;
+            let actual = -(&u * 2.0 + &s).dot(&s);
+            let ratio = if back_on { actual / pred } else { f64::NEG_INFINITY };
+            // Accepted only if shorter: from a feasible start ||u|| never grows.
+            if !(ratio >= ACCEPT_RATIO && actual > 0.0) {
+                radius = 0.5 * d_norm.min(radius);
+                continue;
+            }
+            update_radius(&mut radius, ratio, d_norm);
+            std::mem::swap(&mut u, &mut try_u);
+            std::mem::swap(&mut g, &mut try_g);
+            std::mem::swap(&mut jac, &mut try_jac);
+            if exact {
+                std::mem::swap(&mut hess, &mut try_hess);
+                hess = (&hess + hess.transpose()) * 0.5;
+            } else {
+                have_hess = false;
+            }
+        };
+        Correction {
+            residual: g.amax(),
+            u: u.iter().copied().collect(),
+            status,
+            iterations,
+        }
+    }
+}
+
+/// A trial that achieves less than this share of the predicted decrease is
+/// refused (Nocedal & Wright's eta, Algorithm 4.1).
+const ACCEPT_RATIO: f64 = 0.05;
+
+/// Gauss-Newton corrections that bring a tangential trial back onto g = 0.
+const MAX_PROJECTIONS: usize = 8;
+
+/// Nocedal & Wright's radius update (Algorithm 4.1): shrink after a poor
+/// step, grow after a good one that reached the boundary.
+fn update_radius(radius: &mut f64, ratio: f64, d_norm: f64) {
+    if ratio < 0.25 {
+        *radius = 0.25 * d_norm;
+    } else if ratio > 0.75 && d_norm >= 0.8 * *radius {
+        *radius *= 2.0;
+    }
+}
+
+/// The active rows of J and g, each divided by its row's gradient norm (and
+/// those norms).
+fn scaled_rows(
+    jac: &DMatrix<f64>,
+    g: &DVector<f64>,
+    active: &[usize],
+) -> (DMatrix<f64>, DVector<f64>, Vec<f64>) {
+    let mut ja = jac.select_rows(active);
+    let mut ga = g.select_rows(active);
+    let mut norms = Vec::with_capacity(active.len());
+    for a in 0..active.len() {
+        let s = ja.row(a).norm();
+        ja.row_mut(a).unscale_mut(s);
+        ga[a] /= s;
+        norms.push(s);
+    }
+    (ja, ga, norms)
+}
+
+/// Least-norm solves with J: Cholesky of J J^T when the rows are independent.
+fn projector_of(ja: &DMatrix<f64>) -> Option<Projector> {
+    if ja.nrows() <= ja.ncols() {
+        if let Some(c) = (ja * ja.transpose()).cholesky() {
+            return Some(Projector::Rows(c));
+        }
+    }
+    Gram::new(ja).map(Projector::Gram)
+}
+
+/// The Levenberg-Marquardt step on ||g + J d|| with ||d|| <= radius (the
+/// least-norm Gauss-Newton step when it fits), by the eigenvectors of J^T J
+/// and the secular equation, and its predicted decrease of ||g||^2.
+fn normal_step(gram: &Gram, ja: &DMatrix<f64>, ga: &DVector<f64>, radius: f64) -> (DVector<f64>, f64) {
+    let (eig, range) = (&gram.eig, &gram.range);
+    let jtg = ja.transpose() * ga;
+    let a: Vec<f64> = range
+        .iter()
+        .map(|&i| eig.eigenvectors.column(i).dot(&jtg))
+        .collect();
+    let s: Vec<f64> = range.iter().map(|&i| eig.eigenvalues[i]).collect();
+    let nu = secular_shift(&a, &s, radius);
+    let mut d = DVector::zeros(ja.ncols());
+    for (k, &i) in range.iter().enumerate() {
+        d -= eig.eigenvectors.column(i) * (a[k] / (s[k] + nu));
+    }
+    let pred = ga.norm_squared() - (ga + ja * &d).norm_squared();
+    (d, pred)
+}
+
+/// `min_x 1/2 x^T H x + c^T x  s.t. ||x|| <= r` for a symmetric H that may be
+/// indefinite (Moré-Sorensen, by the eigenvectors of H): the shift nu of
+/// (H + nu I) x = -c is at least -lambda_min(H); in the hard case a multiple
+/// of the lowest eigenvector takes x to the boundary.
+fn tangent_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64> {
+    let eig = h.clone().symmetric_eigen();
+    let k = c.len();
+    let a: Vec<f64> = (0..k).map(|i| eig.eigenvectors.column(i).dot(c)).collect();
+    let (low, smin) = eig
+        .eigenvalues
+        .iter()
+        .copied()
+        .enumerate()
+        .fold((0, f64::INFINITY), |b, (i, v)| if v < b.1 { (i, v) } else { b });
+    let scale = eig.eigenvalues.amax().max(1e-300);
+    let floor = 1e-12 * scale;
+    let shift = if smin > floor { 0.0 } else { floor - smin };
+    let s: Vec<f64> = eig.eigenvalues.iter().map(|v| v + shift).collect();
+    let nu = secular_shift(&a, &s, r);
+    let mut x = DVector::zeros(k);
+    for i in 0..k {
+        x -= eig.eigenvectors.column(i) * (a[i] / (s[i] + nu));
+    }
+    if shift > 0.0 {
+        // Negative curvature: the minimiser lies on the boundary.
+        let left = r * r - x.norm_squared();
+        if left > 0.0 {
+            let e = eig.eigenvectors.column(low);
+            let sign = if e.dot(&x) >= 0.0 { 1.0 } else { -1.0 };
+            // Solve ||x + tau e|| = r for tau of the sign that grows x.
+            let b = e.dot(&x);
+            let tau = -b + sign * (b * b + left).sqrt();
+            x += e * tau;
+        }
+    }
+    x
+}
+
+/// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
+fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
+    let rows = if ja.nrows() <= ja.ncols() {
+        (ja * ja.transpose()).cholesky()
+    } else {
+        None
+    };
+    let proj = match rows {
+        Some(chol) => ja.transpose() * chol.solve(&(ja * u)),
+        // Dependent rows (more features than joints): project with the
+        // pseudo-inverse instead.
+        None => match Gram::new(ja) {
+            Some(gram) => gram.pinv_mul(&(ja.transpose() * (ja * u))),
+            None => return false,
+        },
+    };
+    (u - proj).norm() <= 1e-9 * (1.0 + u.norm())
+}
+
+/// J^T J by its eigenvectors, split into the row space of J and its null
+/// space: directions whose squared singular value is below 1e-14 of the
+/// largest count as null (numerically dependent rows: more features than
+/// joints, or nearly parallel gradients).
+struct Gram {
+    eig: nalgebra::SymmetricEigen<f64, nalgebra::Dyn>,
+    range: Vec<usize>,
+    null: Vec<usize>,
+}
+
+impl Gram {
+    fn new(ja: &DMatrix<f64>) -> Option<Self> {
+        let eig = (ja.transpose() * ja).symmetric_eigen();
+        let top = eig.eigenvalues.amax();
+        if !(top > 0.0 && top.is_finite()) {
+            return None;
+        }
+        let (range, null) = (0..ja.ncols()).partition(|&i| eig.eigenvalues[i] > 1e-14 * top);
+        Some(Self { eig, range, null })
+    }
+
+    /// (J^T J)^+ x.
+    fn pinv_mul(&self, x: &DVector<f64>) -> DVector<f64> {
+        let mut out = DVector::zeros(x.len());
+        for &i in &self.range {
+            let v = self.eig.eigenvectors.column(i);
+            out += v * (v.dot(x) / self.eig.eigenvalues[i]);
+        }
+        out
+    }
+}
+
+/// Least-norm solves with J: by a Cholesky factor of J J^T when its rows
+/// are independent (the common, cheap case), else by [`Gram`].
+enum Projector {
+    Rows(nalgebra::Cholesky<f64, nalgebra::Dyn>),
+    Gram(Gram),
+}
+
+impl Projector {
+    /// The least-norm x with J x = r (least squares when r is out of reach).
+    fn least_norm(&self, ja: &DMatrix<f64>, r: &DVector<f64>) -> DVector<f64> {
+        match self {
+            Projector::Rows(c) => ja.transpose() * c.solve(r),
+            Projector::Gram(g) => g.pinv_mul(&(ja.transpose() * r)),
+        }
+    }
+}
+
+/// x(nu) = -sum_i e_i a_i / (s_i + nu) over an orthonormal basis e_i with
+/// s_i > 0: the smallest nu >= 0 with ||x(nu)|| <= r, by Newton's method on
+/// 1/||x(nu)|| - 1/r (concave and increasing in nu, so the iterates rise
+/// monotonically to the root).
+fn secular_shift(a: &[f64], s: &[f64], r: f64) -> f64 {
+    // nu does not change when a and r are scaled together; scaling keeps
+    // the squares finite for absurd targets.
+    let scale = a.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return 0.0;
+    }
+    let a: Vec<f64> = a.iter().map(|v| v / scale).collect();
+    let r = r / scale;
+    let norm2 = |nu: f64| {
+        a.iter()
+            .zip(s)
+            .map(|(a, s)| a * a / ((s + nu) * (s + nu)))
+            .sum::<f64>()
+    };
+    if norm2(0.0) <= r * r {
+        return 0.0;
+    }
+    let mut nu = 0.0;
+    for _ in 0..60 {
+        let x2 = norm2(nu);
+        let x = x2.sqrt();
+        if (x - r).abs() <= 1e-10 * r {
+            break;
+        }
+        let d3: f64 = a.iter().zip(s).map(|(a, s)| a * a / (s + nu).powi(3)).sum();
+        // phi = 1/x - 1/r, phi' = d3 / x^3, Newton step -phi / phi'.
+        let step = (1.0 / r - 1.0 / x) * x2 * x / d3;
+        if !(step.is_finite() && step > 0.0) {
+            break;
+        }
+        nu += step;
+    }
+    nu
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::correction::tests::*;
+    use crate::features::Feature;
+
+    /// The scene of benches/batch.rs: two proximity features off a 20-waypoint
+    /// line, 64 pushes u_H = J_v^T F of 20 N turning around the vertical at
+    /// waypoints 4 to 8. Under the merit-function SQP one of them ended
+    /// `max_iterations` at ||u|| 12.9 (issue 14).
+    fn batch_bench_problems() -> (FeatureSet, Trajectory, Deformation, Vec<(Vec<f64>, usize)>) {
+        let robot = crate::test_support::panda();
+        let q_a = crate::test_support::PANDA_HOME;
+        let mut q_b = q_a;
+        q_b[0] += 1.0;
+        q_b[1] += 0.3;
+        let xi = Trajectory::straight_line(&q_a, &q_b, 20).unwrap();
+        let mut features = Vec::new();
+        let mut objects = Vec::new();
+        for (k, (s, r, angle)) in [(0.3, 0.06, 0.0), (0.7, 0.08, 2.4_f64)].into_iter().enumerate() {
+            let q: Vec<f64> = q_a.iter().zip(&q_b).map(|(a, b)| a + s * (b - a)).collect();
+            let p = robot.ee_pose(&q).unwrap().translation.vector;
+            let name = format!("object{k}");
+            features.push(Feature::proximity(&name, &name, 0.15 + 0.02 * k as f64, false));
+            objects.push((name, [p.x + r * angle.cos(), p.y + r * angle.sin(), p.z - 0.03]));
+        }
+        let fs = FeatureSet::new(robot, features, objects).unwrap();
+        let pushes = (0..64)
+            .map(|k| {
+                let index = 4 + k % 5;
+                let angle = 2.0 * std::f64::consts::PI * k as f64 / 64.0;
+                let (fx, fy) = (20.0 * angle.cos(), 20.0 * angle.sin());
+                let jac = fs.robot().jacobian(xi.waypoint(index)).unwrap();
+                let u = (0..7).map(|j| jac[(0, j)] * fx + jac[(1, j)] * fy).collect();
+                (u, index)
+            })
+            .collect();
+        (fs, xi, Deformation::windowed(20, 0.05, 5).unwrap(), pushes)
+    }
+
+    #[test]
+    fn every_push_of_the_batch_bench_converges_no_longer_than_u_h() {
+        let (fs, xi, d, pushes) = batch_bench_problems();
+        let opts = CorrectionOptions::default();
+        for (k, (u_h, index)) in pushes.iter().enumerate() {
+            let target = fs.phi(&d.apply(&xi, u_h, *index).unwrap()).unwrap();
+            let norm_h = u_h.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let mut p = CorrectionProblem::new(&fs, &xi, &d, *index, &[0, 1]).unwrap();
+            for initial in [None, Some(&u_h[..])] {
+                let c = p.solve_from(&target, &opts, initial).unwrap();
+                assert!(c.converged(), "push {k} from {initial:?}: {c:?}");
+                assert!(c.residual <= 1e-10, "push {k}: {c:?}");
+                // A feasible start bounds the answer.
+                if initial.is_some() {
+                    assert!(c.norm() <= norm_h, "push {k}: {} > {norm_h}", c.norm());
+                }
+                // Independent check of the targets through the public deformation.
+                let got = fs.phi(&d.apply(&xi, &c.u, *index).unwrap()).unwrap();
+                for i in 0..2 {
+                    assert!((got[i] - target[i]).abs() < 1e-8, "push {k}");
+                }
+                kkt_check(&fs, &xi, &d, *index, &[0, 1], &c);
+            }
+        }
+    }
+
+    /// Efficiency on a straight line has a zero gradient at u = 0, which makes
+    /// subsets that include it hard. Whatever the solver reports must be true.
+    #[test]
+    fn statuses_are_honest_when_efficiency_is_in_the_subset() {
+        let (fs, xi) = scene();
+        for d in [
+            Deformation::windowed(20, 0.05, 5).unwrap(),
+            Deformation::whole(20, 0.02).unwrap(),
+        ] {
+            let u_h = [0.5, 1.0, 0.0, 1.0, -0.5, 0.5, 1.0];
+            let subset = [0usize, 1, 3];
+            let xi_h = d.apply(&xi, &u_h, 6).unwrap();
+            let all = fs.phi(&xi_h).unwrap();
+            let target: Vec<f64> = subset.iter().map(|&i| all[i]).collect();
+            let c =
+                optimal_correction(&fs, &xi, &target, &d, 6, &subset, &CorrectionOptions::default()).unwrap();
+            assert!(c.u.iter().all(|v| v.is_finite()) && c.residual.is_finite());
+            if c.converged() {
+                assert!(c.residual <= 1e-10);
+                kkt_check(&fs, &xi, &d, 6, &subset, &c);
+            } else {
+                assert!(c.residual > 1e-10 || c.iterations == 50, "{c:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn flat_feature_with_met_target_is_zero_and_unmet_is_degenerate() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let phi = fs.phi(&xi).unwrap();
+        // The paper's vase case: the feature is flat and already at its target.
+        let c = optimal_correction(&fs, &xi, &[phi[2]], &d, 6, &[2], &CorrectionOptions::default()).unwrap();
+        assert_eq!(c.status, Status::Converged);
+        assert_eq!(c.norm(), 0.0);
+        // Flat and asked to change: no correction can do it.
+        let c = optimal_correction(
+            &fs,
+            &xi,
+            &[phi[2] + 0.5],
+            &d,
+            6,
+            &[2],
+            &CorrectionOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(c.status, Status::Degenerate);
+        assert!(c.u.iter().all(|v| v.is_finite()));
+        assert!((c.residual - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn unreachable_target_is_flagged_with_a_least_squares_fit() {
+        let (fs, xi) = scene();
+        let d = Deformation::windowed(20, 0.05, 5).unwrap();
+        let phi = fs.phi(&xi).unwrap();
+        // Only five waypoints move and each contributes at most 1.
+        let target = [phi[0] + 10.0];
+        let c = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &CorrectionOptions::default()).unwrap();
+        assert!(
+            matches!(c.status, Status::Infeasible | Status::MaxIterations),
+            "{c:?}"
+        );
+        assert!(c.u.iter().all(|v| v.is_finite()));
+        // The fit did move toward the target: the residual shrank from 10.
+        assert!(c.residual < 10.0 && c.residual > 5.0, "{c:?}");
+    }
+}
