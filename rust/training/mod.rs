@@ -41,23 +41,21 @@
 //! states ([`Mlp::set_normalization`]): the highest training state gets 1, the
 //! lowest 0, so, like every feature of the crate, larger means "more of it".
 
-use crate::error::{check_finite, check_len, Error, Num, Result};
+mod network;
+mod pairs;
+mod validation;
+
+use network::{batch_loss_and_grad, Adam, Params, Scratch};
+use pairs::{build_pairs, Pair};
+use validation::{check_problem_size, standardisation, validate_options, validate_traces};
+
+use crate::error::{check_finite, check_len, Error, Result};
 use crate::features::raw_state_dim;
 use crate::interrupt;
 use crate::kinematics::Robot;
-use crate::limits::{
-    at_most, product_at_most, MAX_ARRAY_VALUES, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH,
-    MAX_NETWORK_WEIGHTS, MAX_TRAINING_BATCH, MAX_TRAINING_PAIRS,
-};
 use crate::mlp::Mlp;
 use crate::rng::SplitMix64;
-use nalgebra::{DMatrix, DVector};
-
-/// Slope of the hidden LeakyReLUs (as `torch.nn.LeakyReLU` and [`Mlp::random`]).
-const LEAKY_SLOPE: f64 = 0.01;
-const ADAM_BETA1: f64 = 0.9;
-const ADAM_BETA2: f64 = 0.999;
-const ADAM_EPS: f64 = 1e-8;
+use nalgebra::DMatrix;
 
 /// Hyperparameters of [`train_feature`]. The defaults follow FERL (Adam, lr
 /// 1e-3, weight decay 1e-3, batch 32, 100 epochs, equivalence pairs on) with
@@ -323,398 +321,6 @@ pub fn raw_states(robot: &Robot, qs: &[Vec<f64>], objects: &[[f64; 3]]) -> Resul
         .collect()
 }
 
-// ---------------------------------------------------------------- validation
-
-fn validate_options(opts: &TrainOptions) -> Result<()> {
-    let value = |arg: &'static str, problem: String| Err(Error::Value { arg, problem });
-    if let Some(w) = opts.hidden.iter().find(|w| **w == 0) {
-        return value(
-            "hidden",
-            format!("layer widths must be >= 1, got {w} in {:?}", opts.hidden),
-        );
-    }
-    if opts.epochs == 0 {
-        return value("epochs", "must be >= 1, got 0".into());
-    }
-    if opts.batch_size == 0 {
-        return value("batch_size", "must be >= 1, got 0".into());
-    }
-    at_most("hidden (number of layers)", opts.hidden.len(), MAX_HIDDEN_LAYERS)?;
-    if let Some(w) = opts.hidden.iter().find(|w| **w > MAX_HIDDEN_WIDTH) {
-        return value(
-            "hidden",
-            format!("layer widths must be at most {MAX_HIDDEN_WIDTH}, got {w}"),
-        );
-    }
-    at_most("epochs", opts.epochs, MAX_EPOCHS)?;
-    at_most("batch_size", opts.batch_size, MAX_TRAINING_BATCH)?;
-    if !(opts.learning_rate.is_finite() && opts.learning_rate > 0.0) {
-        return value(
-            "learning_rate",
-            format!("must be positive and finite, got {}", Num(opts.learning_rate)),
-        );
-    }
-    if !(opts.weight_decay.is_finite() && opts.weight_decay >= 0.0) {
-        return value(
-            "weight_decay",
-            format!("must be >= 0 and finite, got {}", Num(opts.weight_decay)),
-        );
-    }
-    Ok(())
-}
-
-/// The state dimension and, per trace, the range of its states in the
-/// flattened list.
-fn validate_traces(traces: &[Vec<Vec<f64>>]) -> Result<(usize, Vec<std::ops::Range<usize>>)> {
-    if traces.is_empty() {
-        return Err(Error::Value {
-            arg: "traces",
-            problem: "need at least one trace, got none".into(),
-        });
-    }
-    let dim = traces.iter().find_map(|t| t.first()).map(Vec::len).unwrap_or(0);
-    let mut offsets = Vec::with_capacity(traces.len());
-    let mut start = 0;
-    for (k, trace) in traces.iter().enumerate() {
-        if trace.is_empty() {
-            return Err(Error::Value {
-                arg: "traces",
-                problem: format!("trace {k} has no states"),
-            });
-        }
-        for (t, s) in trace.iter().enumerate() {
-            if s.len() != dim || dim == 0 {
-                return Err(Error::Shape {
-                    arg: "traces",
-                    expected: format!("every state of the same length >= 1 ({dim}, as the first)"),
-                    got: format!("{} values in state {t} of trace {k}", s.len()),
-                });
-            }
-            check_finite("traces", s)?;
-        }
-        offsets.push(start..start + trace.len());
-        start += trace.len();
-    }
-    if traces.iter().all(|t| t.len() < 2) {
-        return Err(Error::Value {
-            arg: "traces",
-            problem: "need at least one trace with 2 or more states".into(),
-        });
-    }
-    product_at_most("traces", &[start, dim], MAX_ARRAY_VALUES)?;
-    Ok((dim, offsets))
-}
-
-/// Fail unless the network [dim, hidden.., 1] and the training pairs of
-/// `offsets` stay within the documented bounds (checked before allocating).
-fn check_problem_size(
-    dim: usize,
-    hidden: &[usize],
-    offsets: &[std::ops::Range<usize>],
-    equal_ends: bool,
-) -> Result<()> {
-    let mut widths = vec![dim];
-    widths.extend_from_slice(hidden);
-    widths.push(1);
-    let mut weights = 0usize;
-    for pair in widths.windows(2) {
-        let layer = product_at_most("hidden", &[pair[0] + 1, pair[1]], MAX_NETWORK_WEIGHTS)?;
-        weights = weights.saturating_add(layer);
-    }
-    at_most("hidden (network weights)", weights, MAX_NETWORK_WEIGHTS)?;
-    // Every ordered pair of states within a trace, and the ends across traces.
-    let mut pairs = 0usize;
-    for r in offsets {
-        pairs = pairs.saturating_add(r.len().saturating_mul(r.len().saturating_sub(1)) / 2);
-    }
-    if equal_ends {
-        pairs = pairs.saturating_add(offsets.len().saturating_mul(offsets.len().saturating_sub(1)));
-    }
-    at_most("traces (training pairs)", pairs, MAX_TRAINING_PAIRS)
-}
-
-/// Per-coordinate mean and scale (standard deviation, 1 where it is
-/// negligible) of the states, and which coordinates are constant.
-fn standardisation(states: &[&[f64]], dim: usize) -> (Vec<f64>, Vec<f64>, Vec<bool>) {
-    let n = states.len() as f64;
-    let mut mean = vec![0.0; dim];
-    for s in states {
-        for (m, v) in mean.iter_mut().zip(s.iter()) {
-            *m += v / n;
-        }
-    }
-    let mut scale = vec![0.0; dim];
-    for s in states {
-        for ((q, v), m) in scale.iter_mut().zip(s.iter()).zip(&mean) {
-            *q += (v - m) * (v - m) / n;
-        }
-    }
-    let constant: Vec<bool> = scale
-        .iter()
-        .zip(&mean)
-        .map(|(var, m)| var.sqrt() <= 1e-9 * (1.0 + m.abs()))
-        .collect();
-    // One scale per physical group (EE position, EE rotation, each object):
-    // within a group, coordinates keep their relative sizes, so a direction
-    // that barely varies in the traces is not blown up into a strong input.
-    let mut groups = vec![0..3.min(dim), 3.min(dim)..12.min(dim)];
-    groups.extend((12..dim).step_by(3).map(|a| a..(a + 3).min(dim)));
-    for g in groups {
-        let var = g.clone().map(|k| scale[k]).sum::<f64>() / g.len().max(1) as f64;
-        let sd = var.sqrt();
-        let m = g.clone().map(|k| mean[k].abs()).fold(0.0, f64::max);
-        for k in g {
-            scale[k] = if sd > 1e-9 * (1.0 + m) { sd } else { 1.0 };
-        }
-    }
-    (mean, scale, constant)
-}
-
-// ---------------------------------------------------------------- pairs
-
-/// One comparison: logit `f(states[b]) - f(states[a])`, label `label`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Pair {
-    a: usize,
-    b: usize,
-    label: f64,
-}
-
-fn build_pairs(offsets: &[std::ops::Range<usize>], equal_ends: bool) -> Vec<Pair> {
-    let mut pairs = Vec::new();
-    for r in offsets {
-        for i in r.clone() {
-            for j in i + 1..r.end {
-                pairs.push(Pair {
-                    a: i,
-                    b: j,
-                    label: 0.0,
-                });
-            }
-        }
-    }
-    if equal_ends {
-        for (k, rk) in offsets.iter().enumerate() {
-            for rl in &offsets[k + 1..] {
-                pairs.push(Pair {
-                    a: rk.start,
-                    b: rl.start,
-                    label: 0.5,
-                });
-                pairs.push(Pair {
-                    a: rk.end - 1,
-                    b: rl.end - 1,
-                    label: 0.5,
-                });
-            }
-        }
-    }
-    pairs
-}
-
-/// `softplus(z) - y z` without overflow.
-fn bce_with_logits(z: f64, y: f64) -> f64 {
-    let softplus = if z > 0.0 {
-        z + (-z).exp().ln_1p()
-    } else {
-        z.exp().ln_1p()
-    };
-    softplus - y * z
-}
-
-fn sigmoid(z: f64) -> f64 {
-    if z >= 0.0 {
-        1.0 / (1.0 + (-z).exp())
-    } else {
-        let e = z.exp();
-        e / (1.0 + e)
-    }
-}
-
-// ---------------------------------------------------------------- network
-
-/// The trainable weights, `w[l]` being `out x in`.
-#[derive(Debug, Clone, PartialEq)]
-struct Params {
-    w: Vec<DMatrix<f64>>,
-    b: Vec<DVector<f64>>,
-}
-
-impl Params {
-    fn from_mlp(mlp: &Mlp) -> Self {
-        let (w, b) = mlp.layers().map(|(w, b)| (w.clone(), b.clone())).unzip();
-        Self { w, b }
-    }
-
-    fn zeros_like(&self) -> Self {
-        Self {
-            w: self
-                .w
-                .iter()
-                .map(|w| DMatrix::zeros(w.nrows(), w.ncols()))
-                .collect(),
-            b: self.b.iter().map(|b| DVector::zeros(b.len())).collect(),
-        }
-    }
-
-    /// The network on raw inputs: trained on `(x - mean) / scale`, so the
-    /// first layer becomes `W diag(1/scale)`, `b - W (mean / scale)`.
-    fn into_mlp(self, mean: &[f64], scale: &[f64]) -> Result<Mlp> {
-        let mut layers: Vec<(DMatrix<f64>, DVector<f64>)> = self.w.into_iter().zip(self.b).collect();
-        let (w0, b0) = &mut layers[0];
-        for c in 0..w0.ncols() {
-            for r in 0..w0.nrows() {
-                w0[(r, c)] /= scale[c];
-                b0[r] -= w0[(r, c)] * mean[c];
-            }
-        }
-        Mlp::new(layers, LEAKY_SLOPE)
-    }
-}
-
-/// Buffers of one batch: the batch's distinct states and each layer's
-/// pre-activations and inputs, one column per state.
-struct Scratch {
-    /// For each training state, its column in the batch (usize::MAX if absent).
-    column_of: Vec<usize>,
-    /// Training-state index of each batch column.
-    states: Vec<usize>,
-    /// `inputs[l]` is the input of layer `l` (`inputs[0]` the states).
-    inputs: Vec<DMatrix<f64>>,
-    pre: Vec<DMatrix<f64>>,
-}
-
-impl Scratch {
-    fn new(n_states: usize) -> Self {
-        Self {
-            column_of: vec![usize::MAX; n_states],
-            states: Vec::new(),
-            inputs: Vec::new(),
-            pre: Vec::new(),
-        }
-    }
-}
-
-/// Mean pair loss of `pairs` (`x`: standardised states, one per column) and
-/// its gradient with respect to every weight and bias, into `grad`
-/// (overwritten). Each distinct state of the batch is propagated once: the
-/// weight gradient is linear in `dL/df(s)`, which sums `+-(sigmoid(z) - y)`
-/// over the pairs the state is in.
-fn batch_loss_and_grad(
-    params: &Params,
-    x: &DMatrix<f64>,
-    pairs: &[Pair],
-    grad: &mut Params,
-    sc: &mut Scratch,
-) -> f64 {
-    sc.states.clear();
-    for p in pairs {
-        for s in [p.a, p.b] {
-            if sc.column_of[s] == usize::MAX {
-                sc.column_of[s] = sc.states.len();
-                sc.states.push(s);
-            }
-        }
-    }
-    let n = sc.states.len();
-    let n_layers = params.w.len();
-    sc.inputs.clear();
-    sc.pre.clear();
-    sc.inputs
-        .push(DMatrix::from_fn(x.nrows(), n, |r, c| x[(r, sc.states[c])]));
-    for l in 0..n_layers {
-        let (w, b) = (&params.w[l], &params.b[l]);
-        let mut z = DMatrix::from_fn(w.nrows(), n, |r, _| b[r]);
-        z.gemm(1.0, w, &sc.inputs[l], 1.0);
-        if l + 1 < n_layers {
-            sc.inputs
-                .push(z.map(|v| if v > 0.0 { v } else { LEAKY_SLOPE * v }));
-        }
-        sc.pre.push(z);
-    }
-
-    // dL/df per batch column.
-    let out = &sc.pre[n_layers - 1];
-    let mut delta = DMatrix::zeros(1, n);
-    let mut loss = 0.0;
-    let inv = 1.0 / pairs.len() as f64;
-    for p in pairs {
-        let (ca, cb) = (sc.column_of[p.a], sc.column_of[p.b]);
-        let z = out[(0, cb)] - out[(0, ca)];
-        loss += bce_with_logits(z, p.label);
-        let dz = (sigmoid(z) - p.label) * inv;
-        delta[(0, cb)] += dz;
-        delta[(0, ca)] -= dz;
-    }
-    for &s in &sc.states {
-        sc.column_of[s] = usize::MAX;
-    }
-
-    // delta is dL/d(pre-activation of layer l), one column per state.
-    for l in (0..n_layers).rev() {
-        grad.w[l].gemm(1.0, &delta, &sc.inputs[l].transpose(), 0.0);
-        for (r, g) in grad.b[l].iter_mut().enumerate() {
-            *g = delta.row(r).sum();
-        }
-        if l > 0 {
-            let mut below = params.w[l].transpose() * &delta;
-            for (d, z) in below.iter_mut().zip(sc.pre[l - 1].iter()) {
-                if *z <= 0.0 {
-                    *d *= LEAKY_SLOPE;
-                }
-            }
-            delta = below;
-        }
-    }
-    loss * inv
-}
-
-/// Adam moments and step count.
-struct Adam {
-    m: Params,
-    v: Params,
-    t: i32,
-}
-
-impl Adam {
-    fn new(params: &Params) -> Self {
-        Self {
-            m: params.zeros_like(),
-            v: params.zeros_like(),
-            t: 0,
-        }
-    }
-
-    /// One step with coupled L2: g <- g + weight_decay * parameter.
-    fn step(&mut self, params: &mut Params, grad: &Params, lr: f64, weight_decay: f64) {
-        self.t = self.t.saturating_add(1);
-        let c1 = 1.0 - ADAM_BETA1.powi(self.t);
-        let c2 = 1.0 - ADAM_BETA2.powi(self.t);
-        let update = |p: &mut [f64], g: &[f64], m: &mut [f64], v: &mut [f64]| {
-            for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                let g = g + weight_decay * *p;
-                *m = ADAM_BETA1 * *m + (1.0 - ADAM_BETA1) * g;
-                *v = ADAM_BETA2 * *v + (1.0 - ADAM_BETA2) * g * g;
-                *p -= lr * (*m / c1) / ((*v / c2).sqrt() + ADAM_EPS);
-            }
-        };
-        for l in 0..params.w.len() {
-            update(
-                params.w[l].as_mut_slice(),
-                grad.w[l].as_slice(),
-                self.m.w[l].as_mut_slice(),
-                self.v.w[l].as_mut_slice(),
-            );
-            update(
-                params.b[l].as_mut_slice(),
-                grad.b[l].as_slice(),
-                self.m.b[l].as_mut_slice(),
-                self.v.b[l].as_mut_slice(),
-            );
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -725,7 +331,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     /// Spearman's rho: Pearson correlation of the ranks (ties get their mean rank).
-    fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    pub(super) fn spearman(a: &[f64], b: &[f64]) -> f64 {
         fn ranks(v: &[f64]) -> Vec<f64> {
             let mut idx: Vec<usize> = (0..v.len()).collect();
             idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
@@ -775,13 +381,13 @@ mod tests {
     /// coordinates; g(s) = ||p - CENTRE||. Each trace walks from a point at
     /// distance ~1 toward the centre with a little sideways noise, keeping
     /// only steps that lower g: high to low, as `train_feature` expects.
-    const CENTRE: [f64; 3] = [0.3, -0.2, 0.5];
+    pub(super) const CENTRE: [f64; 3] = [0.3, -0.2, 0.5];
 
-    fn g(s: &[f64]) -> f64 {
+    pub(super) fn g(s: &[f64]) -> f64 {
         (0..3).map(|k| (s[k] - CENTRE[k]).powi(2)).sum::<f64>().sqrt()
     }
 
-    fn unit(rng: &mut StdRng) -> [f64; 3] {
+    pub(super) fn unit(rng: &mut StdRng) -> [f64; 3] {
         loop {
             let v = [
                 rng.random_range(-1.0..1.0),
@@ -795,13 +401,13 @@ mod tests {
         }
     }
 
-    fn planted_state(rng: &mut StdRng, p: [f64; 3], noise_dims: usize) -> Vec<f64> {
+    pub(super) fn planted_state(rng: &mut StdRng, p: [f64; 3], noise_dims: usize) -> Vec<f64> {
         let mut s = p.to_vec();
         s.extend((0..noise_dims).map(|_| rng.random_range(-1.0..1.0)));
         s
     }
 
-    fn planted_traces(n: usize, len: usize, noise_dims: usize, seed: u64) -> Vec<Vec<Vec<f64>>> {
+    pub(super) fn planted_traces(n: usize, len: usize, noise_dims: usize, seed: u64) -> Vec<Vec<Vec<f64>>> {
         let mut rng = StdRng::seed_from_u64(seed);
         (0..n)
             .map(|k| {
@@ -838,7 +444,7 @@ mod tests {
             .collect()
     }
 
-    fn small_opts(seed: u64) -> TrainOptions {
+    pub(super) fn small_opts(seed: u64) -> TrainOptions {
         TrainOptions {
             hidden: vec![32, 32],
             seed,
@@ -853,129 +459,6 @@ mod tests {
         assert_eq!((o.epochs, o.batch_size, o.seed), (100, 32, 0));
         assert_eq!((o.learning_rate, o.weight_decay), (1e-3, 1e-3));
         assert!(o.equal_ends);
-    }
-
-    #[test]
-    fn pairs_follow_the_sign_convention() {
-        // Traces of 3 and 2 states: states 0, 1, 2 and 3, 4.
-        let pairs = build_pairs(&[0..3, 3..5], true);
-        let ordered: Vec<(usize, usize)> = pairs
-            .iter()
-            .filter(|p| p.label == 0.0)
-            .map(|p| (p.a, p.b))
-            .collect();
-        assert_eq!(ordered, vec![(0, 1), (0, 2), (1, 2), (3, 4)]);
-        let equal: Vec<(usize, usize)> = pairs
-            .iter()
-            .filter(|p| p.label == 0.5)
-            .map(|p| (p.a, p.b))
-            .collect();
-        assert_eq!(equal, vec![(0, 3), (2, 4)]);
-        assert_eq!(build_pairs(&[0..3, 3..5], false).len(), 4);
-        // Loss of an ordering pair is small when f(a) >> f(b) (f decreasing).
-        assert!(bce_with_logits(-20.0, 0.0) < 1e-8);
-        assert!(bce_with_logits(20.0, 0.0) > 19.9);
-        assert!((bce_with_logits(0.0, 0.5) - std::f64::consts::LN_2).abs() < 1e-15);
-        assert!((bce_with_logits(-800.0, 0.5) - 400.0).abs() < 1e-9);
-        assert!(sigmoid(-800.0) == 0.0 && sigmoid(800.0) == 1.0);
-    }
-
-    /// Random (non-zero-bias) parameters, so the kinks sit at random places.
-    fn random_params(sizes: &[usize], seed: u64) -> Params {
-        let mut rng = StdRng::seed_from_u64(seed);
-        let mut p = Params::from_mlp(&Mlp::random(sizes, seed));
-        for b in &mut p.b {
-            b.iter_mut().for_each(|v| *v = rng.random_range(-0.5..0.5));
-        }
-        p
-    }
-
-    #[test]
-    fn pair_loss_gradient_matches_finite_differences() {
-        let mut rng = StdRng::seed_from_u64(5);
-        let sizes = [4, 6, 5, 1];
-        let params = random_params(&sizes, 3);
-        let x = DMatrix::from_fn(4, 7, |_, _| rng.random_range(-1.5..1.5));
-        // Repeated states and both labels, as in a real batch.
-        let pairs = [
-            Pair {
-                a: 0,
-                b: 1,
-                label: 0.0,
-            },
-            Pair {
-                a: 0,
-                b: 2,
-                label: 0.0,
-            },
-            Pair {
-                a: 3,
-                b: 1,
-                label: 0.0,
-            },
-            Pair {
-                a: 4,
-                b: 5,
-                label: 0.5,
-            },
-            Pair {
-                a: 6,
-                b: 0,
-                label: 0.5,
-            },
-            Pair {
-                a: 2,
-                b: 6,
-                label: 0.0,
-            },
-        ];
-        let mut grad = params.zeros_like();
-        let mut sc = Scratch::new(7);
-        let loss = batch_loss_and_grad(&params, &x, &pairs, &mut grad, &mut sc);
-
-        // The loss by hand, through Mlp::raw.
-        let mlp = params.clone().into_mlp(&[0.0; 4], &[1.0; 4]).unwrap();
-        let f = |c: usize| mlp.raw(x.column(c).as_slice());
-        let by_hand: f64 = pairs
-            .iter()
-            .map(|p| bce_with_logits(f(p.b) - f(p.a), p.label))
-            .sum::<f64>()
-            / pairs.len() as f64;
-        assert!((loss - by_hand).abs() < 1e-13, "{loss} vs {by_hand}");
-
-        let mut scratch_grad = params.zeros_like();
-        let mut loss_at = |p: &Params| batch_loss_and_grad(p, &x, &pairs, &mut scratch_grad, &mut sc);
-        let h = 1e-6;
-        let mut checked = 0;
-        for l in 0..sizes.len() - 1 {
-            let (rows, cols) = params.w[l].shape();
-            for (r, c) in [(0, 0), (rows - 1, cols - 1), (rows / 2, cols / 2)] {
-                let (mut pp, mut pm) = (params.clone(), params.clone());
-                pp.w[l][(r, c)] += h;
-                pm.w[l][(r, c)] -= h;
-                let fd = (loss_at(&pp) - loss_at(&pm)) / (2.0 * h);
-                let an = grad.w[l][(r, c)];
-                assert!(
-                    (fd - an).abs() < 1e-7 * (1.0 + an.abs()),
-                    "W{l}[{r},{c}]: {an} vs {fd}"
-                );
-                checked += 1;
-            }
-            for r in [0, rows - 1] {
-                let (mut pp, mut pm) = (params.clone(), params.clone());
-                pp.b[l][r] += h;
-                pm.b[l][r] -= h;
-                let fd = (loss_at(&pp) - loss_at(&pm)) / (2.0 * h);
-                let an = grad.b[l][r];
-                assert!(
-                    (fd - an).abs() < 1e-7 * (1.0 + an.abs()),
-                    "b{l}[{r}]: {an} vs {fd}"
-                );
-                checked += 1;
-            }
-        }
-        assert_eq!(checked, 15);
-        assert!(grad.w.iter().all(|w| w.iter().any(|v| *v != 0.0)));
     }
 
     #[test]
@@ -1002,25 +485,6 @@ mod tests {
             report.losses[0], report.losses[99]
         );
         assert!(rho >= 0.9, "Spearman {rho}");
-    }
-
-    #[test]
-    fn inputs_constant_in_training_are_not_read() {
-        // Two distractor coordinates, the last held at 0.7 in every state (an
-        // object that never moved): moving it afterwards must not change the
-        // learned value, while the distance coordinates still do.
-        let mut traces = planted_traces(6, 8, 2, 3);
-        for s in traces.iter_mut().flatten() {
-            s[4] = 0.7;
-        }
-        let (mlp, _) = train_feature(&traces, &small_opts(1), None).unwrap();
-        let s = traces[0][3].clone();
-        let mut moved = s.clone();
-        moved[4] = -2.0;
-        assert_eq!(mlp.raw(&s), mlp.raw(&moved));
-        let mut shifted = s.clone();
-        shifted[0] += 0.3;
-        assert_ne!(mlp.raw(&s), mlp.raw(&shifted));
     }
 
     #[test]
@@ -1082,19 +546,7 @@ mod tests {
         let lo = values.iter().cloned().fold(f64::INFINITY, f64::min);
         let hi = values.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         assert!(lo.abs() < 1e-12 && (hi - 1.0).abs() < 1e-12, "{lo} {hi}");
-        assert_eq!(mlp.leaky_slope, LEAKY_SLOPE);
-    }
-
-    #[test]
-    fn standardisation_folds_into_the_first_layer() {
-        let params = random_params(&[3, 4, 1], 8);
-        let mean = [0.5, -2.0, 10.0];
-        let scale = [2.0, 0.1, 1.0];
-        let mlp = params.clone().into_mlp(&mean, &scale).unwrap();
-        let plain = params.into_mlp(&[0.0; 3], &[1.0; 3]).unwrap();
-        let x = [1.3, -1.7, 9.0];
-        let xs: Vec<f64> = (0..3).map(|k| (x[k] - mean[k]) / scale[k]).collect();
-        assert!((mlp.raw(&x) - plain.raw(&xs)).abs() < 1e-12);
+        assert_eq!(mlp.leaky_slope, network::LEAKY_SLOPE);
     }
 
     #[test]
@@ -1166,61 +618,6 @@ mod tests {
         .unwrap();
         assert_eq!((calls, report.epochs, report.losses.len()), (4, 4, 4));
         assert!(mlp.out_hi > mlp.out_lo);
-    }
-
-    #[test]
-    fn errors_name_the_problem() {
-        let ok = planted_traces(2, 3, 0, 1);
-        let opts = TrainOptions::default();
-        let err = |t: &[Vec<Vec<f64>>], o: &TrainOptions| train_feature(t, o, None).unwrap_err();
-        assert!(matches!(err(&[], &opts), Error::Value { arg: "traces", .. }));
-        assert!(matches!(
-            err(&[vec![vec![1.0]], vec![vec![2.0]]], &opts),
-            Error::Value { arg: "traces", .. }
-        ));
-        let mut empty = ok.clone();
-        empty.push(vec![]);
-        assert!(matches!(err(&empty, &opts), Error::Value { arg: "traces", .. }));
-        let mut ragged = ok.clone();
-        ragged[1][2].push(0.0);
-        assert!(matches!(err(&ragged, &opts), Error::Shape { arg: "traces", .. }));
-        assert!(matches!(
-            err(&[vec![vec![], vec![]]], &opts),
-            Error::Shape { arg: "traces", .. }
-        ));
-        let mut nan = ok.clone();
-        nan[0][1][0] = f64::NAN;
-        assert!(matches!(err(&nan, &opts), Error::NonFinite { arg: "traces" }));
-        let bad = |f: fn(&mut TrainOptions)| {
-            let mut o = TrainOptions::default();
-            f(&mut o);
-            match err(&ok, &o) {
-                Error::Value { arg, .. } => arg,
-                e => panic!("unexpected {e:?}"),
-            }
-        };
-        assert_eq!(bad(|o| o.hidden = vec![8, 0]), "hidden");
-        assert_eq!(bad(|o| o.epochs = 0), "epochs");
-        assert_eq!(bad(|o| o.batch_size = 0), "batch_size");
-        assert_eq!(bad(|o| o.learning_rate = 0.0), "learning_rate");
-        assert_eq!(bad(|o| o.learning_rate = f64::NAN), "learning_rate");
-        assert_eq!(bad(|o| o.weight_decay = -1e-3), "weight_decay");
-        assert_eq!(bad(|o| o.weight_decay = f64::INFINITY), "weight_decay");
-        // A trace that does not change the state leaves nothing to learn.
-        let still = vec![vec![vec![0.5, 0.5]; 3]];
-        assert!(matches!(err(&still, &opts), Error::Value { arg: "traces", .. }));
-        // Single-state traces are fine next to a longer one; an empty hidden
-        // list is a linear feature.
-        let mut mixed = ok.clone();
-        mixed.push(vec![ok[0][0].clone()]);
-        let linear = TrainOptions {
-            hidden: vec![],
-            epochs: 2,
-            ..TrainOptions::default()
-        };
-        let (mlp, report) = train_feature(&mixed, &linear, None).unwrap();
-        assert_eq!(mlp.layers().count(), 1);
-        assert_eq!(report.pairs, 3 + 3 + 2 * 3);
     }
 
     #[test]
