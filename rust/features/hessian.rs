@@ -1,0 +1,230 @@
+//! Analytic Hessians of the features with respect to the joint
+//! configuration (all kinds but learned ones, for revolute arms), used by the
+//! planner's model and by u*'s SQP.
+
+use super::*;
+use crate::kinematics::JointKind;
+use nalgebra::{DMatrix, Matrix3, Matrix6xX, Vector3};
+
+impl FeatureSet {
+    /// True when every feature of `subset` has an analytic Hessian here
+    /// (all but learned ones) and the arm is all revolute joints.
+    pub fn has_hessian(&self, subset: &[usize]) -> bool {
+        self.robot.joint_kinds().iter().all(|k| *k == JointKind::Revolute)
+            && subset.iter().all(|&i| self.features[i].mlp().is_none())
+    }
+
+    /// Add sum_k weights[k] * Hess_q phi_k(q) over the per-waypoint features of
+    /// `subset` to `hess` (dof x dof). Uses the second derivatives of forward
+    /// kinematics from the geometric Jacobian: for revolute joints i <= j,
+    /// d J_i / d q_j = w_i x J_j (linear part) and d a / d q_i d q_j =
+    /// w_i x (w_j x a) for a vector a fixed in the end effector. Call only
+    /// when `has_hessian(subset)`.
+    pub fn add_waypoint_hessian(
+        &self,
+        q: &[f64],
+        subset: &[usize],
+        weights: &[f64],
+        ws: &mut Workspace,
+        hess: &mut DMatrix<f64>,
+    ) {
+        if subset.iter().all(|&i| self.features[i].is_segment()) {
+            return;
+        }
+        self.robot.forward(q, &mut ws.frames);
+        ws.frames.jacobian_into(&self.robot, &mut ws.jac);
+        self.add_hessian_at_workspace(subset, weights, ws, hess);
+    }
+
+    /// `add_waypoint_hessian` at the configuration the last `add_waypoint`
+    /// with a gradient evaluated (its frames and Jacobian are still in `ws`),
+    /// so a solver that needs both pays for forward kinematics once.
+    pub fn add_hessian_at_workspace(
+        &self,
+        subset: &[usize],
+        weights: &[f64],
+        ws: &Workspace,
+        hess: &mut DMatrix<f64>,
+    ) {
+        let ee = *ws.frames.ee();
+        let p = ee.translation.vector;
+        let rot = *ee.rotation.to_rotation_matrix().matrix();
+        for (k, &f) in subset.iter().enumerate() {
+            if weights[k] != 0.0 && !self.features[f].is_segment() {
+                let kind = &self.features[f].kind;
+                self.point_hessian(kind, &self.object_of[f], &p, &rot, &ws.jac, weights[k], hess);
+            }
+        }
+    }
+
+    /// lam * Hess_q of one per-waypoint analytic feature, added to `hess`.
+    #[allow(clippy::too_many_arguments)]
+    fn point_hessian(
+        &self,
+        kind: &FeatureKind,
+        objs: &[usize],
+        p: &Vector3<f64>,
+        rot: &Matrix3<f64>,
+        jac: &Matrix6xX<f64>,
+        lam: f64,
+        hess: &mut DMatrix<f64>,
+    ) {
+        let dof = jac.ncols();
+        // d^2 p / d q_i d q_j (i <= j), the only FK second derivative needed.
+        let p2 = |i: usize, j: usize| angular(jac, i.min(j)).cross(&linear(jac, i.max(j)));
+        // lam (Jv^T A Jv + gp . d2p): the Hessian of a function of p with
+        // gradient gp and Hessian A in p.
+        let mut add_position_hessian = |gp: Vector3<f64>, a: Matrix3<f64>| {
+            for i in 0..dof {
+                let ai = a * linear(jac, i);
+                for j in i..dof {
+                    let h = lam * (ai.dot(&linear(jac, j)) + gp.dot(&p2(i, j)));
+                    hess[(i, j)] += h;
+                    if i != j {
+                        hess[(j, i)] += h;
+                    }
+                }
+            }
+        };
+        match kind {
+            FeatureKind::Proximity { sigma, planar, .. } => {
+                let mut d = p - self.objects[objs[0]];
+                let mut projector = Matrix3::identity();
+                if *planar {
+                    d.z = 0.0;
+                    projector[(2, 2)] = 0.0;
+                }
+                add_position_hessian(
+                    gaussian_gradient(&d, *sigma),
+                    gaussian_hessian(&d, &projector, *sigma),
+                );
+            }
+            FeatureKind::Between { sigma, .. } => {
+                let (d, projector) = to_segment(p, &self.objects[objs[0]], &self.objects[objs[1]]);
+                add_position_hessian(
+                    gaussian_gradient(&d, *sigma),
+                    gaussian_hessian(&d, &projector, *sigma),
+                );
+            }
+            FeatureKind::Height { table_z, range } => {
+                let v = 1.0 / (1.0 + (-4.0 * ((p.z - table_z) / range - 0.5)).exp());
+                let d1 = 4.0 * v * (1.0 - v) / range;
+                let d2 = d1 * 4.0 * (1.0 - 2.0 * v) / range;
+                let mut a = Matrix3::zeros();
+                a[(2, 2)] = d2;
+                add_position_hessian(Vector3::new(0.0, 0.0, d1), a);
+            }
+            FeatureKind::Upright { axis } => {
+                let a = rot * axis.normalize();
+                for i in 0..dof {
+                    for j in i..dof {
+                        let h = -0.5 * lam * angular(jac, i).cross(&angular(jac, j).cross(&a)).z;
+                        hess[(i, j)] += h;
+                        if i != j {
+                            hess[(j, i)] += h;
+                        }
+                    }
+                }
+            }
+            FeatureKind::Shifted { inner, delta } => {
+                self.point_hessian(&inner.kind, objs, &(p + delta), rot, jac, lam, hess)
+            }
+            FeatureKind::Efficiency { .. } => {}
+            FeatureKind::Learned(_) => unreachable!("has_hessian excludes learned features"),
+        }
+    }
+
+    /// Add sum_k weights[k] * Hess phi_k over the pair (qa, qb) of the segment
+    /// features, as the dof x dof block Hess_Delta (Delta = qb - qa): the full
+    /// Hessian is [H, -H; -H, H].
+    pub fn add_segment_hessian(
+        &self,
+        qa: &[f64],
+        qb: &[f64],
+        subset: &[usize],
+        weights: &[f64],
+        block: &mut DMatrix<f64>,
+    ) {
+        let dof = self.robot.dof();
+        for (k, &f) in subset.iter().enumerate() {
+            if let FeatureKind::Efficiency { scale } = self.features[f].kind {
+                let sq: f64 = qa.iter().zip(qb).map(|(a, b)| (b - a) * (b - a)).sum();
+                let e = (-sq / scale).exp();
+                for i in 0..dof {
+                    for j in 0..dof {
+                        let (di, dj) = (qb[i] - qa[i], qb[j] - qa[j]);
+                        let eye = if i == j { 1.0 } else { 0.0 };
+                        block[(i, j)] += weights[k] * (2.0 * e / scale) * (eye - 2.0 * di * dj / scale);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::tests::*;
+    use crate::test_support::panda;
+
+    #[test]
+    fn analytic_hessians_match_finite_differences_of_the_gradient() {
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let subset: Vec<usize> = (0..fs.len())
+            .filter(|&i| fs.has_hessian(&[i]) && !fs.features()[i].is_segment())
+            .collect();
+        assert_eq!(subset, vec![0, 1, 2, 3, 6, 7]);
+        assert!(!fs.has_hessian(&[5]) && !fs.has_hessian(&[8]));
+        let m = subset.len();
+        let dof = robot.dof();
+        let mut ws = fs.new_workspace();
+        let mut seed = 5;
+        for _ in 0..20 {
+            let q = random_q(&robot, &mut seed);
+            for k in 0..m {
+                let mut weights = vec![0.0; m];
+                weights[k] = 1.0;
+                let mut h = DMatrix::zeros(dof, dof);
+                fs.add_waypoint_hessian(&q, &subset, &weights, &mut ws, &mut h);
+                let eps = 1e-6;
+                for j in 0..dof {
+                    let (mut qp, mut qm) = (q.clone(), q.clone());
+                    qp[j] += eps;
+                    qm[j] -= eps;
+                    let (mut gp, mut gm) = (vec![0.0; m * dof], vec![0.0; m * dof]);
+                    let mut phi = vec![0.0; m];
+                    fs.add_waypoint(&qp, &subset, &mut ws, &mut phi, Some(&mut gp));
+                    fs.add_waypoint(&qm, &subset, &mut ws, &mut phi, Some(&mut gm));
+                    for i in 0..dof {
+                        let fd = (gp[k * dof + i] - gm[k * dof + i]) / (2.0 * eps);
+                        assert!(
+                            (fd - h[(i, j)]).abs() < 1e-5 * (1.0 + fd.abs()),
+                            "feature {} H[{i},{j}] analytic {} fd {fd}",
+                            fs.features()[subset[k]].name,
+                            h[(i, j)]
+                        );
+                    }
+                }
+            }
+        }
+        // Efficiency: the segment block against differences of its gradient.
+        let (qa, qb) = (random_q(&robot, &mut seed), random_q(&robot, &mut seed));
+        let mut block = DMatrix::zeros(dof, dof);
+        fs.add_segment_hessian(&qa, &qb, &[4], &[1.0], &mut block);
+        for j in 0..dof {
+            let (mut bp, mut bm) = (qb.clone(), qb.clone());
+            bp[j] += 1e-6;
+            bm[j] -= 1e-6;
+            let (mut ga, mut gbp, mut gbm) = (vec![0.0; dof], vec![0.0; dof], vec![0.0; dof]);
+            let mut phi = [0.0];
+            fs.add_segment(&qa, &bp, &[4], &mut phi, Some((&mut ga, &mut gbp)));
+            fs.add_segment(&qa, &bm, &[4], &mut phi, Some((&mut ga, &mut gbm)));
+            for i in 0..dof {
+                let fd = (gbp[i] - gbm[i]) / 2e-6;
+                assert!((fd - block[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()));
+            }
+        }
+    }
+}
