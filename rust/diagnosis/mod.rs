@@ -20,253 +20,26 @@
 //! The shift is computed by inverse kinematics per waypoint; see
 //! [`shift_trajectory`] for the seeding rule and for what happens when a
 //! shifted pose is out of reach.
+//!
+//! Stage 6 of the pipeline: [`shift`] builds the shifted trajectories, this
+//! file computes beta_Delta per feature, [`realign`] moves the diagnosed
+//! features (training a missing one is [`crate::training`]).
+
+mod realign;
+mod shift;
+
+pub use realign::realign;
+use shift::{check_delta, shift};
+pub use shift::{shift_trajectory, Shifted};
 
 use crate::confidence::{confidence, ConfidenceKind, ConfidenceOptions};
 use crate::correction::{optimal_correction, Correction, CorrectionOptions, Status};
 use crate::deformation::Deformation;
-use crate::error::{check_finite, Error, Num, Result};
-use crate::features::{Feature, FeatureSet};
-use crate::kinematics::{Goal, IkOptions, IkWorkspace, Robot};
+use crate::error::{Error, Num, Result};
+use crate::features::FeatureSet;
+use crate::kinematics::IkOptions;
 use crate::trajectory::Trajectory;
-use nalgebra::{Isometry3, Vector3, Vector6};
-
-/// A trajectory moved by `Delta` in the end-effector's position.
-#[derive(Debug, Clone)]
-pub struct Shifted {
-    /// The shifted trajectory. Waypoints listed in `unreachable` hold the
-    /// best iterate found, which does NOT reach its target pose.
-    pub xi: Trajectory,
-    /// Waypoints whose shifted pose inverse kinematics could not reach
-    /// (ascending). Empty when every waypoint was reached to the IK tolerances.
-    pub unreachable: Vec<usize>,
-    /// Largest distance, over all waypoints, between the end effector of the
-    /// shifted waypoint and its target (original position + Delta), in metres,
-    /// measured by forward kinematics.
-    pub max_position_error: f64,
-    /// Largest rotation angle, over all waypoints, between the end-effector
-    /// orientation of the shifted waypoint and the original one, in radians.
-    pub max_orientation_error: f64,
-    /// (position, orientation) error of each waypoint, as above.
-    errors: Vec<(f64, f64)>,
-}
-
-impl Shifted {
-    /// True when every waypoint reached its shifted pose.
-    pub fn reachable(&self) -> bool {
-        self.unreachable.is_empty()
-    }
-}
-
-/// Largest accepted |Delta|, in metres (positions elsewhere in the crate are
-/// limited to 1 km as well).
-const MAX_DELTA: f64 = 1e3;
-
-fn check_delta(delta: &Vector3<f64>) -> Result<()> {
-    check_finite("delta", delta.as_slice())?;
-    if delta.norm() > MAX_DELTA {
-        return Err(Error::Value {
-            arg: "delta",
-            problem: format!("|delta| = {:e} m is beyond 1 km", delta.norm()),
-        });
-    }
-    Ok(())
-}
-
-fn check_dof(robot: &Robot, xi: &Trajectory, arg: &'static str) -> Result<()> {
-    if xi.dof() != robot.dof() {
-        return Err(Error::Shape {
-            arg,
-            expected: format!("{} columns (one per joint)", robot.dof()),
-            got: format!("{}", xi.dof()),
-        });
-    }
-    Ok(())
-}
-
-/// `xi + Delta`: every waypoint moved so that its end-effector position moves
-/// by `delta` while its orientation stays, by inverse kinematics (position and
-/// orientation, within the joint limits, to the tolerances of `opts`).
-///
-/// Seeding, for continuity: waypoint 0 is seeded with itself. Every later
-/// waypoint has two candidate seeds, the waypoint itself and the previous
-/// *shifted* waypoint advanced by the original joint step
-/// (`s_{t-1} + q_t - q_{t-1}`); IK starts from the one whose end-effector pose
-/// is closer to the target (position error squared plus
-/// `(orientation_weight * angle)^2`, the cost IK minimises), and from the
-/// other if that fails. For a shift larger than a waypoint step this follows
-/// the previous shifted waypoint, so consecutive shifted waypoints stay on the
-/// same inverse-kinematics branch (the arm is redundant: IK from the
-/// unshifted waypoint could land anywhere on its self-motion manifold).
-///
-/// A waypoint that IK cannot reach from either seed is listed in
-/// [`Shifted::unreachable`]; the trajectory then holds the best iterate
-/// `Robot::ik` found from either seed and its restarts (the same IK, not a
-/// second descent), so that the trajectory is complete, but it must not be
-/// taken for `xi + Delta` there: check [`Shifted::reachable`].
-///
-/// # Errors
-/// [`Error::Shape`] if `xi` does not have one column per joint,
-/// [`Error::NonFinite`] or [`Error::Value`] for a non-finite `delta` or one
-/// beyond 1 km, [`Error::Value`] for invalid IK options.
-pub fn shift_trajectory(
-    robot: &Robot,
-    xi: &Trajectory,
-    delta: &Vector3<f64>,
-    opts: &IkOptions,
-) -> Result<Shifted> {
-    check_dof(robot, xi, "xi")?;
-    check_delta(delta)?;
-    shift(robot, xi, delta, opts, None, None)
-}
-
-/// The shift of `xi`, optionally relative to an already shifted reference
-/// trajectory `(xi_ref, shifted_ref)` with the same number of waypoints:
-/// waypoints equal to the reference's are copied from its shift (so they map
-/// to exactly the same shifted waypoint, and inherit its reachability), and
-/// the others' continuation seed is `shifted_ref_t + (q_t - xi_ref_t)`.
-/// `ee`, if given, holds the end-effector pose of each waypoint of `xi`
-/// (from `Robot::forward`), which then need not be computed again for the
-/// targets; entries of waypoints copied from the reference are not read.
-fn shift(
-    robot: &Robot,
-    xi: &Trajectory,
-    delta: &Vector3<f64>,
-    opts: &IkOptions,
-    reference: Option<(&Trajectory, &Shifted)>,
-    ee: Option<&[Isometry3<f64>]>,
-) -> Result<Shifted> {
-    crate::kinematics::validate_options(opts)?;
-    let n = xi.n_waypoints();
-    let dof = robot.dof();
-    let mut out = xi.clone();
-    let mut unreachable = Vec::new();
-    let mut frames = robot.new_frames();
-    // One IK workspace for every waypoint: no allocation per solve.
-    let mut ws = IkWorkspace::new(robot);
-    let mut predicted = vec![0.0; dof];
-    let mut best = vec![0.0; dof];
-    let mut errors = Vec::with_capacity(n);
-
-    for t in 0..n {
-        let q = xi.waypoint(t);
-        // The continuation seed, if there is one.
-        let have_prediction = match reference {
-            Some((xr, sr)) => {
-                if xr.waypoint(t) == q {
-                    out.waypoint_mut(t).copy_from_slice(sr.xi.waypoint(t));
-                    if sr.unreachable.contains(&t) {
-                        unreachable.push(t);
-                    }
-                    // The same shifted waypoint for the same target: the
-                    // reference measured its errors.
-                    errors.push(sr.errors[t]);
-                    continue;
-                }
-                for (((p, s), a), b) in predicted
-                    .iter_mut()
-                    .zip(sr.xi.waypoint(t))
-                    .zip(q)
-                    .zip(xr.waypoint(t))
-                {
-                    *p = s + (a - b);
-                }
-                true
-            }
-            None if t > 0 => {
-                for (((p, s), a), b) in predicted
-                    .iter_mut()
-                    .zip(out.waypoint(t - 1))
-                    .zip(q)
-                    .zip(xi.waypoint(t - 1))
-                {
-                    *p = s + (a - b);
-                }
-                true
-            }
-            None => false,
-        };
-        let mut target = match ee {
-            Some(poses) => poses[t],
-            None => {
-                robot.forward(q, &mut frames);
-                *frames.ee()
-            }
-        };
-        target.translation.vector += delta;
-        let goal = Goal::new(
-            target.translation.vector,
-            Some(target.rotation),
-            opts.orientation_weight,
-        );
-
-        // The waypoint itself is |Delta| from its target with the right
-        // orientation, so its cost needs no forward kinematics. The
-        // continuation seed's forward kinematics go into the IK workspace,
-        // where IK reuses them when it starts there.
-        let mut seeds: [Option<&[f64]>; 2] = [Some(q), None];
-        let mut first_forwarded = false;
-        if have_prediction {
-            robot.clamp_to_limits(&mut predicted);
-            let own = delta.norm_squared();
-            robot.forward(&predicted, &mut ws.frames);
-            let cont = pose_error(ws.frames.ee(), &target, opts.orientation_weight).1;
-            if cont < own {
-                seeds = [Some(&predicted), Some(q)];
-                first_forwarded = true;
-            } else {
-                seeds[1] = Some(&predicted);
-            }
-        }
-
-        // Each seed in turn (IK restarts near it and across the joint ranges
-        // when it stalls); if none reaches the pose, the waypoint keeps the
-        // best iterate IK found from any of them.
-        let mut solved = false;
-        let mut best_cost = f64::INFINITY;
-        for (k, seed) in seeds.iter().flatten().enumerate() {
-            let outcome = robot.ik_in(&goal, seed, opts, &mut ws, k == 0 && first_forwarded);
-            if outcome.converged {
-                solved = true;
-                break;
-            }
-            if outcome.cost < best_cost {
-                best_cost = outcome.cost;
-                best.copy_from_slice(&ws.q);
-            }
-        }
-        let ee = if solved {
-            out.waypoint_mut(t).copy_from_slice(&ws.q);
-            ws.frames.ee()
-        } else {
-            unreachable.push(t);
-            out.waypoint_mut(t).copy_from_slice(&best);
-            robot.forward(&best, &mut frames);
-            frames.ee()
-        };
-        // Errors of the returned waypoint, from its forward kinematics.
-        errors.push((
-            (ee.translation.vector - target.translation.vector).norm(),
-            ee.rotation.angle_to(&target.rotation),
-        ));
-    }
-
-    Ok(Shifted {
-        xi: out,
-        unreachable,
-        max_position_error: errors.iter().fold(0.0, |m, e| m.max(e.0)),
-        max_orientation_error: errors.iter().fold(0.0, |m, e| m.max(e.1)),
-        errors,
-    })
-}
-
-/// The weighted task-space error (position; w * rotation vector) from `ee` to
-/// `target`, and its squared norm, the cost `Robot::ik` minimises.
-fn pose_error(ee: &Isometry3<f64>, target: &Isometry3<f64>, w: f64) -> (Vector6<f64>, f64) {
-    let p = target.translation.vector - ee.translation.vector;
-    let r = (target.rotation * ee.rotation.inverse()).scaled_axis() * w;
-    let e = Vector6::new(p.x, p.y, p.z, r.x, r.y, r.z);
-    (e, e.norm_squared())
-}
+use nalgebra::{Isometry3, Vector3};
 
 /// Options of [`diagnose`].
 #[derive(Debug, Clone)]
@@ -518,92 +291,26 @@ fn phi_pair(
     Ok((pa, pb))
 }
 
-/// Realignment (eq. 14), `phi~_i(R~, o~) = phi_i(R, o - Delta)`: a new
-/// FeatureSet (same robot, same objects) in which each feature of `features`
-/// (indices into `fs`) is wrapped as `Feature::shifted(old, Delta)` with
-/// Delta = (training position of `object`) - `new_position`, i.e. the old
-/// feature evaluated with the end effector displaced by Delta. Near the new
-/// position the wrapped feature reads what the old one read near the training
-/// position, and the old feature stays inside the wrapper. Works for every
-/// per-waypoint feature, learned ones included (they read the task state).
-///
-/// # Errors
-/// * [`Error::UnknownName`] if `object` is not an object of `fs`.
-/// * [`Error::Value`] if `features` is empty or out of range, or names a
-///   trajectory-level feature (efficiency), and the position errors of
-///   [`FeatureSet::new`].
-pub fn realign(
-    fs: &FeatureSet,
-    features: &[usize],
-    object: &str,
-    new_position: [f64; 3],
-) -> Result<FeatureSet> {
-    let names = fs.object_names();
-    let Some(k) = names.iter().position(|n| n == object) else {
-        return Err(Error::UnknownName {
-            kind: "object",
-            name: object.into(),
-            hint: format!(" (objects: {names:?})"),
-        });
-    };
-    crate::error::check_finite("new_position", &new_position)?;
-    if features.is_empty() {
-        return Err(Error::Value {
-            arg: "features",
-            problem: "at least one feature to realign is needed".into(),
-        });
-    }
-    if let Some(&bad) = features.iter().find(|&&i| i >= fs.len()) {
-        return Err(Error::Value {
-            arg: "features",
-            problem: format!("feature index {bad} out of range for {} features", fs.len()),
-        });
-    }
-    let delta = fs.objects()[k] - Vector3::from(new_position);
-    let out: Vec<Feature> = fs
-        .features()
-        .iter()
-        .enumerate()
-        .map(|(i, f)| {
-            if features.contains(&i) {
-                // Realign to where the object is now: replace an earlier shift.
-                let trained = match &f.kind {
-                    crate::features::FeatureKind::Shifted { inner, .. } => (**inner).clone(),
-                    _ => f.clone(),
-                };
-                Feature::shifted(&f.name, trained, [delta.x, delta.y, delta.z])
-            } else {
-                f.clone()
-            }
-        })
-        .collect();
-    let objects = names
-        .iter()
-        .zip(fs.objects())
-        .map(|(n, p)| (n.clone(), [p.x, p.y, p.z]))
-        .collect();
-    FeatureSet::new(fs.robot().clone(), out, objects)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::correction::optimal_correction;
-    use crate::mlp::Mlp;
+    use crate::features::Feature;
+    use crate::kinematics::Robot;
     use crate::test_support::{panda, PANDA_HOME};
     use nalgebra::Rotation3;
 
     /// The gripper pointing straight down (Panda grasp frame).
-    fn down() -> Rotation3<f64> {
+    pub(super) fn down() -> Rotation3<f64> {
         Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)))
     }
 
-    const T: usize = 20;
-    const LAPTOP_TRAIN: [f64; 3] = [0.55, 0.0, 0.10];
-    const LAPTOP_TEST: [f64; 3] = [0.46, 0.40, 0.10];
-    const VASE: [f64; 3] = [0.30, -0.35, 0.16];
+    pub(super) const T: usize = 20;
+    pub(super) const LAPTOP_TRAIN: [f64; 3] = [0.55, 0.0, 0.10];
+    pub(super) const LAPTOP_TEST: [f64; 3] = [0.46, 0.40, 0.10];
+    pub(super) const VASE: [f64; 3] = [0.30, -0.35, 0.16];
 
-    fn delta() -> Vector3<f64> {
+    pub(super) fn delta() -> Vector3<f64> {
         Vector3::from(LAPTOP_TRAIN) - Vector3::from(LAPTOP_TEST)
     }
 
@@ -611,7 +318,7 @@ mod tests {
     /// two poses over the table, gripper down, passing over the laptop's new
     /// position; the robot's features were learned with the laptop at
     /// LAPTOP_TRAIN.
-    fn scenario(
+    pub(super) fn scenario(
         start: [f64; 3],
         goal: [f64; 3],
         laptop_test: [f64; 3],
@@ -644,7 +351,7 @@ mod tests {
     }
 
     /// u_H = J_v^T F at `index`.
-    fn push(robot: &Robot, q: &[f64], force: Vector3<f64>) -> Vec<f64> {
+    pub(super) fn push(robot: &Robot, q: &[f64], force: Vector3<f64>) -> Vec<f64> {
         let j = robot.jacobian(q).unwrap();
         (0..robot.dof())
             .map(|c| j[(0, c)] * force.x + j[(1, c)] * force.y + j[(2, c)] * force.z)
@@ -654,7 +361,7 @@ mod tests {
     /// A push "away from `o`": u_H = J_v^T F at `index`, F of `newtons` along the
     /// direction from `o` to the end effector averaged over the waypoints the
     /// push moves (weighted by the deformation's shape).
-    fn away_push(
+    pub(super) fn away_push(
         robot: &Robot,
         xi: &Trajectory,
         d: &Deformation,
@@ -675,7 +382,7 @@ mod tests {
         push(robot, xi.waypoint(index), dir.normalize() * newtons)
     }
 
-    fn closest(robot: &Robot, xi: &Trajectory, o: [f64; 3], last: usize) -> usize {
+    pub(super) fn closest(robot: &Robot, xi: &Trajectory, o: [f64; 3], last: usize) -> usize {
         let o = Vector3::from(o);
         (1..=last)
             .min_by(|&a, &b| {
@@ -686,13 +393,13 @@ mod tests {
             .unwrap()
     }
 
-    fn norm(v: &[f64]) -> f64 {
+    pub(super) fn norm(v: &[f64]) -> f64 {
         v.iter().map(|x| x * x).sum::<f64>().sqrt()
     }
 
     /// beta-hat of Algorithm 1 over all features that changed (as
     /// `corrigible.loop.Learner.detect` does).
-    fn beta_hat(
+    pub(super) fn beta_hat(
         fs: &FeatureSet,
         xi: &Trajectory,
         u_h: &[f64],
@@ -722,117 +429,6 @@ mod tests {
             confidence(u_h, &c.u, &ConfidenceOptions::default()).unwrap().beta,
             c,
         )
-    }
-
-    #[test]
-    fn shift_moves_every_end_effector_by_delta_and_keeps_orientation() {
-        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
-        let robot = fs.robot();
-        let o = IkOptions::default();
-        for d in [
-            delta(),
-            Vector3::new(0.0, 0.0, 0.1),
-            Vector3::new(-0.05, 0.02, -0.03),
-        ] {
-            let s = shift_trajectory(robot, &xi, &d, &o).unwrap();
-            assert!(s.reachable(), "{:?}", s.unreachable);
-            assert_eq!(s.xi.n_waypoints(), T);
-            for t in 0..T {
-                let before = robot.ee_pose(xi.waypoint(t)).unwrap();
-                let after = robot.ee_pose(s.xi.waypoint(t)).unwrap();
-                let moved = after.translation.vector - before.translation.vector;
-                assert!(
-                    (moved - d).norm() < o.position_tolerance,
-                    "waypoint {t}: moved {moved}"
-                );
-                assert!(after.rotation.angle_to(&before.rotation) < o.orientation_tolerance);
-                for (v, (lo, hi)) in s.xi.waypoint(t).iter().zip(robot.joint_limits()) {
-                    assert!(v >= lo && v <= hi);
-                }
-            }
-            assert!(s.max_position_error < o.position_tolerance);
-            assert!(s.max_orientation_error < o.orientation_tolerance);
-            // Continuity: consecutive shifted waypoints stay about as close as the originals.
-            let step = norm(
-                &xi.waypoint(1)
-                    .iter()
-                    .zip(xi.waypoint(0))
-                    .map(|(a, b)| a - b)
-                    .collect::<Vec<_>>(),
-            );
-            for t in 1..T {
-                let d: Vec<f64> =
-                    s.xi.waypoint(t)
-                        .iter()
-                        .zip(s.xi.waypoint(t - 1))
-                        .map(|(a, b)| a - b)
-                        .collect();
-                assert!(
-                    norm(&d) < 3.0 * step + 0.05,
-                    "jump of {} rad at waypoint {t}",
-                    norm(&d)
-                );
-            }
-        }
-        // A zero shift returns the trajectory (IK converges at its seed).
-        let s = shift_trajectory(robot, &xi, &Vector3::zeros(), &o).unwrap();
-        assert_eq!(s.xi, xi);
-    }
-
-    #[test]
-    fn shift_reports_unreachable_waypoints() {
-        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
-        let robot = fs.robot();
-        let s = shift_trajectory(robot, &xi, &Vector3::new(3.0, 0.0, 0.0), &IkOptions::default()).unwrap();
-        assert_eq!(s.unreachable, (0..T).collect::<Vec<_>>());
-        assert!(!s.reachable());
-        // The best iterate reaches toward the target (Panda reach is about 0.85 m).
-        assert!(
-            s.max_position_error > 2.0 && s.max_position_error < 3.0,
-            "{}",
-            s.max_position_error
-        );
-        for q in s.xi.waypoints() {
-            for (v, (lo, hi)) in q.iter().zip(robot.joint_limits()) {
-                assert!(v >= lo && v <= hi);
-            }
-        }
-        let p0 = robot.ee_pose(xi.waypoint(0)).unwrap().translation.vector;
-        let p1 = robot.ee_pose(s.xi.waypoint(0)).unwrap().translation.vector;
-        assert!(
-            p1.x > p0.x + 0.1,
-            "the best iterate did not move toward the target: {p0} -> {p1}"
-        );
-    }
-
-    #[test]
-    fn shift_rejects_bad_input() {
-        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
-        let robot = fs.robot();
-        let o = IkOptions::default();
-        let bad = Vector3::new(f64::NAN, 0.0, 0.0);
-        assert!(matches!(
-            shift_trajectory(robot, &xi, &bad, &o),
-            Err(Error::NonFinite { arg: "delta" })
-        ));
-        let far = Vector3::new(1e4, 0.0, 0.0);
-        assert!(matches!(
-            shift_trajectory(robot, &xi, &far, &o),
-            Err(Error::Value { arg: "delta", .. })
-        ));
-        let narrow = Trajectory::new(3, 2, vec![0.0; 6]).unwrap();
-        assert!(matches!(
-            shift_trajectory(robot, &narrow, &delta(), &o),
-            Err(Error::Shape { .. })
-        ));
-        let bad_opts = IkOptions {
-            position_tolerance: -1.0,
-            ..Default::default()
-        };
-        assert!(matches!(
-            shift_trajectory(robot, &xi, &delta(), &bad_opts),
-            Err(Error::Value { .. })
-        ));
     }
 
     /// The paper's experiment: the human pushes the cup away from the laptop's
@@ -990,115 +586,6 @@ mod tests {
         assert!(matches!(
             diagnose(&fs, &xi, &u, &d10, 1, &delta(), &o),
             Err(Error::Shape { .. })
-        ));
-    }
-
-    /// phi~(xi) = phi(xi + Delta): the realigned feature where the object
-    /// stands now equals the trained one on the shifted trajectory.
-    #[test]
-    fn realigned_feature_equals_the_old_one_on_the_shifted_trajectory() {
-        let robot = panda();
-        let (fs, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
-        // A second feature on the laptop, trained with it too, which is not realigned.
-        let fs = FeatureSet::new(
-            robot.clone(),
-            vec![
-                fs.features()[0].clone(),
-                fs.features()[1].clone(),
-                Feature::proximity("laptop_wide", "laptop", 0.3, true),
-                Feature::height("height", 0.0, 0.5),
-            ],
-            vec![("laptop".into(), LAPTOP_TRAIN), ("vase".into(), VASE)],
-        )
-        .unwrap();
-        let realigned = realign(&fs, &[0], "laptop", LAPTOP_TEST).unwrap();
-        assert_eq!(realigned.names(), fs.names());
-        let shifted = shift_trajectory(&robot, &xi, &delta(), &IkOptions::default()).unwrap();
-        assert!(shifted.reachable());
-        let new = realigned.waypoint_values(&xi).unwrap();
-        let old_shifted = fs.waypoint_values(&shifted.xi).unwrap();
-        let old = fs.waypoint_values(&xi).unwrap();
-        let m = fs.len();
-        for t in 0..T {
-            let (a, b) = (new[t * m], old_shifted[t * m]);
-            // |d phi / d p| <= 1 / (sigma sqrt(e)) ~ 4 per metre; IK is within 1e-5 m.
-            assert!((a - b).abs() < 1e-4, "waypoint {t}: {a} vs {b}");
-            for k in 1..m {
-                assert_eq!(new[t * m + k], old[t * m + k], "feature {k} must not change");
-            }
-        }
-        // The near-the-new-position value is large, the old one small.
-        let phi_new = realigned.phi(&xi).unwrap()[0];
-        let phi_old = fs.phi(&xi).unwrap()[0];
-        assert!(phi_new > 5.0 * phi_old, "{phi_new} vs {phi_old}");
-
-        // Realigning again replaces the shift: back at the training position
-        // the wrapped feature is the trained one.
-        let back = realign(&realigned, &[0], "laptop", LAPTOP_TRAIN).unwrap();
-        match &back.features()[0].kind {
-            crate::features::FeatureKind::Shifted { delta, .. } => assert_eq!(delta.norm(), 0.0),
-            other => panic!("{other:?}"),
-        }
-        assert_eq!(back.phi(&xi).unwrap(), fs.phi(&xi).unwrap());
-    }
-
-    /// A learned feature (a network on the task state) realigns the same way.
-    #[test]
-    fn a_learned_feature_realigns_through_the_wrapper() {
-        let robot = panda();
-        let (_, _, xi) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
-        let dim = crate::features::raw_state_dim(1);
-        let fs = FeatureSet::new(
-            robot.clone(),
-            vec![Feature::learned("mlp", Mlp::random(&[dim, 8, 1], 3))],
-            vec![("laptop".into(), LAPTOP_TRAIN)],
-        )
-        .unwrap();
-        let realigned = realign(&fs, &[0], "laptop", LAPTOP_TEST).unwrap();
-        let shifted = shift_trajectory(&robot, &xi, &delta(), &IkOptions::default()).unwrap();
-        assert!(shifted.reachable());
-        let new = realigned.waypoint_values(&xi).unwrap();
-        let old = fs.waypoint_values(&shifted.xi).unwrap();
-        for t in 0..T {
-            // The network reads the EE pose: IK keeps it to 1e-5 m and 1e-4 rad.
-            assert!(
-                (new[t] - old[t]).abs() < 1e-3 * (1.0 + old[t].abs()),
-                "waypoint {t}"
-            );
-        }
-    }
-
-    #[test]
-    fn realign_errors_are_honest() {
-        let robot = panda();
-        let (fs, _, _) = scenario([0.30, 0.45, 0.20], [0.62, 0.40, 0.20], LAPTOP_TEST);
-        let p = LAPTOP_TEST;
-        assert!(matches!(
-            realign(&fs, &[0], "desk", p),
-            Err(Error::UnknownName { kind: "object", .. })
-        ));
-        assert!(matches!(
-            realign(&fs, &[], "laptop", p),
-            Err(Error::Value { arg: "features", .. })
-        ));
-        assert!(matches!(
-            realign(&fs, &[5], "laptop", p),
-            Err(Error::Value { arg: "features", .. })
-        ));
-        assert!(matches!(
-            realign(&fs, &[0], "laptop", [f64::NAN, 0.0, 0.0]),
-            Err(Error::NonFinite { .. })
-        ));
-        // A trajectory-level feature has no end effector to shift.
-        let eff = FeatureSet::new(
-            robot,
-            vec![Feature::efficiency("e", 1.0)],
-            vec![("laptop".into(), LAPTOP_TRAIN)],
-        )
-        .unwrap();
-        assert!(matches!(
-            realign(&eff, &[0], "laptop", p),
-            Err(Error::Value { .. })
         ));
     }
 }
