@@ -110,6 +110,15 @@ pub fn check_jacobian_fd(robot: &Robot, configs: usize, seed: u64) {
 /// A Panda configuration well inside the limits with the gripper over the table.
 pub const PANDA_HOME: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8];
 
+/// |a - b| <= tol relative to b (absolute when b = 0).
+pub fn rel_close(a: f64, b: f64, tol: f64) -> bool {
+    if b == 0.0 {
+        a.abs() <= tol
+    } else {
+        ((a - b) / b).abs() <= tol
+    }
+}
+
 /// A tiny deterministic generator for test inputs: uniform in [0, 1).
 pub fn lcg(seed: &mut u64) -> f64 {
     *seed = seed
