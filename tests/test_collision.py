@@ -34,7 +34,7 @@ SEED = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 #: PyBullet's GJK distances (float32, a termination tolerance) came out below the
 #: model's by up to 0.44 mm at 9 cm (link6 to a sphere) in the run that wrote this
 #: file: 1 mm is allowed for that, not for the model (whose capsules hold every mesh
-#: vertex, rust/collision.rs).
+#: vertex, rust/collision/fit.rs).
 PB_TOL = 1e-3
 
 

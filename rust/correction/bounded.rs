@@ -54,9 +54,7 @@ impl CorrectionProblem<'_> {
             if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
                 break met;
             }
-            let Some((d, lambda, restoring)) =
-                qp_step(&ja, &ga, &u, &hess, bounds, opts.u_norm_max)
-            else {
+            let Some((d, lambda, restoring)) = qp_step(&ja, &ga, &u, &hess, bounds, opts.u_norm_max) else {
                 break Status::Infeasible;
             };
             if !d.iter().all(|v| v.is_finite()) {

@@ -18,9 +18,9 @@
 //! Only the waypoints the deformation moves change with u, so the features of
 //! every other waypoint are summed once, up front.
 //!
-//! Stage 4 of the pipeline (with [`crate::confidence`]): [`problem`] is
-//! Phi_S(u) and the solve's entry, [`equality`] the trust-region method,
-//! [`bounded`] the QP-step SQP; this file holds the options, the results,
+//! Stage 4 of the pipeline (with [`crate::confidence`]): `problem` is
+//! Phi_S(u) and the solve's entry, `equality` the trust-region method,
+//! `bounded` the QP-step SQP; this file holds the options, the results,
 //! the one-shot functions and `explain_push`.
 
 mod bounded;

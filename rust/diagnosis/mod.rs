@@ -21,7 +21,7 @@
 //! [`shift_trajectory`] for the seeding rule and for what happens when a
 //! shifted pose is out of reach.
 //!
-//! Stage 6 of the pipeline: [`shift`] builds the shifted trajectories, this
+//! Stage 6 of the pipeline: `shift` builds the shifted trajectories, this
 //! file computes beta_Delta per feature, [`realign`] moves the diagnosed
 //! features (training a missing one is [`crate::training`]).
 

@@ -12,7 +12,7 @@
 //! the end effector displaced by Delta.
 //!
 //! Stage 2 of the pipeline: this file holds the kinds, the `FeatureSet` and
-//! its workspace; [`eval`] computes Phi and its gradients, [`hessian`] the
+//! its workspace; `eval` computes Phi and its gradients, `hessian` the
 //! analytic Hessians.
 
 mod eval;

@@ -1,9 +1,9 @@
 //! Serial-chain kinematics for a robot arm described by a URDF: stage 1 of
 //! the pipeline, under every feature, correction and plan.
 //!
-//! `urdf-rs` is used only to parse the XML; the chain extraction ([`urdf`]),
-//! forward kinematics and geometric Jacobian ([`chain`]) and inverse
-//! kinematics ([`ik`]) are implemented here. This file holds the types.
+//! `urdf-rs` is used only to parse the XML; the chain extraction (`urdf`),
+//! forward kinematics and geometric Jacobian (`chain`) and inverse
+//! kinematics (`ik`) are implemented here. This file holds the types.
 //!
 //! Conventions (the URDF ones):
 //! * the frame of a joint's child link is `T_parent * Trans(xyz) * R(rpy) * motion(q)`,

@@ -61,9 +61,9 @@
 //! plan is `Infeasible` and comes with its clearance (never silently).
 
 //!
-//! Stage 7 of the pipeline: [`problem`] builds the convex model (with the
-//! block-tridiagonal Hessian of [`tridiagonal`]), [`qp`] solves one step,
-//! [`sqp`] is the trust-region loop, [`collisions`] the obstacle rows; this
+//! Stage 7 of the pipeline: `problem` builds the convex model (with the
+//! block-tridiagonal Hessian of `tridiagonal`), `qp` solves one step,
+//! `sqp` is the trust-region loop, `collisions` the obstacle rows; this
 //! file holds the options, the result and the entry points.
 
 mod collisions;

@@ -8,8 +8,8 @@
 //! evidence is the confidence `beta_hat` (see [`crate::confidence`]) modelled
 //! by one chi-square density per hypothesis ([`RelevanceModel`]).
 //!
-//! Stage 5 of the pipeline: this file holds the updates; [`relevance`] is
-//! P(E = 1 | beta-hat) and [`chi_square`] its densities.
+//! Stage 5 of the pipeline: this file holds the updates; `relevance` is
+//! P(E = 1 | beta-hat) and `chi_square` its densities.
 
 mod chi_square;
 mod relevance;
