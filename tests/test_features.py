@@ -8,6 +8,7 @@ import corrigible
 import numpy as np
 import pytest
 from corrigible import features as F
+from corrigible.errors import NonFiniteError, ShapeError
 
 DOF = 7
 
@@ -80,6 +81,31 @@ def test_proximity_matches_closed_form_from_fk(panda, xi, feature_set, objects):
     np.testing.assert_allclose(feature_set.phi(xi), expected, rtol=1e-12)
     # The fixture objects sit next to the trajectory: each feature is well above zero.
     assert np.all(feature_set.phi(xi) > 1.0)
+
+
+def test_values_are_each_configuration_alone(panda, xi, objects):
+    """FeatureSet.values(qs): the closed-form proximity at each configuration
+    (PyBullet-free FK truth as above), a per-waypoint feature as in
+    waypoint_values, and efficiency (a motion) 0 at a single configuration,
+    whatever order the configurations come in."""
+    fs = corrigible.FeatureSet(
+        panda,
+        [F.Proximity("laptop", "laptop", 0.15), F.Height("h", 0.0, 0.5), F.Efficiency("e", 1.0)],
+        objects,
+    )
+    qs = xi[::-1]
+    v = fs.values(qs)
+    assert v.shape == (len(qs), 3)
+    ee = np.array([panda.fk(q) for q in qs])
+    d2 = np.sum((ee - np.array(objects["laptop"])) ** 2, axis=1)
+    np.testing.assert_allclose(v[:, 0], np.exp(-d2 / (2 * 0.15**2)), rtol=1e-12)
+    np.testing.assert_allclose(v[:, 1], fs.waypoint_values(qs)[:, 1], rtol=1e-15)
+    assert np.all(v[:, 2] == 0.0)
+    assert fs.values(np.zeros((0, panda.dof))).shape == (0, 3)
+    with pytest.raises(ShapeError, match="qs"):
+        fs.values(np.zeros((2, panda.dof + 1)))
+    with pytest.raises(NonFiniteError, match="qs"):
+        fs.values(np.full((1, panda.dof), np.nan))
 
 
 @pytest.mark.parametrize("sigma", [0.05, 0.15, 0.6])

@@ -166,6 +166,9 @@ class FeatureSet:
         """(M,) features summed over the waypoints of xi (T, dof)."""
     def waypoint_values(self, xi: _ArrayLike) -> _F64:
         """(T, M) per-waypoint values; rows sum to phi(xi)."""
+    def values(self, qs: _ArrayLike) -> _F64:
+        """(P, M) each feature at each configuration of qs (P, dof), one by one
+        (not a trajectory: efficiency, a motion, is 0)."""
     def jacobian(self, xi: _ArrayLike) -> _F64:
         """(M, T*dof) d Phi / d xi, xi flattened row-major."""
 

@@ -371,10 +371,10 @@ def feature_grid(art, n: int = GRID):
 
 
 def feature_values(feature_set, qs) -> np.ndarray:
-    """(P, M) value of each feature at each configuration: Phi([q, q]) / 2."""
+    """(P, M) value of each feature at each configuration (FeatureSet.values)."""
     if len(qs) == 0:
         return np.zeros((0, len(feature_set)))
-    return np.array([feature_set.phi(np.stack([q, q])) / 2.0 for q in qs])
+    return np.asarray(feature_set.values(np.asarray(qs, float)))
 
 
 def _draw_objects_side(ax, scenario, y: float, near: float = 0.25):

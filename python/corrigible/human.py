@@ -340,9 +340,10 @@ class SimulatedHuman:
     # ------------------------------------------------------------ feature traces
 
     def _feature_value_and_gradient(self, i: int, q: np.ndarray):
-        pair = np.stack([q, q])
-        value = float(self.feature_set.waypoint_values(pair)[0, i])
-        grad = self.feature_set.jacobian(pair)[i, : self.dof]
+        value = float(self.feature_set.values(q[None, :])[0, i])
+        # d/dq of the first waypoint's term of Phi([q, q']): the feature's
+        # gradient at q (segment features are told apart by _is_segment).
+        grad = self.feature_set.jacobian(np.stack([q, q]))[i, : self.dof]
         return value, grad
 
     def feature_traces(

@@ -203,6 +203,32 @@ impl FeatureSet {
         Ok(out)
     }
 
+    /// (P x M) row-major: each feature's value at each of the P configurations
+    /// `qs` (row-major, P x dof), taken one by one, not as a trajectory. A
+    /// segment feature (efficiency) is 0 at a single configuration: it measures
+    /// motion between two.
+    pub fn configuration_values(&self, qs: &[f64]) -> Result<Vec<f64>> {
+        let dof = self.robot.dof();
+        if !qs.len().is_multiple_of(dof) {
+            return Err(Error::Shape {
+                arg: "qs",
+                expected: format!("rows of {dof} joint values"),
+                got: format!("{} values", qs.len()),
+            });
+        }
+        if qs.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFinite { arg: "qs" });
+        }
+        let m = self.len();
+        let all: Vec<usize> = (0..m).collect();
+        let mut ws = self.new_workspace();
+        let mut out = vec![0.0; qs.len() / dof * m];
+        for (row, q) in out.chunks_mut(m.max(1)).zip(qs.chunks(dof)) {
+            self.add_waypoint(q, &all, &mut ws, row, None);
+        }
+        Ok(out)
+    }
+
     /// Phi(xi) and its Jacobian d Phi / d xi (M x T*dof, xi flattened row-major).
     pub fn phi_and_jacobian(&self, xi: &Trajectory) -> Result<(Vec<f64>, DMatrix<f64>)> {
         let all: Vec<usize> = (0..self.len()).collect();
@@ -350,6 +376,27 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn configuration_values_are_phi_of_a_standing_pair_halved() {
+        // At a single configuration a per-waypoint feature is its value there,
+        // and a segment feature (no motion) is 0: Phi([q, q]) / 2 for every kind.
+        let robot = panda();
+        let fs = all_kinds(&robot);
+        let mut seed = 5;
+        let qs: Vec<Vec<f64>> = (0..4).map(|_| random_q(&robot, &mut seed)).collect();
+        let flat: Vec<f64> = qs.iter().flatten().copied().collect();
+        let values = fs.configuration_values(&flat).unwrap();
+        for (p, q) in qs.iter().enumerate() {
+            let pair = Trajectory::straight_line(q, q, 2).unwrap();
+            let phi = fs.phi(&pair).unwrap();
+            for (k, total) in phi.iter().enumerate() {
+                assert!((values[p * fs.len() + k] - total / 2.0).abs() < 1e-12);
+            }
+        }
+        assert!(fs.configuration_values(&flat[..flat.len() - 1]).is_err());
+        assert!(fs.configuration_values(&[f64::NAN; 7]).is_err());
     }
 
     #[test]

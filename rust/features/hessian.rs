@@ -14,7 +14,7 @@ impl FeatureSet {
             && subset.iter().all(|&i| self.features[i].mlp().is_none())
     }
 
-    /// Add sum_k weights[k] * Hess_q phi_k(q) over the per-waypoint features of
+    /// Add `sum_k weights[k] * Hess_q phi_k(q)` over the per-waypoint features of
     /// `subset` to `hess` (dof x dof). Uses the second derivatives of forward
     /// kinematics from the geometric Jacobian: for revolute joints i <= j,
     /// d J_i / d q_j = w_i x J_j (linear part) and d a / d q_i d q_j =
@@ -134,7 +134,7 @@ impl FeatureSet {
         }
     }
 
-    /// Add sum_k weights[k] * Hess phi_k over the pair (qa, qb) of the segment
+    /// Add `sum_k weights[k] * Hess phi_k` over the pair (qa, qb) of the segment
     /// features, as the dof x dof block Hess_Delta (Delta = qb - qa): the full
     /// Hessian is [H, -H; -H, H].
     pub fn add_segment_hessian(

@@ -3,7 +3,7 @@
 use super::*;
 use crate::features::{self, FeatureKind};
 use crate::mlp::Mlp;
-use crate::python::convert::{array, matrix_to_array2, to_array2, trajectory, vector, OrRaise};
+use crate::python::convert::{array, error_class, matrix_to_array2, to_array2, trajectory, vector, OrRaise};
 use nalgebra::{DMatrix, DVector};
 use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::PyTypeError;
@@ -307,6 +307,23 @@ impl PyFeatureSet {
         let xi = trajectory(xi, "xi", fs.robot().dof())?;
         let v = fs.waypoint_values(&xi).or_raise(py)?;
         Ok(to_array2(py, xi.n_waypoints(), fs.len(), v))
+    }
+
+    /// (P, M) each feature's value at each configuration of qs (P, dof), one
+    /// by one (not a trajectory: efficiency, a motion, is 0).
+    fn values<'py>(&self, py: Python<'py>, qs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let fs = self.get();
+        let dof = fs.robot().dof();
+        let (v, shape) = array(qs, "qs", 2)?;
+        if shape[1] != dof {
+            return Err(error_class(
+                py,
+                "ShapeError",
+                format!("qs: expected shape (P, {dof}), got {shape:?}"),
+            ));
+        }
+        let out = fs.configuration_values(&v).or_raise(py)?;
+        Ok(to_array2(py, shape[0], fs.len(), out))
     }
 
     /// d Phi / d xi (M, T*dof), xi flattened row-major (waypoint after waypoint).
