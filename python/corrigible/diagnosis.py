@@ -104,12 +104,12 @@ class ShareModel:
     #: still rejects far tails: a dragged push at a waypoint where the vase
     #: feature is 0.6 % of its peak (tests/test_interactive.py) is touched.
     min_relative_activity: float = 3e-3
-    #: Explanations whose unexplained part (1 - share) is within this factor of
-    #: the best's are told apart by strength, and the verdict is ambiguous when
-    #: they are different hypotheses. A ratio, not a difference: a rational
-    #: push leaves its own feature ~0 unexplained, so a feature 0.999 along it is
-    #: still told apart, while a noisy push leaves every hypothesis a similar
-    #: residue and the noise decides nothing.
+    #: Different explanations whose unexplained part (1 - share) is within this
+    #: factor of the best's make the verdict ambiguous (the winner is picked by
+    #: :func:`evidence`), and a missing feature must beat the robot's as-is
+    #: ones by more than it. A ratio, not a difference: a rational push leaves
+    #: its own feature ~0 unexplained, so a feature 0.999 along it is still
+    #: told apart, while a noisy push leaves every hypothesis a similar residue.
     tie_ratio: float = 2.0
 
     def __post_init__(self):
