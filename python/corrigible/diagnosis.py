@@ -582,8 +582,9 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
 
 #: Refine each missing proximity's width beyond TEMPLATE_WIDTHS (:func:`_profiled`).
 PROFILE_WIDTHS = True
-#: Golden-section steps in log width: the bracket shrinks by 0.618 per step, so
-#: 16 steps take a factor-of-16 bracket to within 0.03 % of a width.
+#: Golden-section steps in log width: the bracket (the best grid point's
+#: neighbours, a factor of 4) shrinks by 0.618 per step, so 16 steps pin the
+#: width to 0.06 %: a precision, not a tuned constant.
 PROFILE_STEPS = 16
 
 
@@ -621,7 +622,6 @@ def _profiled(fs: FeatureSet, hyps: list, push: tuple, model: ShareModel) -> lis
         todo.append([label, d, lo, hi, best])
     if not todo:
         return []
-    xi_r, u_h, deformation, index, basis = push
     golden = (np.sqrt(5.0) - 1.0) / 2.0
 
     def shares_at(log_widths):
