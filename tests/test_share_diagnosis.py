@@ -525,3 +525,37 @@ def test_a_push_goes_to_the_most_likely_explanation_given_its_strength():
     assert _pick([close, strong], model, 3)[0].feature == "strong"
     even = hyp("even", 0.99, -0.01)
     assert _pick([close, even], model, 3)[0].feature == "close"
+
+
+@pytest.mark.parametrize(
+    "name, decision, key",
+    [
+        ("vase", "aligned", "vase"),
+        ("laptop_moved", "misaligned", "laptop@laptop"),
+        ("missing_feature", "missing", None),
+    ],
+)
+def test_noisy_humans_are_mostly_understood(name, decision, key):
+    """A Boltzmann-noisy human (eq. 4) whose push noise is 20 % of the push,
+    the middle of the generated scenes' 10-30 %: over 20 seeds the first push's
+    verdict is right at least 16 times. The bar (80 %) was set before running:
+    the test split's noisy-human figure is 84.7 % over all families."""
+    s = dataclasses.replace(sc.load(name), learner_model="frozen")
+    fp = runner.first_push(s)
+    # The Laplace covariance of the push is (rationality H)^-1 with
+    # H ~ 2 effort B^T B (B = J_v^T): noise of norm nu ||F|| (scenes._check).
+    b = np.asarray(fp.robot.jacobian(fp.xi[fp.index]))[:3].T
+    hscale = 2 * s.human_effort * float(np.mean(np.linalg.eigvalsh(b.T @ b)))
+    force = (
+        np.linalg.norm(fp.push.force) if fp.push.force is not None else np.linalg.norm(fp.push.u)
+    )
+    noisy = dataclasses.replace(s, human_rationality=3.0 / (hscale * (0.2 * force) ** 2))
+    right = 0
+    for seed in range(20):
+        human = runner.make_human(noisy, fp.robot, np.random.default_rng(seed))
+        push = human.correct(fp.xi, fp.learner.deformation, index=fp.index)
+        d = Diagnoser(s.positions("test"), push=s.human_push, appearance=runner.appearance(s))
+        v = d(fp.learner, fp.xi, push.u, fp.index).verdict
+        got = None if v.best is None else v.best.key
+        right += v.decision == decision and (key is None or got == key)
+    assert right >= 16, f"{right} of 20 right"
