@@ -358,20 +358,27 @@ def test_only_features_that_read_an_object_may_follow_it(panda):
     assert followers == ["gap", "vase"]
 
 
-def test_a_moved_object_realigns_every_feature_that_reads_it(panda, endpoints):
-    """The vase moved onto the path; the push is about the vase's proximity.
-    The gap between laptop and vase reads the vase too, so it follows as well
-    (only its vase end), and equals the true gap feature on the path."""
+def _vase_gap(panda, endpoints):
+    """The vase moved onto the path; the robot has the vase's proximity and the
+    gap between laptop and vase, learned with the vase where it was:
+    (objects now, learner, the features at the true positions, xi)."""
     laptop, vase_train, vase_now = [0.60, -0.30, 0.1], [0.2, -0.5, 0.1], [0.48, 0.10, 0.26]
     prox = cg.features.Proximity("vase", "vase", 0.12)
     gap = cg.features.Between("gap", "laptop", "vase", 0.08)
     fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_train})
     learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
-    xi = np.linspace(*endpoints, 20)
     true_fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_now})
+    return {"laptop": laptop, "vase": vase_now}, learner, true_fs, np.linspace(*endpoints, 20)
+
+
+def test_a_moved_object_realigns_every_feature_that_reads_it(panda, endpoints):
+    """The vase moved onto the path; the push is about the vase's proximity.
+    The gap between laptop and vase reads the vase too, so it follows as well
+    (only its vase end), and equals the true gap feature on the path."""
+    now, learner, true_fs, xi = _vase_gap(panda, endpoints)
     human = cg.SimulatedHuman(true_fs, [3.0, 0.0], effort=0.01)
     push = human.correct(xi, learner.deformation, index=8)
-    out = Diagnoser({"laptop": laptop, "vase": vase_now})(learner, xi, push.u, 8)
+    out = Diagnoser(now)(learner, xi, push.u, 8)
     assert out.decision == "misaligned" and out.verdict.best.feature == "vase"
     assert sorted(out.realigned) == ["gap", "vase"]
     assert np.allclose(out.feature_set.waypoint_values(xi), true_fs.waypoint_values(xi), atol=1e-9)
@@ -385,19 +392,13 @@ def test_a_realignment_credits_the_feature_the_human_weighs(panda, endpoints, in
     the robot does. The push is credited to the feature of the human's largest
     weighted change, whatever the robot's weights, and the realignment moves
     both and is checked as one claim."""
-    laptop, vase_train, vase_now = [0.60, -0.30, 0.1], [0.2, -0.5, 0.1], [0.48, 0.10, 0.26]
-    prox = cg.features.Proximity("vase", "vase", 0.12)
-    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
-    fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_train})
-    learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
-    xi = np.linspace(*endpoints, 20)
-    true_fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_now})
+    now, learner, true_fs, xi = _vase_gap(panda, endpoints)
     human = cg.SimulatedHuman(true_fs, list(human_theta), effort=0.01)
     push = human.correct(xi, learner.deformation, index=index)
     xi_h = learner.deformation.apply(xi, push.u, index)
     weighted = np.asarray(human_theta) * (true_fs.phi(xi) - true_fs.phi(xi_h))
     about = true_fs.names[int(np.argmax(weighted))]
-    out = Diagnoser({"laptop": laptop, "vase": vase_now})(learner, xi, push.u, index)
+    out = Diagnoser(now)(learner, xi, push.u, index)
     assert out.decision == "misaligned", out.reason
     assert out.verdict.best.feature == about, (weighted, out.verdict.best.key)
     assert sorted(out.realigned) == ["gap", "vase"]
