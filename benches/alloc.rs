@@ -21,8 +21,9 @@ use corrigible::trajectory::Trajectory;
 use nalgebra::{DMatrix, Matrix6xX, Vector3};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::hint::black_box;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+mod support;
+use support::panda;
 
 struct Counting;
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
@@ -92,23 +93,6 @@ fn report<R, F: FnMut() -> R>(name: &str, Counted(mut f): Counted<F>) {
     for _ in 0..repeat {
         black_box(f());
     }
-}
-
-fn pybullet_data() -> PathBuf {
-    if let Ok(p) = std::env::var("PYBULLET_DATA") {
-        return PathBuf::from(p);
-    }
-    let out = std::process::Command::new("python3")
-        .args(["-c", "import pybullet_data; print(pybullet_data.getDataPath())"])
-        .output()
-        .expect("python3 must run to locate pybullet_data (or set PYBULLET_DATA)");
-    assert!(out.status.success(), "pip install pybullet, or set PYBULLET_DATA");
-    PathBuf::from(String::from_utf8_lossy(&out.stdout).trim())
-}
-
-fn panda() -> Robot {
-    let urdf = pybullet_data().join("franka_panda/panda.urdf");
-    Robot::from_urdf_file(&urdf, "panda_grasptarget").expect("Panda URDF")
 }
 
 fn q_b() -> [f64; 7] {

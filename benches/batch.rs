@@ -22,8 +22,9 @@ use corrigible::trajectory::Trajectory;
 use criterion::{criterion_group, criterion_main, BenchmarkGroup, Criterion, Throughput};
 use nalgebra::Vector3;
 use std::hint::black_box;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
+mod support;
+use support::panda;
 
 /// Items per batch.
 const N: usize = 64;
@@ -34,29 +35,6 @@ const MU: f64 = 0.05;
 const WINDOW: usize = 5;
 /// Size of each simulated push, a horizontal force at the end effector, in N.
 const PUSH_NEWTONS: f64 = 20.0;
-
-fn pybullet_data() -> PathBuf {
-    if let Ok(p) = std::env::var("PYBULLET_DATA") {
-        return PathBuf::from(p);
-    }
-    let out = std::process::Command::new("python3")
-        .args(["-c", "import pybullet_data; print(pybullet_data.getDataPath())"])
-        .output()
-        .unwrap_or_else(|e| {
-            panic!("python3 did not run ({e}): set PYBULLET_DATA to the pybullet_data folder")
-        });
-    assert!(
-        out.status.success(),
-        "python3 cannot import pybullet_data: pip install pybullet, or set PYBULLET_DATA"
-    );
-    PathBuf::from(String::from_utf8_lossy(&out.stdout).trim())
-}
-
-fn panda() -> Robot {
-    let urdf = pybullet_data().join("franka_panda/panda.urdf");
-    Robot::from_urdf_file(&urdf, "panda_grasptarget")
-        .unwrap_or_else(|e| panic!("cannot load {}: {e}", urdf.display()))
-}
 
 /// The joint-space line from Q_A to Q_A with the base turned by 1 rad and the
 /// shoulder by 0.3 rad, and two proximity features on objects 6 and 8 cm off

@@ -16,7 +16,8 @@ use corrigible::trajectory::Trajectory;
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{DMatrix, Matrix6xX, Vector3};
 use std::hint::black_box;
-use std::path::PathBuf;
+mod support;
+use support::{panda, pybullet_data};
 
 /// Start of the benchmark trajectory: well inside the limits, gripper over the table.
 const Q_A: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8];
@@ -34,42 +35,6 @@ fn q_b() -> [f64; 7] {
     q[0] += 1.0;
     q[1] += 0.3;
     q
-}
-
-/// The pybullet_data folder, or a panic saying how to provide it.
-fn pybullet_data() -> PathBuf {
-    if let Ok(p) = std::env::var("PYBULLET_DATA") {
-        return PathBuf::from(p);
-    }
-    let how = "set PYBULLET_DATA to the pybullet_data folder, or install pybullet (pip install pybullet) \
-               so that `python3 -c \"import pybullet_data\"` works";
-    let out = match std::process::Command::new("python3")
-        .args(["-c", "import pybullet_data; print(pybullet_data.getDataPath())"])
-        .output()
-    {
-        Ok(out) => out,
-        Err(e) => {
-            panic!("benchmarks need the Panda URDF from pybullet_data: python3 did not run ({e}); {how}")
-        }
-    };
-    if !out.status.success() {
-        panic!(
-            "benchmarks need the Panda URDF from pybullet_data: python3 could not import it ({}); {how}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
-    }
-    PathBuf::from(String::from_utf8_lossy(&out.stdout).trim())
-}
-
-fn panda() -> Robot {
-    let urdf = pybullet_data().join("franka_panda/panda.urdf");
-    assert!(
-        urdf.is_file(),
-        "no Panda URDF at {} (is PYBULLET_DATA the pybullet_data folder?)",
-        urdf.display()
-    );
-    Robot::from_urdf_file(&urdf, "panda_grasptarget")
-        .unwrap_or_else(|e| panic!("cannot load {}: {e}", urdf.display()))
 }
 
 /// The straight joint-space line from Q_A to q_b() with `t` waypoints.

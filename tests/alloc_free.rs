@@ -7,13 +7,14 @@
 use corrigible::correction::CorrectionProblem;
 use corrigible::deformation::Deformation;
 use corrigible::features::{raw_state_dim, Feature, FeatureSet};
-use corrigible::kinematics::Robot;
 use corrigible::mlp::Mlp;
 use corrigible::trajectory::Trajectory;
 use nalgebra::{DMatrix, Matrix6xX};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::path::PathBuf;
+#[path = "../benches/support/mod.rs"]
+mod support;
+use support::panda;
 
 struct PerThread;
 
@@ -52,20 +53,6 @@ fn allocations(f: impl FnOnce()) -> u64 {
     let before = ALLOCATIONS.with(Cell::get);
     f();
     ALLOCATIONS.with(Cell::get) - before
-}
-
-fn panda() -> Robot {
-    let data = std::env::var("PYBULLET_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| {
-            let out = std::process::Command::new("python3")
-                .args(["-c", "import pybullet_data; print(pybullet_data.getDataPath())"])
-                .output()
-                .expect("python3 must run to locate pybullet_data (or set PYBULLET_DATA)");
-            assert!(out.status.success(), "pip install pybullet, or set PYBULLET_DATA");
-            PathBuf::from(String::from_utf8_lossy(&out.stdout).trim())
-        });
-    Robot::from_urdf_file(&data.join("franka_panda/panda.urdf"), "panda_grasptarget").unwrap()
 }
 
 const Q_A: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8];
