@@ -584,7 +584,7 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
 PROFILE_WIDTHS = True
 #: Golden-section steps in log width: the bracket (the best grid point's
 #: neighbours, a factor of 4) shrinks by 0.618 per step, so 16 steps pin the
-#: width to 0.06 %: a precision, not a tuned constant.
+#: width to 0.06 %: a precision, not a tuned constant. One evaluation a step.
 PROFILE_STEPS = 16
 
 
@@ -637,20 +637,24 @@ def _profiled(fs: FeatureSet, hyps: list, push: tuple, model: ShareModel) -> lis
         out = explained_shares(FeatureSet(fs.robot, feats, fs.objects), *push)
         return out.features, out.gradients
 
+    def value(features):
+        return np.array([f.share if model.touched(f) else 0.0 for f in features])
+
     a = np.array([t[2] for t in todo])
     b = np.array([t[3] for t in todo])
     c, e = b - golden * (b - a), a + golden * (b - a)
-    fc, _ = shares_at(c)
-    fe, _ = shares_at(e)
+    sc, se = value(shares_at(c)[0]), value(shares_at(e)[0])
     for _ in range(PROFILE_STEPS):
-        sc = np.array([f.share if model.touched(f) else 0.0 for f in fc])
-        se = np.array([f.share if model.touched(f) else 0.0 for f in fe])
-        left = sc >= se  # the maximum is in [a, e]
-        b = np.where(left, e, b)
-        a = np.where(left, a, c)
-        c, e = b - golden * (b - a), a + golden * (b - a)
-        fc, _ = shares_at(c)
-        fe, _ = shares_at(e)
+        # The maximum is in [a, e] where sc >= se, else in [c, b]. The kept
+        # interior point is the next step's other one (golden ratio), so each
+        # step evaluates one new width per template, in one FeatureSet.
+        left = sc >= se
+        a, b = np.where(left, a, c), np.where(left, e, b)
+        c_new, e_new = b - golden * (b - a), a + golden * (b - a)
+        probe = np.where(left, c_new, e_new)
+        sp = value(shares_at(probe)[0])
+        c, e = np.where(left, c_new, e), np.where(left, c, e_new)
+        sc, se = np.where(left, sp, se), np.where(left, sc, sp)
     mid = (a + b) / 2.0
     fm, gm = shares_at(mid)
     out = []
