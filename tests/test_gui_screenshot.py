@@ -1,6 +1,7 @@
 """The GUI under a virtual display (issue 12): the window shows the arm and the
 drawn plan. Runs where Xvfb is installed (`.ci/run` installs it when it can,
-`apt-get install xvfb` elsewhere) and is skipped otherwise.
+`apt-get install xvfb` elsewhere) and is skipped otherwise, except under
+`.ci/run` with Xvfb present, where a skip would hide a broken GUI and fails.
 
 The GUI runs in a child process on its own X display, so it never shares a
 PyBullet client with the headless tests. The plan is read off a grab of the
@@ -19,7 +20,15 @@ import time
 
 import pytest
 
-pytestmark = pytest.mark.skipif(shutil.which("Xvfb") is None, reason="Xvfb is not installed")
+#: Set by .ci/run where Xvfb is installed: then nothing may skip this test.
+REQUIRED = os.environ.get("CORRIGIBLE_REQUIRE_GUI_TEST") == "1"
+
+
+def _unavailable(why: str):
+    if REQUIRED:
+        pytest.fail(f"the GUI test is required here (CORRIGIBLE_REQUIRE_GUI_TEST=1) but {why}")
+    pytest.skip(why)
+
 
 CHILD = r"""
 import json, os, sys, time
@@ -65,6 +74,8 @@ print("RESULT " + json.dumps({"before": before, "after": after, "arm": arm}))
 @pytest.fixture
 def display():
     """A fresh Xvfb display, stopped after the test."""
+    if shutil.which("Xvfb") is None:
+        _unavailable("Xvfb is not installed")
     for n in range(91, 120):
         if os.path.exists(f"/tmp/.X11-unix/X{n}") or os.path.exists(f"/tmp/.X{n}-lock"):
             continue
@@ -82,11 +93,14 @@ def display():
             proc.terminate()
             proc.wait(10)
             return
-    pytest.skip("no free X display number for Xvfb")
+    _unavailable("no free X display number for Xvfb")
 
 
 def test_the_window_shows_the_arm_and_the_drawn_plan(display):
-    pytest.importorskip("PIL.ImageGrab")
+    try:
+        from PIL import ImageGrab  # noqa: F401
+    except ImportError:
+        _unavailable("Pillow's ImageGrab is not installed")
     env = {**os.environ, "DISPLAY": display}
     run = subprocess.run(
         [sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=240
