@@ -398,7 +398,8 @@ def test_a_realignment_credits_the_feature_the_human_weighs(panda, endpoints, in
     xi_h = learner.deformation.apply(xi, push.u, index)
     weighted = np.asarray(human_theta) * (true_fs.phi(xi) - true_fs.phi(xi_h))
     about = true_fs.names[int(np.argmax(weighted))]
-    out = Diagnoser(now)(learner, xi, push.u, index)
+    # The verdict on this one push (not pooled with repeats: max_pooled=1).
+    out = Diagnoser(now, max_pooled=1)(learner, xi, push.u, index)
     assert out.decision == "misaligned", out.reason
     assert out.verdict.best.feature == about, (weighted, out.verdict.best.key)
     assert sorted(out.realigned) == ["gap", "vase"]
@@ -466,7 +467,12 @@ def test_a_joint_verdict_is_checked_with_the_joint_share():
             continue
         s = spec.scenario()
         fp = runner.first_push(s)
-        d = Diagnoser(s.positions("test"), push=s.human_push, appearance=runner.appearance(s))
+        d = Diagnoser(
+            s.positions("test"),
+            push=s.human_push,
+            appearance=runner.appearance(s),
+            max_pooled=1,  # the verdict on this push alone
+        )
         out = d(fp.learner, fp.xi, fp.push.u, fp.index)
         if out.verdict.joint and out.verdict.decision == "misaligned":
             found = out

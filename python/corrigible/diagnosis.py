@@ -51,6 +51,17 @@ Earlier, weight x lowering against weight x sensitivity: 89.1 -> 89.7 %. Then:
 When another hypothesis is within the tie, the verdict says ``ambiguous``: the
 robot acts on the winner and reports that it could ask.
 
+A noisy human's single push may not settle near-tied explanations, whatever
+rule picks between them. :func:`margin` gives the verdict's log posterior odds
+against the most likely different outcome. Below :data:`CONFIDENCE` (19 to 1),
+:class:`corrigible.repair.Diagnoser` defers the push: the robot keeps its plan,
+so the human pushes again at the same waypoint, and the verdict is taken on
+the mean of the pushes, whose noise shrinks as 1/sqrt(n). The odds count n
+pushes: repeats that agree make a residual difference decisive (a precise
+human settles it at the second push), repeats that scatter do not. Dev split,
+250 scenes per family, the verdict acted on: noisy humans 88.9 -> 90.7 %,
+rational unchanged at 97.8 %, all 93.3 -> 94.2 %.
+
 When no single feature of the robot's explains the push (a human who weighs
 several features at once: the paper's Assumption 1 off), every hypothesis is
 scored again together with the robot's other touched features as they are, by
@@ -238,6 +249,8 @@ class Verdict:
     #: True when no single feature explains the push and the verdict rests on
     #: several at once (shares of :func:`corrigible.explain.joint_share`).
     joint: bool = False
+    #: For a joint verdict: the hypotheses scored alone (the first pass).
+    single: list = field(default_factory=list, repr=False)
 
     @property
     def share(self) -> float:
@@ -296,6 +309,103 @@ def evidence(h: Hypothesis, k: int) -> float:
     residuals (to the power (k-1)/2), not the difference of their shares. No
     constant is chosen here."""
     return math.log(max(h.strength, 1e-300)) + log_likelihood(h.score.cosine, k)
+
+
+#: How sure a verdict must be, against every different outcome, before the
+#: robot acts on it while it may still pool repeated pushes (:func:`margin`,
+#: corrigible.repair.Diagnoser): posterior odds of 19 to 1, the 95 % the
+#: verdicts are asked to reach. A stated level, not a value fitted to results.
+CONFIDENCE = 0.95
+
+
+def outcome_of(h: Hypothesis) -> tuple:
+    """What acting on `h` amounts to: the verdict it gives and what it names."""
+    if h.kind == "missing":
+        return ("missing",)
+    if h.kind == "as-is":
+        return ("aligned", h.feature)
+    return ("misaligned", h.feature, h.object)
+
+
+def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> float:
+    """Log posterior odds of the verdict's outcome against the most likely
+    different one (any explaining hypothesis that would have the robot act
+    otherwise), from n pushes pooled at one waypoint of one plan.
+
+    The pushes are y_i = s d + e_i with isotropic noise of unknown size sigma;
+    integrating s and sigma (1/sigma) out as :func:`log_likelihood` does gives
+    a likelihood ~ (W + n ||y_mean||^2 r)^(-(nk-1)/2), with r = 1 - share the
+    residual of the mean push along d and W the pushes' scatter about their
+    mean. Divided by n ||y_mean||^2 (`scatter` = W / (n ||y_mean||^2)), the
+    odds of the winner against a competitor are ((nk - 1) / 2) log((scatter
+    + r_c) / (scatter + r_w)). For one push that is the ratio of residuals to
+    the power (k-1)/2. Repeated pushes that agree (small scatter) make a
+    residual difference decisive; pushes that scatter say the human is noisy,
+    and a noisy single push does not settle near-tied explanations.
+
+    A verdict is its winner's outcome, chosen by rules beyond the residual
+    (strength, perception), so the margin may be negative. The winner's own
+    feature as it is does not compete with it following an object: perception,
+    not the push, decides between those (module doc). When nothing explains
+    the push there is no likelihood to compare: the margin is 0 while a
+    touched feature lowers along it (a repeat may show the push was about
+    it), else infinite (nothing the robot has is even moved). A joint verdict
+    (several features at once) has 0 too: its fit has a coefficient per
+    feature, and with as many features as the push has dimensions every push
+    in their cone is explained exactly, so its residual is no evidence (dev,
+    first pushes: 21 of 116 confident joint verdicts on noisy pushes wrong,
+    against 5 of 260 single ones), unless its outcome explains the push alone:
+    then the hypotheses scored alone give the odds."""
+    if v.joint:
+        win = v.best if v.best is not None else v.suggested
+        key = ("missing",) if v.best is None else outcome_of(win) if win else None
+        alone = [h for h in v.single if h.explains and outcome_of(h) == key]
+        if not alone:
+            return 0.0
+        best = max(alone, key=lambda h: h.score.share)
+        v = Verdict(
+            decision=v.decision,
+            best=None if v.best is None else best,
+            runner_up=None,
+            ambiguous=v.ambiguous,
+            hypotheses=v.single,
+            push_norm=v.push_norm,
+            k=v.k,
+            suggested=best if v.best is None else None,
+        )
+    win = v.best if v.best is not None else v.suggested
+    if win is None:
+        hopeful = any(
+            model.touched(h.score) and h.score.share > RESIDUAL_FLOOR for h in v.hypotheses
+        )
+        return 0.0 if hopeful else math.inf
+    k = max(int(v.k), 1)
+    mine = outcome_of(win) if v.best is not None else ("missing",)
+
+    def rival(h: Hypothesis) -> bool:
+        if not h.explains or outcome_of(h) == mine:
+            return False
+        return not (win.kind != "as-is" and h.kind == "as-is" and h.feature == win.feature)
+
+    rivals = [h for h in v.hypotheses if rival(h)]
+    if not rivals:
+        return math.inf
+    r_c = min(model.residual(h.score.share) for h in rivals)
+    return log_odds(model.residual(win.score.share), r_c, n, k, scatter)
+
+
+def log_odds(r_win: float, r_rival: float, n: int, k: int, scatter: float = 0.0) -> float:
+    """log P(pushes | winner) / P(pushes | rival) for n pushes in k dimensions
+    whose mean leaves residuals (1 - cos^2) r_win and r_rival along the two
+    directions, with `scatter` their spread (:func:`margin`). Exact for a size
+    s of either sign, integrated flat, and noise sigma with the 1/sigma prior;
+    checked against numerical integration in tests/test_pooling.py."""
+    return 0.5 * (n * k - 1) * math.log((scatter + r_rival) / (scatter + r_win))
+
+
+def confident(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> bool:
+    """The verdict's outcome is at least :data:`CONFIDENCE` likely (:func:`margin`)."""
+    return margin(v, model, n, scatter) >= math.log(CONFIDENCE / (1.0 - CONFIDENCE))
 
 
 def _pick(explaining: list[Hypothesis], model: ShareModel, k: int = 3):
@@ -517,6 +627,7 @@ def decide(hyps: list, model: ShareModel, shares) -> Verdict:
             if jv.best is not None or jv.suggested is not None:
                 jv.hypotheses = hyps + joint
                 jv.joint = True
+                jv.single = hyps
                 v = jv
     return _credit(v, hyps, model, shares.y)
 

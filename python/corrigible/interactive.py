@@ -164,6 +164,9 @@ class Session:
             push=scenario.human_push,
             identities_known=scenario.learner_identities == "known",
             appearance=appearance(scenario),
+            # Every drag is acted on: a mouse rarely repeats a push at one
+            # waypoint, which pooling (Diagnoser.max_pooled) waits for.
+            max_pooled=1,
         )
         self.history: list = []
         self._show(plan.status)

@@ -271,7 +271,10 @@ def algorithm1(
     With `diagnoser` (corrigible.repair.Diagnoser: Algorithm 2 decided by the
     explained share) every push is judged by it; the loop applies the outcome
     it returns (the repaired features and weights) and updates the weights with
-    its Gamma. `on_low_confidence` is the older hook, run only when beta-hat is
+    its Gamma. A "deferred" outcome (the diagnosis is not yet sure) keeps the
+    plan and the weights, so the human's next push repeats this one; once a
+    verdict settles on pooled pushes, the loop learns from their mean, once for
+    each. `on_low_confidence` is the older hook, run only when beta-hat is
     low (the paper's trigger); give one or the other.
     """
     if diagnoser is not None and on_low_confidence is not None:
@@ -333,19 +336,31 @@ def algorithm1(
                 )
         before = learner.theta.copy()
         names_before = learner.names
+        deferred = False
         if diagnoser is not None:
             outcome = diagnoser(learner, xi, u_h, index, list(history))
             extra["beta_detected"] = d.beta
             extra.update(outcome.to_json())
             learner.feature_set, learner.theta = outcome.feature_set, outcome.theta
-            if outcome.realigned or outcome.added or outcome.learned:
+            pushes = outcome.pooled or [u_h]
+            deferred = outcome.decision == "deferred"
+            if deferred:
+                n = outcome.info.get("pooled", 1)
+                say(
+                    f"  deferred: not yet sure what the push is about ({n} push(es) at this "
+                    "waypoint); keeping the plan for the human to push again"
+                )
+            elif len(pushes) > 1 or outcome.realigned or outcome.added or outcome.learned:
                 # Learner.detect itself: the paper's u* and beta-hat with the
-                # repaired features, for the record (not a second push).
-                d = Learner.detect(learner, xi, u_h, index)
+                # repaired features and the pooled push, for the record.
+                d = Learner.detect(learner, xi, np.mean(pushes, axis=0), index)
                 say(f"  {outcome.decision}: beta-hat now {d.beta:.4g}")
             extra["beta_repaired"] = d.beta
-            history.append((xi, u_h, index))
-            learner.theta, gamma = _update_with(learner, d, outcome.gamma)
+            gamma = 0.0
+            if not deferred:
+                for u in pushes:  # each pooled push counts once, as its mean
+                    history.append((xi, u, index))
+                    learner.theta, gamma = _update_with(learner, d, outcome.gamma)
         else:
             if on_low_confidence is not None:
                 extra["beta_detected"] = d.beta
@@ -366,12 +381,13 @@ def algorithm1(
             history.append((xi, u_h, index))
             learner.theta, gamma = learner.update(d)
         cost_before = float(human.true_cost(xi))
-        say("replanning ...")
-        plan = learner.plan(start, goal, n_waypoints, seed=xi)
-        _say_clearance(say, "the replan", plan)
-        if plan.min_distance is not None:
-            extra["plan_min_distance"] = plan.min_distance
-        xi = plan.xi
+        if not deferred:  # a deferred push changed nothing: the same plan stands
+            say("replanning ...")
+            plan = learner.plan(start, goal, n_waypoints, seed=xi)
+            _say_clearance(say, "the replan", plan)
+            if plan.min_distance is not None:
+                extra["plan_min_distance"] = plan.min_distance
+            xi = plan.xi
         records.append(
             CorrectionRecord(
                 index=index,

@@ -22,6 +22,7 @@ Two ways to decide, one module:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -476,6 +477,18 @@ class Repairer:
         context["extra"].update(info)
 
 
+def _scatter(pushes: list, basis) -> float:
+    """The pushes' scatter about their mean, in the push basis, over n times
+    the mean's squared length (diagnosis.margin's W / (n ||y_mean||^2)); 0 for
+    one push."""
+    if len(pushes) < 2:
+        return 0.0
+    y = np.asarray(pushes) @ np.asarray(basis)
+    mean = y.mean(axis=0)
+    size = len(pushes) * float(mean @ mean)
+    return float(np.sum((y - mean) ** 2)) / size if size > 0.0 else math.inf
+
+
 def _reads_every_object(feature) -> bool:
     """A learned feature (possibly shifted) reads the whole task state."""
     return objects_read(feature) is None
@@ -524,9 +537,11 @@ class Outcome:
 
     decision: "aligned", "misaligned" (`realigned` or `added` say what was
     repaired), "missing" (no feature explains the push; `learned` names the
-    feature learned for it, empty when nobody could teach) or "repair_failed"
+    feature learned for it, empty when nobody could teach), "repair_failed"
     (a repair was tried and does not explain the push; the representation is
-    left as it was, `reason` says why).
+    left as it was, `reason` says why) or "deferred" (the verdict is not yet
+    sure enough: the robot keeps its plan, learns nothing and waits for the
+    human to push again; `verdict` is its best guess so far).
     gamma: the confidence the weight update uses (P(E = 1 | share) of the
     explanation after the repair; 0 when nothing explains the push).
     """
@@ -542,6 +557,10 @@ class Outcome:
     learned: list[str] = field(default_factory=list)
     reason: str | None = None
     info: dict = field(default_factory=dict)
+    #: The pushes the verdict rests on (this one and the repeats pooled with
+    #: it, Diagnoser's `max_pooled`), for the loop to learn from once it acts;
+    #: empty: this push alone.
+    pooled: list = field(default_factory=list)
 
     def to_json(self) -> dict:
         if self.verdict is None:  # a hook that does not diagnose (the plain update)
@@ -559,6 +578,10 @@ class Outcome:
             "verdict": self.verdict.to_json(),
             **self.info,
         }
+
+
+#: Diagnoser's default bound on the pushes pooled before it acts (max_pooled).
+MAX_POOLED = 5
 
 
 class Diagnoser:
@@ -591,6 +614,14 @@ class Diagnoser:
         FeatureSet holding that explanation's feature alone); returns the index
         of the chosen one, or None to keep the robot's pick. :class:`HumanChoice`
         answers for a simulated human. None: never ask.
+    max_pooled: how many pushes at one waypoint of one plan the robot may pool
+        before it acts. While the verdict on their mean is not
+        :data:`corrigible.diagnosis.CONFIDENCE` sure (diagnosis.margin), the
+        push is "deferred": the robot keeps its plan and waits for the human
+        to push again, and the repeats, averaged, cancel a noisy human's noise.
+        Pushes that agree to rounding (a precise human) settle it at once. 1:
+        act on every push alone. A bound on how often the human is made to
+        repeat, not a fitted constant.
     """
 
     def __init__(
@@ -603,13 +634,12 @@ class Diagnoser:
         appearance: dict | None = None,
         templates: bool = True,
         ask=None,
+        max_pooled: int = MAX_POOLED,
     ):
         from .diagnosis import ShareModel
         from .explain import PUSH_KINDS
 
         if push not in PUSH_KINDS:
-            from .errors import ParameterError
-
             raise ParameterError(f"push: must be one of {PUSH_KINDS}, got {push!r}")
         self.objects_now = {k: np.asarray(v, float) for k, v in objects_now.items()}
         self.model = model or ShareModel()
@@ -618,7 +648,12 @@ class Diagnoser:
         self.identities_known = identities_known
         self.appearance = dict(appearance or {})
         self.templates = templates
+        if isinstance(max_pooled, bool) or not isinstance(max_pooled, int) or max_pooled < 1:
+            raise ParameterError(f"max_pooled: must be an integer >= 1, got {max_pooled!r}")
         self.ask = ask
+        self.max_pooled = max_pooled
+        # Deferred pushes waiting for a repeat: (xi_r, index, [u, ...]).
+        self.pending: tuple | None = None
         self.learned_count = 0
         # Objects whose features are already realigned (or copied), by position.
         self.done: dict[str, np.ndarray] = {}
@@ -697,13 +732,15 @@ class Diagnoser:
 
     def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
         from ._core import Feature, FeatureSet
-        from .diagnosis import follow, judge
+        from .diagnosis import RESIDUAL_FLOOR, confident, follow, judge, margin
         from .errors import Error
         from .explain import explained_shares, push_basis
 
         fs0, theta0 = learner.feature_set, np.asarray(learner.theta, float).copy()
         basis = push_basis(fs0.robot, xi_r[index], self.push)
         cands = self.candidates(fs0)
+        pooled = self._pool(xi_r, np.asarray(u_h, float), index)
+        u_h = np.mean(pooled, axis=0)
         v = judge(
             fs0,
             xi_r,
@@ -716,7 +753,17 @@ class Diagnoser:
             objects_now=self.objects_now if self.templates else None,
             theta=theta0,
         )
-        out = Outcome(v.decision, v, fs0, theta0, 0.0, info={"threshold": self.model.threshold})
+        n, scatter = len(pooled), _scatter(pooled, basis)
+        info = {"threshold": self.model.threshold, "pooled": n}
+        m = margin(v, self.model, n, scatter)
+        info["margin"] = m if math.isfinite(m) else None
+        out = Outcome(v.decision, v, fs0, theta0, 0.0, info=info, pooled=pooled)
+        settled = confident(v, self.model, n, scatter) or (n > 1 and scatter < RESIDUAL_FLOOR)
+        if not settled and n < self.max_pooled and not (v.ambiguous and self.ask is not None):
+            out.decision, out.pooled = "deferred", []
+            self.pending = (np.asarray(xi_r, float).copy(), int(index), pooled)
+            return out
+        self.pending = None
         best = v.best
         if v.ambiguous and self.ask is not None:
             best = self._asked(learner, xi_r, u_h, index, v, cands, out)
@@ -824,6 +871,15 @@ class Diagnoser:
         out.feature_set, out.theta = fs, theta
         out.gamma = self.model.gamma(after)
         return out
+
+    def _pool(self, xi_r, u_h, index: int) -> list:
+        """This push and the deferred ones it repeats: pushes at the same
+        waypoint of the same plan (the robot kept it while it waited)."""
+        if self.pending is not None:
+            xi, at, us = self.pending
+            if at == index and xi.shape == np.shape(xi_r) and np.allclose(xi, xi_r, atol=1e-9):
+                return [*us, u_h]
+        return [u_h]
 
     def _replay(self, learner, fs, weight: float, history) -> float:
         """The new feature's weight after the stored pushes, each counted once

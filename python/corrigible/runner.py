@@ -254,6 +254,7 @@ def run_scenario(
                 teacher=teacher,
                 identities_known=scenario.learner_identities == "known",
                 appearance=appearance(scenario),
+                max_pooled=max_pooled(scenario.corrections),
             )
         elif policy is None:
             from .repair import AlignmentPolicy
@@ -467,6 +468,17 @@ def format_report(scenario: Scenario, result: RunResult) -> str:
     return "\n".join(out)
 
 
+def max_pooled(corrections: int) -> int:
+    """How many pushes the Diagnoser may pool in a simulated run of
+    `corrections` pushes: its default (5), but never more than the run has,
+    so the last push is acted on rather than left deferred (a one-push
+    scenario asks what the robot makes of that push). A simulation's
+    convenience: a robot among people does not know how often they will push."""
+    from .repair import MAX_POOLED
+
+    return max(1, min(MAX_POOLED, int(corrections)))
+
+
 def _diagnosis_lines(extra: dict) -> list[str]:
     """Algorithm 2's part of a correction's report, when it ran."""
     if "decision" not in extra:
@@ -518,6 +530,17 @@ def _diagnosis_lines(extra: dict) -> list[str]:
             )
         if extra.get("reason"):
             out.append(f"  repair failed: {extra['reason']}")
+        pooled, odds = extra.get("pooled", 1), extra.get("margin")
+        sure = "decisive" if odds is None else f"log odds {odds:.2f}"
+        if extra["decision"] == "deferred":
+            out.append(
+                f"  not yet sure ({sure} against the next explanation, after {pooled} push(es) "
+                "here): the plan is kept for the human to push again"
+            )
+        elif pooled > 1:
+            out.append(
+                f"  the verdict rests on {pooled} pushes at this waypoint, averaged ({sure})"
+            )
         out.append(
             f"  beta-hat (eq. 7): {extra['beta_detected']:.4g} detected, "
             f"{extra['beta_repaired']:.4g} after the repair"

@@ -206,6 +206,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
             appearance=runner.appearance(sc),
             identities_known=sc.learner_identities == "known",
             ask=HumanChoice(human, seed=sc.seed) if method == "repair_ask" else None,
+            max_pooled=runner.max_pooled(sc.corrections),
         )
     elif method == "always_learn":
         # Sees no objects elsewhere: its only answers are "aligned" and "learn".
@@ -239,7 +240,11 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
             scene.close()
     seconds = time.perf_counter() - t0
     recs = result.corrections
-    verdict = verdict_of(method, recs[0]) if recs else None
+    # The verdict the robot acted on: the first push it did not defer
+    # (repair.Diagnoser pools repeats while unsure), else its last guess.
+    acted = next((i for i, r in enumerate(recs) if r.extra.get("decision") != "deferred"), None)
+    at = len(recs) - 1 if acted is None else acted
+    verdict = verdict_of(method, recs[at]) if recs else None
     sizes = [len(r.theta_after) for r in recs]
     # Traces asked for, and answers to "which of these is it?"
     queries = sum(1 for r in recs if r.extra.get("learned")) + sum(
@@ -255,6 +260,8 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
         "features_per_correction": sizes,
         "n_corrections": len(recs),
         "first_push_norm": float(recs[0].u_h_norm) if recs else None,
+        # Pushes the verdict rests on (1: the first push alone); None: never settled.
+        "pushes_to_verdict": None if (not recs or acted is None) else acted + 1,
         "later_decisions": [r.extra.get("decision") for r in recs[1:]],
         "seconds_per_correction": seconds / max(len(recs), 1),
         "error": None,

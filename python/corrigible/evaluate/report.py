@@ -239,6 +239,13 @@ def _full_cell(entries: list[dict], scenes: list[dict], n_errors: int) -> dict:
             "regret_q3": q3,
             "features_added_mean": _mean(e.get("features_added") for e in entries),
             "queries_mean": _mean(e.get("queries") for e in entries),
+            # Pushes the acted-on verdict rested on (repair.Diagnoser pools
+            # repeats while unsure); scenes whose verdict never settled are
+            # counted apart.
+            "pushes_mean": _mean(e.get("pushes_to_verdict") for e in entries),
+            "unsettled": sum(
+                1 for e in entries if e.get("verdict") and e.get("pushes_to_verdict") is None
+            ),
             "ms_per_correction_median": statistics.median(ms) if ms else None,
         }
     )
@@ -576,6 +583,7 @@ def _family_section(agg: dict) -> list[str]:
         "mean regret",
         "features added",
         "queries",
+        "pushes to verdict",
         "ms / correction",
     ]
     rows = []
@@ -595,6 +603,7 @@ def _family_section(agg: dict) -> list[str]:
                     "-" if empty else _num(c["regret_mean"]),
                     "-" if empty else _num(c["features_added_mean"]),
                     "-" if empty else _num(c["queries_mean"]),
+                    "-" if empty else _pushes_text(c),
                     "-" if empty else _num(c["ms_per_correction_median"]),
                 ]
             )
@@ -603,7 +612,10 @@ def _family_section(agg: dict) -> list[str]:
         "",
         "*right*: verdict decision and object/feature right (the `right` field); "
         "*decision*: verdict decision equals the label's. Regret is relative to the "
-        "oracle's true cost. Errored entries are left out (see Errors).",
+        "oracle's true cost. *pushes to verdict*: how many pushes the verdict the robot "
+        "acted on rested on (it pools repeats while unsure), with the scenes whose verdict "
+        "never settled in brackets (their last guess is scored). Errored entries are left "
+        "out (see Errors).",
         "",
     ]
     lines += _table(head, rows)
@@ -728,6 +740,11 @@ def _num(x: Any) -> str:
     if not _finite(x):
         return "-"
     return f"{float(x):.3g}"
+
+
+def _pushes_text(c: dict) -> str:
+    text = _num(c.get("pushes_mean"))
+    return text + (f" ({c['unsettled']} unsettled)" if c.get("unsettled") else "")
 
 
 def _n_text(c: dict) -> str:

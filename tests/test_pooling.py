@@ -1,0 +1,179 @@
+"""Pooling repeated pushes before a verdict (corrigible.repair.Diagnoser's
+max_pooled, corrigible.diagnosis.margin): the odds against numerical
+integration, and the loop keeping its plan while it waits."""
+
+import math
+
+import numpy as np
+import pytest
+
+from corrigible.diagnosis import CONFIDENCE, log_odds
+from corrigible.repair import _scatter
+
+
+def _log_marginal(pushes: np.ndarray, d: np.ndarray) -> float:
+    """log of int int prod_i N(y_i; s d, sigma^2 I) ds dsigma/sigma, numerically
+    (s over the line, log sigma over a wide range)."""
+    from scipy.integrate import dblquad
+
+    n, k = pushes.shape
+    mean = pushes.mean(axis=0)
+    a = float(mean @ d)
+
+    def rss(s):
+        return float(np.sum((pushes - s * d) ** 2))
+
+    # Scale out the peak so the integrand stays in floating range.
+    best = rss(a)
+    sig0 = math.sqrt(best / (n * k))
+
+    def f(s, t):
+        sigma = sig0 * math.exp(t)
+        return math.exp(
+            -n * k * t - (rss(s) - best) / (2 * sigma**2) - best / (2 * sigma**2) + n * k / 2
+        )
+
+    width = 12 * sig0 / math.sqrt(n)
+    val, _ = dblquad(f, -4.0, 6.0, a - width, a + width, epsabs=0, epsrel=1e-9)
+    # Undo the scaling: sigma^-nk = sig0^-nk e^-nkt, and the e^(nk/2) factor.
+    return math.log(val) - n * k / 2 - n * k * math.log(sig0) - n * k / 2 * math.log(2 * math.pi)
+
+
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_log_odds_match_numerical_integration(n):
+    """diagnosis.log_odds is the ratio of the two marginal likelihoods (size
+    and noise integrated out) for n pushes in k = 3 dimensions."""
+    rng = np.random.default_rng(n)
+    d_win = np.array([1.0, 0.0, 0.0])
+    d_rival = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    pushes = 2.0 * d_win + 0.25 * rng.normal(size=(n, 3))
+    mean = pushes.mean(axis=0)
+
+    def residual(d):
+        c = float(mean @ d) / float(np.linalg.norm(mean))
+        return 1.0 - c * c
+
+    scatter = _scatter(list(pushes), np.eye(3))
+    want = _log_marginal(pushes, d_win) - _log_marginal(pushes, d_rival)
+    got = log_odds(residual(d_win), residual(d_rival), n, 3, scatter)
+    assert got == pytest.approx(want, rel=1e-5, abs=1e-6)
+
+
+def test_scatter_is_zero_for_repeats_and_scale_free():
+    basis = np.linalg.qr(np.random.default_rng(0).normal(size=(7, 3)))[0]
+    u = basis @ np.array([1.0, -2.0, 0.5])
+    assert _scatter([u], basis) == 0.0
+    assert _scatter([u, u, u], basis) == pytest.approx(0.0, abs=1e-30)
+    v = basis @ np.array([1.2, -1.5, 0.4])
+    assert _scatter([u, v], basis) > 0.0
+    assert _scatter([10 * u, 10 * v], basis) == pytest.approx(_scatter([u, v], basis))
+
+
+def test_the_confidence_level_is_odds_of_19_to_1():
+    assert math.log(CONFIDENCE / (1 - CONFIDENCE)) == pytest.approx(math.log(19.0))
+
+
+def _vase_gap(panda):
+    """The vase moved; the robot has its proximity and the gap between laptop
+    and vase at the training place (as tests/test_share_diagnosis.py)."""
+    import corrigible as cg
+    from corrigible.loop import Learner
+
+    laptop, vase_train, vase_now = [0.60, -0.30, 0.1], [0.2, -0.5, 0.1], [0.48, 0.10, 0.26]
+    prox = cg.features.Proximity("vase", "vase", 0.12)
+    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
+    fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_train})
+    learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
+    true_fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_now})
+    return {"laptop": laptop, "vase": vase_now}, learner, true_fs
+
+
+def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, endpoints):
+    """A noisy human whose push does not settle which feature it is about: the
+    robot keeps its plan and weights, the human pushes again at the same
+    waypoint, and the verdict, when it comes, rests on every push since."""
+    import corrigible as cg
+    from corrigible.loop import algorithm1
+    from corrigible.repair import Diagnoser
+
+    now, learner, true_fs = _vase_gap(panda)
+    human = cg.SimulatedHuman(
+        true_fs, [3.0, 0.1], effort=0.01, rationality=2.0, rng=np.random.default_rng(3)
+    )
+    run = algorithm1(
+        learner, human, *endpoints, 20, 6, diagnoser=Diagnoser(now, max_pooled=3)
+    )
+    recs = run.corrections
+    decisions = [r.extra["decision"] for r in recs]
+    assert "deferred" in decisions, decisions
+    waiting = 0
+    for prev, r in zip([None, *recs], recs):
+        if prev is not None and prev.extra["decision"] == "deferred":
+            # The same plan and waypoint as the deferred push: a repeat.
+            assert r.index == prev.index
+            assert r.true_cost_before == prev.true_cost_before
+        if r.extra["decision"] == "deferred":
+            assert r.theta_after == r.theta_before and r.gamma == 0.0
+            waiting += 1
+            assert r.extra["pooled"] == waiting
+        else:
+            assert r.extra["pooled"] == waiting + 1
+            waiting = 0
+    assert max(r.extra["pooled"] for r in recs) <= 3
+
+
+@pytest.mark.parametrize("index", [6, 8, 10])
+def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(
+    panda, endpoints, index
+):
+    """A rational human weighing the gap: the credit names the gap although
+    the vase's proximity leaves a smaller residual, so one push is not sure
+    and is deferred; the same push again (no scatter: a precise human) settles
+    it, with the verdict the push alone gives."""
+    import corrigible as cg
+    from corrigible.repair import Diagnoser
+
+    now, learner, true_fs = _vase_gap(panda)
+    xi = np.linspace(*endpoints, 20)
+    u = cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01).correct(
+        xi, learner.deformation, index=index
+    ).u
+    alone = Diagnoser(now, max_pooled=1)(learner, xi, u, index)
+    d = Diagnoser(now)
+    first = d(learner, xi, u, index)
+    assert first.decision == "deferred" and first.info["pooled"] == 1
+    assert first.theta.tolist() == learner.theta.tolist() and not first.realigned
+    second = d(learner, xi, u.copy(), index)
+    assert second.info["pooled"] == 2 and len(second.pooled) == 2
+    assert second.decision == alone.decision == "misaligned"
+    assert second.verdict.best.key == alone.verdict.best.key == "gap@vase"
+    assert sorted(second.realigned) == sorted(alone.realigned) == ["gap", "vase"]
+
+
+def test_a_push_elsewhere_is_not_pooled_with_a_deferred_one(panda, endpoints):
+    """Pooling averages repeats of one push: a push at another waypoint (or on
+    another plan) starts afresh."""
+    import corrigible as cg
+    from corrigible.repair import Diagnoser
+
+    now, learner, true_fs = _vase_gap(panda)
+    xi = np.linspace(*endpoints, 20)
+    human = cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01)
+    d = Diagnoser(now)
+    assert d(learner, xi, human.correct(xi, learner.deformation, index=6).u, 6).decision == (
+        "deferred"
+    )
+    other = d(learner, xi, human.correct(xi, learner.deformation, index=8).u, 8)
+    assert other.info["pooled"] == 1
+    moved = xi + 1e-3
+    again = d(learner, moved, human.correct(moved, learner.deformation, index=8).u, 8)
+    assert again.info["pooled"] == 1
+
+
+def test_max_pooled_is_checked():
+    from corrigible.errors import ParameterError
+    from corrigible.repair import Diagnoser
+
+    for bad in (0, -1, 2.5, True, "3"):
+        with pytest.raises(ParameterError, match="max_pooled"):
+            Diagnoser({}, max_pooled=bad)
