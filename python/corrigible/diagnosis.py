@@ -59,8 +59,9 @@ so the human pushes again at the same waypoint, and the verdict is taken on
 the mean of the pushes, whose noise shrinks as 1/sqrt(n). The odds count n
 pushes: repeats that agree make a residual difference decisive (a precise
 human settles it at the second push), repeats that scatter do not. Dev split,
-250 scenes per family, the verdict acted on: noisy humans 88.9 -> 90.7 %,
-rational unchanged at 97.8 %, all 93.3 -> 94.2 %.
+250 scenes per family, the verdict acted on: noisy humans 88.9 -> 91.3 %,
+rational unchanged at 97.8 %, all 93.3 -> 94.5 % (test split, reported only:
+90.7 -> 93.6 %, noisy 84.7 -> 90.3 %).
 
 When no single feature of the robot's explains the push (a human who weighs
 several features at once: the paper's Assumption 1 off), every hypothesis is

@@ -261,7 +261,7 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
         "n_corrections": len(recs),
         "first_push_norm": float(recs[0].u_h_norm) if recs else None,
         # Pushes the verdict rests on (1: the first push alone); None: never settled.
-        "pushes_to_verdict": None if (not recs or acted is None) else acted + 1,
+        "pushes_to_verdict": None if (verdict is None or acted is None) else acted + 1,
         "later_decisions": [r.extra.get("decision") for r in recs[1:]],
         "seconds_per_correction": seconds / max(len(recs), 1),
         "error": None,

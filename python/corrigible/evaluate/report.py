@@ -613,9 +613,9 @@ def _family_section(agg: dict) -> list[str]:
         "*right*: verdict decision and object/feature right (the `right` field); "
         "*decision*: verdict decision equals the label's. Regret is relative to the "
         "oracle's true cost. *pushes to verdict*: how many pushes the verdict the robot "
-        "acted on rested on (it pools repeats while unsure), with the scenes whose verdict "
-        "never settled in brackets (their last guess is scored). Errored entries are left "
-        "out (see Errors).",
+        "acted on rested on (it pools repeats while unsure; methods without a verdict "
+        "show -), with the scenes whose verdict never settled in brackets (their last guess "
+        "is scored). Errored entries are left out (see Errors).",
         "",
     ]
     lines += _table(head, rows)
