@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from corrigible.diagnosis import CONFIDENCE, log_odds
 from corrigible.repair import _scatter
 
@@ -100,9 +99,7 @@ def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, 
     human = cg.SimulatedHuman(
         true_fs, [3.0, 0.1], effort=0.01, rationality=2.0, rng=np.random.default_rng(3)
     )
-    run = algorithm1(
-        learner, human, *endpoints, 20, 6, diagnoser=Diagnoser(now, max_pooled=3)
-    )
+    run = algorithm1(learner, human, *endpoints, 20, 6, diagnoser=Diagnoser(now, max_pooled=3))
     recs = run.corrections
     decisions = [r.extra["decision"] for r in recs]
     assert "deferred" in decisions, decisions
@@ -123,9 +120,7 @@ def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, 
 
 
 @pytest.mark.parametrize("index", [6, 8, 10])
-def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(
-    panda, endpoints, index
-):
+def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(panda, endpoints, index):
     """A rational human weighing the gap: the credit names the gap although
     the vase's proximity leaves a smaller residual, so one push is not sure
     and is deferred; the same push again (no scatter: a precise human) settles
@@ -135,9 +130,11 @@ def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(
 
     now, learner, true_fs = _vase_gap(panda)
     xi = np.linspace(*endpoints, 20)
-    u = cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01).correct(
-        xi, learner.deformation, index=index
-    ).u
+    u = (
+        cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01)
+        .correct(xi, learner.deformation, index=index)
+        .u
+    )
     alone = Diagnoser(now, max_pooled=1)(learner, xi, u, index)
     d = Diagnoser(now)
     first = d(learner, xi, u, index)
