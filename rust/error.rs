@@ -28,6 +28,11 @@ pub enum Error {
     /// An argument is outside its allowed range.
     #[error("{arg}: {problem}")]
     Value { arg: &'static str, problem: String },
+    /// A field of a plain description (a feature's, see `features::spec`) is
+    /// missing, of the wrong type or out of range; `at` is where, e.g.
+    /// "feature 'vase'.sigma" or "features[1].sigma".
+    #[error("{at}: {problem}")]
+    Field { at: String, problem: String },
     /// Inverse kinematics did not reach the target within tolerance.
     #[error("IK: target unreachable ({0})")]
     Unreachable(String),

@@ -36,6 +36,8 @@ pub const MAX_TRAINING_BATCH: usize = 1_000_000;
 /// Ranked pairs of states in training (every pair within a trace, and the
 /// ends across traces): 240 MB of pairs.
 pub const MAX_TRAINING_PAIRS: usize = 10_000_000;
+/// Realigned (shifted) features wrapped inside one another in a description.
+pub const MAX_FEATURE_NESTING: usize = 64;
 /// Bytes of a URDF document.
 pub const MAX_URDF_BYTES: usize = 16 << 20;
 /// Element nesting depth of a URDF document (real ones nest 4-5 deep).

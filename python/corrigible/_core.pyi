@@ -30,6 +30,7 @@ __all__ = [
     "confidence_detail",
     "update_weights",
     "chi2_pdf",
+    "feature_kinds",
     "LIMITS",
     "Plan",
     "plan",
@@ -140,7 +141,13 @@ class Feature:
         """Delta of a realigned ('shifted') feature, else None."""
     def to_dict(self) -> dict[str, Any]:
         """Everything that defines the feature, as plain Python values (for saving;
-        `corrigible.features.from_dict` rebuilds it)."""
+        :meth:`Feature.from_dict` rebuilds it)."""
+    @staticmethod
+    def from_dict(d: Mapping[str, Any], at: str | None = None, authored: bool = False) -> Feature:
+        """The feature a description gives, every field checked (ParameterError
+        naming it, located at `at`, default "feature '<name>'"). `authored`: a
+        scenario's ``[[features]]`` table (defaults filled in, objects listed under
+        ``objects``); else the form :meth:`to_dict` writes."""
 
 @final
 class FeatureSet:
@@ -299,6 +306,10 @@ def update_weights(
     likelihood_ratio: float | None = None,
 ) -> tuple[_F64, float]: ...
 def chi2_pdf(x: float, df: float, loc: float = 0.0, scale: float = 1.0) -> float: ...
+def feature_kinds() -> list[dict[str, Any]]:
+    """Every feature kind and its fields (rust/features/spec.rs): [{"name",
+    "authored", "objects", "fields": [{"name", "type", "objects", "default",
+    "meaning"}]}]; a field's default is None when it is required."""
 
 @final
 class Plan:

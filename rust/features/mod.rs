@@ -13,10 +13,19 @@
 //!
 //! Stage 2 of the pipeline: this file holds the kinds, the `FeatureSet` and
 //! its workspace; `eval` computes Phi and its gradients, `hessian` the
-//! analytic Hessians.
+//! analytic Hessians, `spec` the kinds' descriptions as plain data (saved
+//! learners, scenario files, the docs).
+//!
+//! A new kind: its variant, constructor and checks here, its value and
+//! gradient in `eval`, its Hessian in `hessian`, and its entry in
+//! `spec::KINDS` with the two arms of `to_value` and `from_value`. Scenarios,
+//! saved learners, `Feature.to_dict`/`from_dict` and the scenario reference
+//! follow from `spec`; a Python constructor (`corrigible.features`) is a
+//! convenience, not a requirement.
 
 mod eval;
 mod hessian;
+pub mod spec;
 
 use crate::error::{check_finite, Error, Num, Result};
 use crate::kinematics::{Frames, Robot};
@@ -138,7 +147,24 @@ impl Feature {
         matches!(self.kind, FeatureKind::Efficiency { .. })
     }
 
+    /// Fail unless every value is in range (this feature and any it wraps).
     fn validate(&self) -> Result<()> {
+        self.check().map_err(|e| match e {
+            Error::Value { arg, problem } => Error::Value {
+                arg,
+                problem: format!("feature '{}': {problem}", self.name),
+            },
+            other => other,
+        })?;
+        match &self.kind {
+            FeatureKind::Shifted { inner, .. } => inner.validate(),
+            _ => Ok(()),
+        }
+    }
+
+    /// This feature's own values in range, errors naming the field (not the
+    /// feature: `validate` and `spec` each say where it is).
+    fn check(&self) -> Result<()> {
         // Lengths and scales outside [1e-6, 1e6] would under- or overflow
         // their squares; nothing physical lives there.
         let positive = |arg: &'static str, v: f64| {
@@ -147,11 +173,7 @@ impl Feature {
             } else {
                 Err(Error::Value {
                     arg,
-                    problem: format!(
-                        "feature '{}': must be between 1e-6 and 1e6, got {}",
-                        self.name,
-                        Num(v)
-                    ),
+                    problem: format!("must be between 1e-6 and 1e6, got {}", Num(v)),
                 })
             }
         };
@@ -167,7 +189,7 @@ impl Feature {
                 if objects[0] == objects[1] {
                     return Err(Error::Value {
                         arg: "objects",
-                        problem: format!("feature '{}': needs two different objects", self.name),
+                        problem: "needs two different objects".into(),
                     });
                 }
                 positive("sigma", *sigma)
@@ -177,14 +199,11 @@ impl Feature {
                 check_position("delta", delta.as_slice())?;
                 if inner.is_segment() {
                     return Err(Error::Value {
-                        arg: "features",
-                        problem: format!(
-                            "feature '{}': a trajectory-level feature ({}) cannot be shifted",
-                            self.name, inner.name
-                        ),
+                        arg: "inner",
+                        problem: format!("a trajectory-level feature ({}) cannot be shifted", inner.name),
                     });
                 }
-                inner.validate()
+                Ok(())
             }
         }
     }
@@ -462,7 +481,7 @@ mod tests {
 
     /// Every kind: indices 0-5 as listed, then a multi-object feature and
     /// shifted (realigned) copies of an analytic and a learned feature.
-    pub(super) fn all_kinds(robot: &Robot) -> FeatureSet {
+    pub(crate) fn all_kinds(robot: &Robot) -> FeatureSet {
         let mlp = Mlp::random(&[raw_state_dim(2), 16, 8, 1], 7);
         let shift = [0.05, -0.1, 0.02];
         FeatureSet::new(

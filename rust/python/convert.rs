@@ -21,7 +21,7 @@ pub(crate) fn raise(py: Python<'_>, err: Error) -> PyErr {
         Error::UnknownName { .. } => "UnknownNameError",
         Error::Shape { .. } => "ShapeError",
         Error::NonFinite { .. } => "NonFiniteError",
-        Error::Value { .. } => "ParameterError",
+        Error::Value { .. } | Error::Field { .. } => "ParameterError",
         Error::Unreachable(_) => "UnreachableError",
     };
     error_class(py, class, err.to_string())

@@ -1,6 +1,7 @@
 //! Bindings of stage 2: `Feature` descriptions and the `FeatureSet`.
 
 use super::*;
+use crate::features::spec::{Default, Form, Value, KINDS};
 use crate::features::{self, FeatureKind};
 use crate::mlp::Mlp;
 use crate::python::convert::{array, error_class, matrix_to_array2, to_array2, trajectory, vector, OrRaise};
@@ -8,7 +9,7 @@ use nalgebra::{DMatrix, DVector};
 use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList};
+use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use std::sync::{Arc, Mutex};
 
 /// One feature description; build it with the functions of `corrigible.features`.
@@ -96,9 +97,23 @@ impl PyFeature {
     }
 
     /// Everything that defines the feature, as plain Python values (for
-    /// saving; `corrigible.features.from_dict` rebuilds it).
-    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        feature_dict(py, &self.inner)
+    /// saving; `Feature.from_dict` rebuilds it).
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        to_python(py, &self.inner.to_value())
+    }
+
+    /// The feature a description gives, every field checked (ParameterError
+    /// naming the field). `authored`: a scenario's `[[features]]` table
+    /// (defaults filled in, objects under `objects`); else as `to_dict`
+    /// writes it. `at` is where the description is, for the messages.
+    #[staticmethod]
+    #[pyo3(signature = (d, at=None, authored=false))]
+    fn from_dict(py: Python<'_>, d: &Bound<'_, PyAny>, at: Option<&str>, authored: bool) -> PyResult<Self> {
+        let form = if authored { Form::Authored } else { Form::Saved };
+        let value = from_python(d, 0);
+        Ok(Self {
+            inner: features::Feature::from_value(&value, at, form).or_raise(py)?,
+        })
     }
 
     /// Names of the objects the feature refers to.
@@ -118,15 +133,7 @@ impl PyFeature {
 
     #[getter]
     fn kind(&self) -> &'static str {
-        match self.inner.kind {
-            FeatureKind::Proximity { .. } => "proximity",
-            FeatureKind::Height { .. } => "height",
-            FeatureKind::Upright { .. } => "upright",
-            FeatureKind::Efficiency { .. } => "efficiency",
-            FeatureKind::Learned(_) => "learned",
-            FeatureKind::Between { .. } => "between",
-            FeatureKind::Shifted { .. } => "shifted",
-        }
+        self.inner.kind.name()
     }
 
     fn __repr__(&self) -> String {
@@ -134,58 +141,112 @@ impl PyFeature {
     }
 }
 
-fn feature_dict<'py>(py: Python<'py>, f: &features::Feature) -> PyResult<Bound<'py, PyDict>> {
-    let d = PyDict::new(py);
-    d.set_item("name", &f.name)?;
-    match &f.kind {
-        FeatureKind::Proximity {
-            object,
-            sigma,
-            planar,
-        } => {
-            d.set_item("kind", "proximity")?;
-            d.set_item("object", object)?;
-            d.set_item("sigma", sigma)?;
-            d.set_item("planar", planar)?;
-        }
-        FeatureKind::Between { objects, sigma } => {
-            d.set_item("kind", "between")?;
-            d.set_item("objects", objects.to_vec())?;
-            d.set_item("sigma", sigma)?;
-        }
-        FeatureKind::Height { table_z, range } => {
-            d.set_item("kind", "height")?;
-            d.set_item("table_z", table_z)?;
-            d.set_item("range", range)?;
-        }
-        FeatureKind::Upright { axis } => {
-            d.set_item("kind", "upright")?;
-            d.set_item("axis", axis.as_slice().to_vec())?;
-        }
-        FeatureKind::Efficiency { scale } => {
-            d.set_item("kind", "efficiency")?;
-            d.set_item("scale", scale)?;
-        }
-        FeatureKind::Learned(mlp) => {
-            d.set_item("kind", "learned")?;
-            let layers = PyList::empty(py);
-            for (w, b) in mlp.layers() {
-                let rows: Vec<Vec<f64>> = (0..w.nrows())
-                    .map(|i| w.row(i).iter().copied().collect())
-                    .collect();
-                layers.append((rows, b.iter().copied().collect::<Vec<f64>>()))?;
+/// Every feature kind and its fields, as `features::spec::KINDS` lists them:
+/// [{"name", "authored", "objects", "fields": [{"name", "type", "objects",
+/// "default", "meaning"}]}] ("objects": how many object names; default None
+/// when the field is required).
+#[pyfunction]
+pub fn feature_kinds(py: Python<'_>) -> PyResult<Bound<'_, PyList>> {
+    let out = PyList::empty(py);
+    for kind in KINDS {
+        let fields = PyList::empty(py);
+        for f in kind.fields {
+            let d = PyDict::new(py);
+            d.set_item("name", f.name)?;
+            d.set_item("type", f.ty.name())?;
+            d.set_item("objects", f.ty.objects())?;
+            match f.default {
+                None => d.set_item("default", py.None())?,
+                Some(Default::Number(x)) => d.set_item("default", x)?,
+                Some(Default::Flag(b)) => d.set_item("default", b)?,
+                Some(Default::Vector3(v)) => d.set_item("default", v.to_vec())?,
             }
-            d.set_item("layers", layers)?;
-            d.set_item("leaky_slope", mlp.leaky_slope)?;
-            d.set_item("output_range", (mlp.out_lo, mlp.out_hi))?;
+            d.set_item("meaning", f.meaning)?;
+            fields.append(d)?;
         }
-        FeatureKind::Shifted { inner, delta } => {
-            d.set_item("kind", "shifted")?;
-            d.set_item("inner", feature_dict(py, inner)?)?;
-            d.set_item("delta", delta.as_slice().to_vec())?;
+        let d = PyDict::new(py);
+        d.set_item("name", kind.name)?;
+        d.set_item("authored", kind.authored)?;
+        d.set_item("objects", kind.objects())?;
+        d.set_item("fields", fields)?;
+        out.append(d)?;
+    }
+    Ok(out)
+}
+
+/// A plain value as Python builtins (lists, dicts, floats, bools, strings).
+fn to_python<'py>(py: Python<'py>, v: &Value) -> PyResult<Bound<'py, PyAny>> {
+    Ok(match v {
+        Value::Bool(b) => PyBool::new(py, *b).to_owned().into_any(),
+        Value::Number(x) => PyFloat::new(py, *x).into_any(),
+        Value::Text(s) | Value::Other(s) => PyString::new(py, s).into_any(),
+        Value::List(items) => {
+            let list = PyList::empty(py);
+            for item in items {
+                list.append(to_python(py, item)?)?;
+            }
+            list.into_any()
+        }
+        Value::Map(pairs) => {
+            let d = PyDict::new(py);
+            for (k, item) in pairs {
+                d.set_item(k, to_python(py, item)?)?;
+            }
+            d.into_any()
+        }
+    })
+}
+
+/// Deeper Python values are refused unread (descriptions nest a few levels per
+/// shifted feature).
+const MAX_DEPTH: usize = 4 * crate::limits::MAX_FEATURE_NESTING + 16;
+
+/// A Python value as a plain one; what has no plain form becomes
+/// `Value::Other`, which the reader refuses naming the field.
+fn from_python(v: &Bound<'_, PyAny>, depth: usize) -> Value {
+    if depth > MAX_DEPTH {
+        return Value::Other("a value nested too deeply".into());
+    }
+    if let Ok(b) = v.cast::<PyBool>() {
+        return Value::Bool(b.is_true());
+    }
+    if v.is_instance_of::<PyFloat>() || v.is_instance_of::<PyInt>() {
+        return match v.extract::<f64>() {
+            Ok(x) => Value::Number(x),
+            Err(_) => Value::Other("an integer too large".into()),
+        };
+    }
+    if let Ok(s) = v.cast::<PyString>() {
+        return Value::Text(s.to_string_lossy().into_owned());
+    }
+    if let Ok(d) = v.cast::<PyDict>() {
+        let mut pairs = Vec::with_capacity(d.len());
+        for (k, item) in d.iter() {
+            let Ok(k) = k.extract::<String>() else {
+                return Value::Other("a table with a key that is not a string".into());
+            };
+            pairs.push((k, from_python(&item, depth + 1)));
+        }
+        return Value::Map(pairs);
+    }
+    if v.is_instance_of::<PyList>() || v.is_instance_of::<PyTuple>() {
+        if let Ok(items) = v.try_iter() {
+            return Value::List(
+                items
+                    .flatten()
+                    .map(|item| from_python(&item, depth + 1))
+                    .collect(),
+            );
         }
     }
-    Ok(d)
+    // numpy scalars and arrays: their plain form (`tolist`), else refused.
+    if let Ok(plain) = v.call_method0("tolist") {
+        if !plain.is(v) && !plain.hasattr("tolist").unwrap_or(true) {
+            return from_python(&plain, depth + 1);
+        }
+    }
+    let what = v.get_type().name().map_or_else(|_| "?".into(), |n| n.to_string());
+    Value::Other(format!("a value of type {what}"))
 }
 
 /// A robot, its features and the object positions they refer to.

@@ -28,6 +28,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(confidence_detail, m)?)?;
     m.add_function(wrap_pyfunction!(update_weights, m)?)?;
     m.add_function(wrap_pyfunction!(chi2_pdf, m)?)?;
+    m.add_function(wrap_pyfunction!(features::feature_kinds, m)?)?;
     m.add("LIMITS", limits_dict(m.py())?)?;
     Ok(())
 }
@@ -52,6 +53,7 @@ fn limits_dict(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
         ("training_pairs", MAX_TRAINING_PAIRS),
         ("urdf_bytes", MAX_URDF_BYTES),
         ("urdf_depth", MAX_URDF_DEPTH),
+        ("feature_nesting", MAX_FEATURE_NESTING),
         ("array_values", MAX_ARRAY_VALUES),
     ] {
         d.set_item(name, value)?;
