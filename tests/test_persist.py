@@ -1,6 +1,7 @@
 """Saving and loading a learner: realigned and learned features survive; damage is refused."""
 
 import json
+from pathlib import Path
 
 import corrigible
 import numpy as np
@@ -102,3 +103,31 @@ def test_a_learner_refuses_bad_settings(learner_and_path):
         Learner(fs, [np.nan] * len(fs), d)
     with pytest.raises(ParameterError, match="effort"):
         Learner(fs, [1.0] * len(fs), d, effort=0.0)
+
+
+#: Written by the code before feature descriptions moved into the core (every
+#: kind, shifted ones nested, a learned one); Phi at XI as that code gave it.
+BEFORE = Path(__file__).parent / "data" / "learner_every_kind.json"
+PHI_BEFORE = [
+    "0x1.ae4747dcabbcap+1",
+    "0x1.050a276aeee2bp+4",
+    "0x1.da83a37c22addp+3",
+    "0x1.f8477e53178bap+2",
+    "0x1.e166d936f5988p-4",
+    "0x1.7f0a7a2a92a65p+3",
+    "0x0.0p+0",
+    "0x1.a5a82410463f7p+1",
+    "0x0.0p+0",
+]
+
+
+def test_a_file_written_before_loads_and_saves_back_byte_for_byte(tmp_path):
+    learner = load(BEFORE)
+    kinds = {f.kind for f in learner.feature_set.features}
+    assert kinds == {k["name"] for k in corrigible._core.feature_kinds()}
+    seed = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    phi = learner.feature_set.phi(np.linspace(seed, seed + 0.4, 20))
+    assert [float(v).hex() for v in phi] == PHI_BEFORE
+    path = tmp_path / "again.json"
+    save(learner, path, urdf="franka_panda/panda.urdf", ee_link="panda_grasptarget")
+    assert path.read_bytes() == BEFORE.read_bytes()

@@ -149,7 +149,7 @@ def test_load_a_file_from_disk(tmp_path):
         ("seed = 0", 'seed = 0\ncolour = "red"', "the top level"),
         ("waypoints = 20", "waypoints = 20\nspeed = 1.0", "[robot]"),
         ('shape = "cylinder"', 'shape = "cylinder"\nmass = 0.3', "[objects[1]]"),
-        ("sigma = 0.10", "sigma = 0.10\nwidth = 2.0", "[features[1]]"),
+        ("sigma = 0.10", "sigma = 0.10\nwidth = 2.0", "features[1]:"),
         ("corrections = 1", "corrections = 1\npatience = 3", "[human]"),
         ("effort = 0.3", "effort = 0.3\nrate = 2", "[learner]"),
     ],

@@ -1,12 +1,15 @@
 """MkDocs hook: the scenario reference (docs/scenarios.md) generated from the parser.
 
 The parser (corrigible.scenario.parse) reads every field through a small `_Table`
-helper. This hook traces those reads while parsing the bundled scenarios and one
-file that uses every feature kind, and renders each field with the type and
-default the parser itself asked for, and the allowed values of `_one_of` checks.
-Descriptions come from DESCRIPTIONS below: a field the parser reads that has no
-description, or a description of a field the parser does not read, fails the build.
-So the page cannot drift from the parser.
+helper. This hook traces those reads while parsing the bundled scenarios, and
+renders each field with the type and default the parser itself asked for, and the
+allowed values of `_one_of` checks. Descriptions come from DESCRIPTIONS below: a
+field the parser reads that has no description, or a description of a field the
+parser does not read, fails the build. So the page cannot drift from the parser.
+
+`[[features]]` tables are read by the core, which also lists each kind's fields
+(corrigible._core.feature_kinds(), from rust/features/spec.rs): their rows come
+from that list, so a new kind documents itself.
 """
 
 from __future__ import annotations
@@ -19,8 +22,7 @@ import numpy as np
 PLACEHOLDER = "<!-- scenario-fields -->"
 
 #: One line per field: (table, field) -> what it means. Tables: "" (top level),
-#: "robot", "deformation", "objects", "features", "features.<kind>", "learner",
-#: "human", "policy", "planner".
+#: "robot", "deformation", "objects", "learner", "human", "policy", "planner".
 DESCRIPTIONS = {
     ("", "name"): "The scenario's name (shown by `corrigible scenarios`).",
     ("", "description"): "One paragraph on what happens and what the robot should do.",
@@ -55,17 +57,6 @@ DESCRIPTIONS = {
     ("objects", "test"): "Where it stands now; leave out when it has not moved.",
     ("objects", "size"): "Box: [x, y, z] half-extents; cylinder: [radius, height, 0]; sphere: "
     "[radius, ...] (m), as the simulator and the collision model build them. Defaults by shape.",
-    ("features", "name"): "The feature's name, used in weights and `[learner] features`.",
-    ("features", "kind"): "What it measures; the kind's own fields follow.",
-    ("features", "objects"): "The objects it refers to: one for `proximity`, two different "
-    "ones for `between`, none otherwise.",
-    ("features.proximity", "sigma"): "Width of the proximity bump (m).",
-    ("features.proximity", "planar"): "Distance in the table's plane only (x, y).",
-    ("features.between", "sigma"): "Width around the segment between the two objects (m).",
-    ("features.height", "table_z"): "Height of the table (m): the feature is 0 there.",
-    ("features.height", "range"): "Height above the table at which the feature reaches 1 (m).",
-    ("features.upright", "axis"): "The end-effector axis whose tilt from vertical is measured.",
-    ("features.efficiency", "scale"): "Scale of the path-length cost.",
     ("learner", "features"): "The features the robot has (names from `[[features]]`); "
     "default: all of them.",
     ("learner", "model"): "`frozen`: exact analytic copies at the training positions; "
@@ -109,26 +100,6 @@ _TABLES = {
 }
 
 
-def _coverage_toml(kinds) -> str:
-    """One scenario with a feature of every kind the parser knows."""
-    lines = [
-        'name = "coverage"',
-        "[robot]",
-        "start = [0.3, 0.4, 0.2]",
-        "goal = [0.6, -0.2, 0.2]",
-        "[[objects]]",
-        'name = "a"',
-        "train = [0.5, 0.0, 0.1]",
-        "[[objects]]",
-        'name = "b"',
-        "train = [0.4, 0.3, 0.1]",
-    ]
-    for kind in kinds:
-        objs = {"proximity": '["a"]', "between": '["a", "b"]'}.get(kind, "[]")
-        lines += ["[[features]]", f'name = "{kind}"', f'kind = "{kind}"', f"objects = {objs}"]
-    return "\n".join(lines) + "\n"
-
-
 @contextmanager
 def _traced(module):
     """Record (table, field, method, type, default, check) of every read of _Table."""
@@ -137,25 +108,13 @@ def _traced(module):
     originals = {m: getattr(table, m) for m in ("get", "vector", "numbers", "weights", "tables")}
     originals["table"] = table.table
 
-    def where(self):
-        base = re.sub(r"\[\d+\]", "", self.where)
-        if base == "features":
-            kind = self.data.get("kind")
-            return base, kind
-        return base, None
-
     def wrap(name):
         original = originals[name]
 
         def traced(self, key, *args, **kw):
             if depth[0] == 0:
-                base, kind = where(self)
-                if kind is not None and key not in ("name", "kind", "objects"):
-                    base = f"features.{kind}"
-                entry = reads.setdefault((base, key), {"kinds": set(), "calls": []})
-                entry["calls"].append((name, args, kw))
-                if kind is not None:
-                    entry["kinds"].add(kind)
+                base = re.sub(r"\[\d+\]", "", self.where)
+                reads.setdefault((base, key), []).append((name, args, kw))
             depth[0] += 1
             try:
                 return original(self, key, *args, **kw)
@@ -235,14 +194,13 @@ def reference() -> str:
     """The generated Markdown: one table per TOML table."""
     from corrigible import scenario
 
-    texts = list(scenario.bundled().values()) + [_coverage_toml(scenario.FEATURE_KINDS)]
     with _traced(scenario) as reads:
-        for text in texts:
+        for text in scenario.bundled().values():
             scenario.parse(text)
 
     rows = {}
-    for (table, key), entry in reads.items():
-        rows.setdefault(table, []).append((key, entry))
+    for (table, key), calls in reads.items():
+        rows.setdefault(table, []).append((key, calls))
     documented = set(DESCRIPTIONS)
     read = {(t, k) for t, items in rows.items() for k, _ in items}
     undocumented = sorted(read - documented)
@@ -255,26 +213,71 @@ def reference() -> str:
         )
 
     out = []
-    order = list(_TABLES) + sorted(t for t in rows if t.startswith("features."))
-    for table in order:
+    for table, title in _TABLES.items():
+        if table == "features":
+            out += _features(scenario.FEATURE_KINDS)
+            continue
         if table not in rows:
             continue
-        title = _TABLES.get(table) or f'`kind = "{table.split(".", 1)[1]}"`'
-        out += [
-            f"### {title}",
-            "",
-            "| field | type | default | allowed | meaning |",
-            "|---|---|---|---|---|",
-        ]
-        for key, entry in rows[table]:
-            typ, default, allowed = _describe_call(entry["calls"])
-            if len({_describe_call([c])[1] for c in entry["calls"]}) > 1:
+        out += _header(title)
+        for key, calls in rows[table]:
+            typ, default, allowed = _describe_call(calls)
+            if len({_describe_call([c])[1] for c in calls}) > 1:
                 default = "from the file"
-            allowed = allowed.replace("'", "`")
-            meaning = DESCRIPTIONS[(table, key)].replace("|", r"\|")
-            out.append(f"| `{key}` | {typ} | {default} | {allowed} | {meaning} |")
+            out.append(_row(key, typ, default, allowed, DESCRIPTIONS[(table, key)]))
+        out.append("")
+    for name, kind in sorted(scenario.FEATURE_KINDS.items()):
+        out += _header(f'`kind = "{name}"`')
+        for f in kind["fields"]:
+            if not f["objects"]:  # object fields are the `objects` list
+                out.append(_row(f["name"], f["type"], _show(f["default"]), "", f["meaning"]))
         out.append("")
     return "\n".join(out)
+
+
+def _header(title: str) -> list[str]:
+    return [
+        f"### {title}",
+        "",
+        "| field | type | default | allowed | meaning |",
+        "|---|---|---|---|---|",
+    ]
+
+
+def _row(key, typ, default, allowed, meaning) -> str:
+    allowed = allowed.replace("'", "`")
+    meaning = meaning.replace("|", r"\|")
+    return f"| `{key}` | {typ} | {default} | {allowed} | {meaning} |"
+
+
+def _features(kinds: dict) -> list[str]:
+    """The fields every `[[features]]` table has; the core reads them."""
+    counts = {1: "one", 2: "two different ones"}
+    takes = [f"{counts[k['objects']]} for `{n}`" for n, k in kinds.items() if k["objects"]]
+    rows = [
+        (
+            "name",
+            "string",
+            "**required**",
+            "",
+            "The feature's name, used in weights and `[learner] features`.",
+        ),
+        (
+            "kind",
+            "string",
+            "**required**",
+            " or ".join(f"'{n}'" for n in kinds),
+            "What it measures; the kind's own fields follow.",
+        ),
+        (
+            "objects",
+            "array",
+            "`[]`",
+            "",
+            f"The objects it refers to: {', '.join(takes)}, none otherwise.",
+        ),
+    ]
+    return [*_header("[[features]]"), *(_row(*r) for r in rows), ""]
 
 
 def on_page_markdown(markdown, page, config, files):

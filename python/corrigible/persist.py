@@ -42,8 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import features as F
-from ._core import LIMITS, Deformation, FeatureSet, RelevanceModel, Robot
+from ._core import LIMITS, Deformation, Feature, FeatureSet, RelevanceModel, Robot
 from ._files import read_text, write_atomic
 from ._paths import pybullet_data_path, resolve_urdf
 from .errors import Error, ParameterError, UrdfError
@@ -61,8 +60,6 @@ READS = (1, 2)
 MAX_FILE_BYTES = 64 * 1024 * 1024
 #: Waypoints of the deformation in a file: the core's bound (rust/limits.rs).
 MAX_WAYPOINTS = LIMITS["waypoints"]
-#: Realigned features wrap their original; deeper wrapping is refused.
-MAX_FEATURE_NESTING = 64
 
 
 # ---------------------------------------------------------------- checking values
@@ -124,78 +121,20 @@ def _vector(v, where: str, n: int | None = None) -> list:
     return [_number(x, f"{where}[{i}]") for i, x in enumerate(_list(v, where, n))]
 
 
-def _matrix(v, where: str) -> np.ndarray:
-    rows = _list(v, where)
-    out = [_vector(r, f"{where}[{i}]") for i, r in enumerate(rows)]
-    if not out or len({len(r) for r in out}) != 1 or not out[0]:
-        raise _fail(where, "must be a non-empty list of rows of one length")
-    return np.asarray(out, float)
-
-
 # ---------------------------------------------------------------- features
 
 
-def _feature(d, where: str, depth: int):
-    d = _table(d, where)
-    name = _string(d.get("name"), f"{where}.name")
-    where = f"feature '{name}'"
-    kind = d.get("kind")
-    if kind == "proximity":
-        planar = d.get("planar", False)
-        if not isinstance(planar, bool):
-            raise _fail(f"{where}.planar", f"must be true or false, got {planar!r}")
-        return F.Proximity(
-            name,
-            _string(d.get("object"), f"{where}.object"),
-            _number(d.get("sigma"), f"{where}.sigma"),
-            planar,
-        )
-    if kind == "between":
-        a, b = (
-            _string(o, f"{where}.objects") for o in _list(d.get("objects"), f"{where}.objects", 2)
-        )
-        return F.Between(name, a, b, _number(d.get("sigma"), f"{where}.sigma"))
-    if kind == "height":
-        return F.Height(
-            name,
-            _number(d.get("table_z"), f"{where}.table_z"),
-            _number(d.get("range"), f"{where}.range"),
-        )
-    if kind == "upright":
-        return F.Upright(name, _vector(d.get("axis"), f"{where}.axis", 3))
-    if kind == "efficiency":
-        return F.Efficiency(name, _number(d.get("scale"), f"{where}.scale"))
-    if kind == "learned":
-        layers = []
-        for i, layer in enumerate(_list(d.get("layers"), f"{where}.layers")):
-            w, b = _list(layer, f"{where}.layers[{i}]", 2)
-            layers.append(
-                (_matrix(w, f"{where}.layers[{i}].W"), _vector(b, f"{where}.layers[{i}].b"))
-            )
-        lo, hi = _vector(d.get("output_range"), f"{where}.output_range", 2)
-        slope = _number(d.get("leaky_slope"), f"{where}.leaky_slope")
-        return F.Learned(name, layers, slope, (lo, hi))
-    if kind == "shifted":
-        if depth >= MAX_FEATURE_NESTING:
-            raise _fail(where, f"shifted features nested deeper than {MAX_FEATURE_NESTING}")
-        inner = _feature(d.get("inner"), f"{where}.inner", depth + 1)
-        return F.Shifted(name, inner, _vector(d.get("delta"), f"{where}.delta", 3))
-    raise _fail(where, f"unknown kind {kind!r}")
-
-
-def feature_from_dict(d: dict):
+def feature_from_dict(d: dict) -> Feature:
     """Rebuild a Feature from `Feature.to_dict()`; ParameterError naming the
-    feature and field for anything malformed."""
+    feature and field for anything malformed (the core reads and checks every
+    kind's fields: corrigible._core.feature_kinds())."""
     try:
-        return _feature(d, "feature", 0)
+        return Feature.from_dict(d)
     except ParameterError:
         raise
     except Error as e:  # the core's own check of a value (ShapeError, NonFiniteError)
         name = d.get("name", "?") if isinstance(d, dict) else "?"
         raise ParameterError(f"feature {name!r}: {e}") from None
-    except (TypeError, ValueError) as e:
-        name = d.get("name", "?") if isinstance(d, dict) else "?"
-        raise ParameterError(f"feature {name!r}: malformed ({e})") from None
 
 
 def _uses_object_order(d) -> bool:

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from ._core import Feature, feature_kinds
 from .errors import Error, ScenarioError
 
 if sys.version_info >= (3, 11):
@@ -26,7 +27,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on Python < 3.11 only
     import tomli as tomllib
 
-FEATURE_KINDS = ("proximity", "between", "height", "upright", "efficiency")
+#: The kinds a scenario may describe, with their fields: the core's table
+#: (rust/features/spec.rs), which also reads and checks them.
+FEATURE_KINDS = {k["name"]: k for k in feature_kinds() if k["authored"]}
 SHAPES = ("box", "cylinder", "sphere")
 ORIENTATIONS = {
     # The gripper pointing straight down at the table (Panda's grasp frame).
@@ -74,7 +77,15 @@ class FeatureSpec:
     name: str
     kind: str
     objects: list[str]
-    params: dict[str, Any]
+    params: dict[str, Any]  # the kind's other fields, defaults filled in
+    feature: Feature = field(repr=False)
+
+    @classmethod
+    def of(cls, feature: Feature) -> FeatureSpec:
+        d = feature.to_dict()
+        fields = FEATURE_KINDS[d["kind"]]["fields"]
+        params = {f["name"]: d[f["name"]] for f in fields if not f["objects"]}
+        return cls(feature.name, feature.kind, list(feature.objects), params, feature)
 
 
 @dataclass
@@ -359,48 +370,19 @@ def parse(text: str, source: str = "<string>") -> Scenario:
 
     features = []
     for t in top.tables("features"):
-        fname = t.get("name", str)
-        kind = t.get(
-            "kind",
-            str,
-            check=lambda v: (
-                None
-                if v in FEATURE_KINDS
-                else f"unknown feature kind '{v}' (known: {', '.join(FEATURE_KINDS)})"
-            ),
-        )
-        objs = t.get("objects", list, [])
-        for o in objs:
+        try:  # the core reads the kind's fields (defaults, types, ranges)
+            spec = FeatureSpec.of(Feature.from_dict(t.data, t.where, authored=True))
+        except Error as e:
+            raise ScenarioError(f"{source}: {e}") from None
+        for o in spec.objects:
             if o not in object_names:
                 raise ScenarioError(
-                    f"{source}: feature '{fname}' refers to object '{o}', which is "
+                    f"{source}: feature '{spec.name}' refers to object '{o}', which is "
                     f"not among the objects ({', '.join(object_names) or 'none'})"
                 )
-        params: dict[str, Any] = {}
-        if kind == "proximity":
-            if len(objs) != 1:
-                raise ScenarioError(
-                    f"{source}: proximity feature '{fname}' needs exactly one object, got {objs}"
-                )
-            params["sigma"] = t.get("sigma", float, 0.15, check=_positive)
-            params["planar"] = t.get("planar", bool, False)
-        elif kind == "between":
-            if len(objs) != 2 or objs[0] == objs[1]:
-                raise ScenarioError(
-                    f"{source}: between feature '{fname}' needs two different objects, got {objs}"
-                )
-            params["sigma"] = t.get("sigma", float, 0.1, check=_positive)
-        elif kind == "height":
-            params["table_z"] = t.get("table_z", float, 0.0)
-            params["range"] = t.get("range", float, 0.5, check=_positive)
-        elif kind == "upright":
-            params["axis"] = t.vector("axis", 3, np.array([0.0, 0.0, 1.0]))
-        elif kind == "efficiency":
-            params["scale"] = t.get("scale", float, 1.0, check=_positive)
-        t.done()
-        if any(f.name == fname for f in features):
-            raise ScenarioError(f"{source}: feature '{fname}' is listed twice")
-        features.append(FeatureSpec(fname, kind, list(objs), params))
+        if any(f.name == spec.name for f in features):
+            raise ScenarioError(f"{source}: feature '{spec.name}' is listed twice")
+        features.append(spec)
     feature_names = [f.name for f in features]
 
     def names_known(what: str, names: list, pool: list, where: str = "[[features]]") -> list:
@@ -594,24 +576,9 @@ def load(name_or_path: str | Path) -> Scenario:
 
 def build_features(scenario: Scenario, names: list[str], layout: str, robot):
     """A FeatureSet of the named features with the objects where `layout` puts them."""
-    from . import features as F
     from ._core import FeatureSet
 
-    made = []
-    for n in names:
-        spec = scenario.feature(n)
-        if spec.kind == "proximity":
-            made.append(
-                F.Proximity(n, spec.objects[0], spec.params["sigma"], spec.params["planar"])
-            )
-        elif spec.kind == "between":
-            made.append(F.Between(n, spec.objects[0], spec.objects[1], spec.params["sigma"]))
-        elif spec.kind == "height":
-            made.append(F.Height(n, spec.params["table_z"], spec.params["range"]))
-        elif spec.kind == "upright":
-            made.append(F.Upright(n, tuple(spec.params["axis"])))
-        elif spec.kind == "efficiency":
-            made.append(F.Efficiency(n, spec.params["scale"]))
+    made = [scenario.feature(n).feature for n in names]
     return FeatureSet(robot, made, scenario.positions(layout))
 
 
