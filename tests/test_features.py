@@ -4,6 +4,8 @@ central finite differences of FeatureSet.phi."""
 
 from __future__ import annotations
 
+import re
+
 import corrigible
 import numpy as np
 import pytest
@@ -324,3 +326,38 @@ def test_efficiency_gradient_vanishes_inside_a_straight_line(panda, xi):
     np.testing.assert_allclose(jac[1:-1], 0.0, atol=1e-12)
     assert np.linalg.norm(jac[0]) > 0 and np.linalg.norm(jac[-1]) > 0
     np.testing.assert_allclose(jac[0], -jac[-1], atol=1e-14)
+
+
+def test_descriptions_round_trip_and_refuse_what_is_malformed_by_name():
+    from corrigible._core import Feature, feature_kinds
+    from corrigible.errors import ParameterError
+
+    rng = np.random.default_rng(0)
+    layers = [(rng.normal(size=(4, 15)), rng.normal(size=4)), (rng.normal(size=(1, 4)), [0.0])]
+    every = [
+        F.Proximity("p", "o", 0.1, True),
+        F.Between("b", "o", "q", 0.2),
+        F.Height("h", 0.1, 0.6),
+        F.Upright("u", (1.0, 0.0, 0.0)),
+        F.Efficiency("e", 0.5),
+        F.Learned("l", layers, 0.02, (-1.0, 1.0)),
+        F.Shifted("s", F.Proximity("p", "o", 0.1), [0.1, 0.0, 0.0]),
+    ]
+    assert {f.kind for f in every} == {k["name"] for k in feature_kinds()}
+    for f in every:
+        assert Feature.from_dict(f.to_dict()).to_dict() == f.to_dict()
+    # numpy values are read as their plain values.
+    d = {"name": "u", "kind": "upright", "axis": np.array([0.0, 0.0, 1.0])}
+    assert Feature.from_dict(d).to_dict()["axis"] == [0.0, 0.0, 1.0]
+    bad = {
+        "feature 'p'.sigma: must be a number, got a value of type NoneType": {"sigma": None},
+        "feature 'p'.sigma: must be a number, got an integer too large": {"sigma": 10**400},
+        "feature 'p'.sigma: must be finite, got NaN": {"sigma": float("nan")},
+        "feature 'p'.sigma: must be between 1e-6 and 1e6, got -1": {"sigma": -1},
+        "feature 'p'.kind: unknown kind 'x'": {"kind": "x"},
+    }
+    for message, change in bad.items():
+        with pytest.raises(ParameterError, match=re.escape(message)):
+            Feature.from_dict({**every[0].to_dict(), **change})
+    with pytest.raises(ParameterError, match=re.escape("features[2].object: is required")):
+        Feature.from_dict({"name": "p", "kind": "proximity", "sigma": 0.1}, "features[2]")

@@ -14,6 +14,7 @@ use crate::error::{Error, Num, Result};
 use crate::limits::MAX_FEATURE_NESTING;
 use crate::mlp::Mlp;
 use nalgebra::{DMatrix, DVector};
+use std::borrow::Cow;
 
 /// A plain value: what JSON, TOML and Python's dicts have in common.
 #[derive(Debug, Clone, PartialEq)]
@@ -328,6 +329,13 @@ impl Feature {
             FeatureKind::Shifted { inner, delta } => vec![inner.to_value(), numbers(delta.as_slice())],
         };
         let kind = kind(self.kind.name()).expect("every kind is listed in KINDS");
+        // One value per field of the table, in its order.
+        assert_eq!(
+            fields.len(),
+            kind.fields.len(),
+            "KINDS and to_value disagree on '{}'",
+            kind.name
+        );
         let mut map = vec![
             ("name".to_string(), text(&self.name)),
             ("kind".to_string(), text(kind.name)),
@@ -464,28 +472,26 @@ impl<'a> Reader<'a> {
     }
 
     /// The value of `key`, or its default (authored form) as a value.
-    fn value(&mut self, key: &'static str) -> Result<Value> {
+    fn value(&mut self, key: &'static str) -> Result<Cow<'a, Value>> {
         self.seen.push(key);
         if let Some(v) = self.get(key) {
-            return Ok(v.clone());
+            return Ok(Cow::Borrowed(v));
         }
         let default = match (self.form, self.kind) {
             (Form::Authored, Some(kind)) => kind.field(key).default,
             _ => None,
         };
-        match default {
-            Some(Default::Number(x)) => Ok(Value::Number(x)),
-            Some(Default::Flag(b)) => Ok(Value::Bool(b)),
-            Some(Default::Vector3(v)) => Ok(numbers(&v)),
-            None => Err(self.fail(key, "is required".into())),
-        }
+        Ok(Cow::Owned(match default {
+            Some(Default::Number(x)) => Value::Number(x),
+            Some(Default::Flag(b)) => Value::Bool(b),
+            Some(Default::Vector3(v)) => numbers(&v),
+            None => return Err(self.fail(key, "is required".into())),
+        }))
     }
 
     fn text(&mut self, key: &'static str) -> Result<String> {
-        match self.value(key)? {
-            Value::Text(s) if !s.is_empty() => Ok(s),
-            v => Err(self.fail(key, format!("must be a non-empty string, got {v}"))),
-        }
+        let v = self.value(key)?;
+        self.name_at(key, &v)
     }
 
     fn number(&mut self, key: &'static str) -> Result<f64> {
@@ -502,9 +508,9 @@ impl<'a> Reader<'a> {
     }
 
     fn flag(&mut self, key: &'static str) -> Result<bool> {
-        match self.value(key)? {
+        match *self.value(key)? {
             Value::Bool(b) => Ok(b),
-            v => Err(self.fail(key, format!("must be true or false, got {v}"))),
+            ref v => Err(self.fail(key, format!("must be true or false, got {v}"))),
         }
     }
 
@@ -539,7 +545,7 @@ impl<'a> Reader<'a> {
 
     fn layers(&mut self, key: &'static str) -> Result<Vec<(DMatrix<f64>, DVector<f64>)>> {
         let v = self.value(key)?;
-        let Value::List(layers) = &v else {
+        let Value::List(layers) = &*v else {
             return Err(self.fail(key, format!("must be a list of [W, b] layers, got {v}")));
         };
         let mut out = Vec::with_capacity(layers.len());
@@ -619,7 +625,7 @@ impl<'a> Reader<'a> {
             return Ok([self.objects[0].clone(), self.objects[1].clone()]);
         }
         let v = self.value(key)?;
-        match &v {
+        match &*v {
             Value::List(items) if items.len() == 2 => {
                 Ok([self.name_at(key, &items[0])?, self.name_at(key, &items[1])?])
             }

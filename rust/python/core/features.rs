@@ -12,7 +12,8 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use std::sync::{Arc, Mutex};
 
-/// One feature description; build it with the functions of `corrigible.features`.
+/// One feature description; build it with the functions of `corrigible.features`
+/// or from a plain description with `Feature.from_dict`.
 #[pyclass(module = "corrigible", name = "Feature", frozen)]
 #[derive(Clone)]
 pub struct PyFeature {
