@@ -267,7 +267,7 @@ impl FeatureSet {
             let want = jac.is_some();
             self.add_waypoint(q, subset, ws, phi, want.then(|| &mut g[..m * dof]));
             if let Some(j) = jac.as_deref_mut() {
-                scatter(j, &g, subset, |i| !self.features[i].is_segment(), t, dof);
+                scatter(j, &g, subset, |i| !self.features[i].is_segment(), t, dof, write);
             }
         }
         if self.has_segment(subset) {
@@ -277,8 +277,8 @@ impl FeatureSet {
                     Some(j) => {
                         self.add_segment(qa, qb, subset, phi, Some((&mut g[..m * dof], &mut gb[..m * dof])));
                         let seg = |i: usize| self.features[i].is_segment();
-                        add_scatter(j, &g, subset, seg, t, dof);
-                        add_scatter(j, &gb, subset, seg, t + 1, dof);
+                        scatter(j, &g, subset, seg, t, dof, add);
+                        scatter(j, &gb, subset, seg, t + 1, dof, add);
                     }
                     None => self.add_segment(qa, qb, subset, phi, None),
                 }
@@ -296,8 +296,8 @@ struct PointBuffers<'a> {
     mlp: Option<&'a mut MlpWorkspace>,
 }
 
-/// Write the rows of `g` (|S| x dof) whose feature passes `keep` into the
-/// waypoint-t block of `jac`.
+/// Put the rows of `g` (|S| x dof) whose feature passes `keep` into the
+/// waypoint-t block of `jac`, each entry by `put` (write or add).
 fn scatter(
     jac: &mut DMatrix<f64>,
     g: &[f64],
@@ -305,31 +305,23 @@ fn scatter(
     keep: impl Fn(usize) -> bool,
     t: usize,
     dof: usize,
+    put: impl Fn(&mut f64, f64),
 ) {
     for (k, &i) in subset.iter().enumerate() {
         if keep(i) {
             for j in 0..dof {
-                jac[(k, t * dof + j)] = g[k * dof + j];
+                put(&mut jac[(k, t * dof + j)], g[k * dof + j]);
             }
         }
     }
 }
 
-fn add_scatter(
-    jac: &mut DMatrix<f64>,
-    g: &[f64],
-    subset: &[usize],
-    keep: impl Fn(usize) -> bool,
-    t: usize,
-    dof: usize,
-) {
-    for (k, &i) in subset.iter().enumerate() {
-        if keep(i) {
-            for j in 0..dof {
-                jac[(k, t * dof + j)] += g[k * dof + j];
-            }
-        }
-    }
+fn write(cell: &mut f64, v: f64) {
+    *cell = v;
+}
+
+fn add(cell: &mut f64, v: f64) {
+    *cell += v;
 }
 
 #[cfg(test)]
