@@ -105,10 +105,7 @@ impl CorrectionProblem<'_> {
             let mut accepted = false;
             // Multipliers per constraint (0 for flat ones): the Hessian of the
             // Lagrangian at the accepted point is built during its evaluation.
-            let mut weights = vec![0.0; m];
-            for (a, &k) in active.iter().enumerate() {
-                weights[k] = lambda[a];
-            }
+            let weights = spread(m, &active, |a| lambda[a]);
             for _ in 0..41 {
                 try_u.copy_from(&u);
                 try_u.axpy(alpha, &d, 1.0);

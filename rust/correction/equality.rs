@@ -151,10 +151,7 @@ impl CorrectionProblem<'_> {
                 // The residual's Hessian at the trial, weighted by its
                 // predicted (linearised, scaled) residual.
                 let predicted = &ga + &ja * &d;
-                let mut weights = vec![0.0; m];
-                for (a, &k) in active.iter().enumerate() {
-                    weights[k] = predicted[a];
-                }
+                let weights = spread(m, &active, |a| predicted[a]);
                 try_u.copy_from(&u);
                 try_u += &d;
                 let finite = self.evaluate_trial(
@@ -190,10 +187,7 @@ impl CorrectionProblem<'_> {
 
             // Optimality. Least-squares multipliers: J^T lambda ~ -2u.
             let lambda = &ja * gram.pinv_mul(&(&u * -2.0));
-            let mut weights = vec![0.0; m];
-            for (a, &k) in active.iter().enumerate() {
-                weights[k] = lambda[a] / row_scale[a];
-            }
+            let weights = spread(m, &active, |a| lambda[a] / row_scale[a]);
             if !have_hess {
                 if exact {
                     self.evaluate_trial(

@@ -144,6 +144,16 @@ impl StallWatch {
     }
 }
 
+/// Per-constraint weights (multipliers, predicted residuals) from values of
+/// the active rows: `value(a)` at active row a's constraint, 0 elsewhere.
+fn spread(m: usize, active: &[usize], value: impl Fn(usize) -> f64) -> Vec<f64> {
+    let mut out = vec![0.0; m];
+    for (a, &k) in active.iter().enumerate() {
+        out[k] = value(a);
+    }
+    out
+}
+
 /// The constraint rows u can move (gradient norm above the tolerance), and
 /// the status of stopping now: `Degenerate` when a flat row's target is unmet.
 fn active_rows(jac: &DMatrix<f64>, g: &DVector<f64>, opts: &CorrectionOptions) -> (Vec<usize>, Status) {

@@ -185,11 +185,6 @@ impl<'a> CorrectionProblem<'a> {
         }
     }
 
-    /// 2I + sum_k lambda_k Hess g_k, the Hessian of the Lagrangian, by
-    /// forward differences of the constraint Jacobian, for features without an
-    /// analytic Hessian (learned ones; the others get theirs in `evaluate_with`) (n cheap evaluations:
-    /// only the moved waypoints are recomputed), then shifted until positive
-    /// definite so that every SQP step is a descent direction.
     /// Evaluate a trial point in one forward-kinematics pass: Phi, the
     /// Jacobian, g = Phi - target and, with `hessian` = (weights, out), the
     /// Lagrangian Hessian for those multipliers. Returns whether g and the
@@ -210,6 +205,12 @@ impl<'a> CorrectionProblem<'a> {
         g.iter().all(|v| v.is_finite()) && jac.iter().all(|v| v.is_finite())
     }
 
+    /// 2I + sum_k lambda_k Hess g_k, the Hessian of the Lagrangian, by
+    /// forward differences of the constraint Jacobian, for features without an
+    /// analytic Hessian (learned ones; the others get theirs in
+    /// `evaluate_with`) (n cheap evaluations: only the moved waypoints are
+    /// recomputed), then shifted until positive definite so that every SQP
+    /// step is a descent direction.
     pub(super) fn lagrangian_hessian(
         &mut self,
         u: &DVector<f64>,
