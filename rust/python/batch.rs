@@ -6,13 +6,11 @@
 //! raise) with "batch item <i>: " in front, for the first failing item in
 //! order; no partial results are returned.
 
-use super::convert::{array, error_class, interruptible, raise};
+use super::convert::{array, confidence_options, diagnosis_options, error_class, interruptible, raise};
 use super::core::{PyCorrection, PyDeformation, PyFeatureSet};
 use super::diagnosis::PyDiagnosis;
 use crate::batch;
-use crate::confidence::ConfidenceOptions;
 use crate::correction::CorrectionOptions;
-use crate::diagnosis::DiagnosisOptions;
 use crate::error::{Error, Result};
 use crate::trajectory::Trajectory;
 use nalgebra::Vector3;
@@ -185,11 +183,7 @@ fn batch_detect<'py>(
         .zip(index)
         .map(|((xi, u), index)| (xi, u, index))
         .collect();
-    let conf = ConfidenceOptions {
-        lambda: lam,
-        k,
-        ..ConfidenceOptions::default()
-    };
+    let conf = confidence_options(lam, k);
     let corr = CorrectionOptions::default();
     let results = interruptible(py, || {
         batch::detections(
@@ -250,15 +244,7 @@ fn batch_diagnose(
         .zip(deltas)
         .map(|(((xi, u), index), d)| (xi, u, index, Vector3::new(d[0], d[1], d[2])))
         .collect();
-    let opts = DiagnosisOptions {
-        confidence: ConfidenceOptions {
-            lambda: lam,
-            k,
-            ..ConfidenceOptions::default()
-        },
-        feature_tolerance,
-        ..DiagnosisOptions::default()
-    };
+    let opts = diagnosis_options(lam, k, feature_tolerance);
     let results = interruptible(py, || {
         batch::diagnoses(fs, &items, &deformation.inner, &opts, threads)
     })?;

@@ -1,6 +1,8 @@
 //! Conversions between numpy/Python values and crate types, and the mapping
 //! of crate errors to `corrigible.errors` exceptions. Shared by every binding.
 
+use crate::confidence::ConfidenceOptions;
+use crate::diagnosis::DiagnosisOptions;
 use crate::error::Error;
 use crate::interrupt;
 use crate::limits;
@@ -243,4 +245,22 @@ pub(crate) fn matrix_to_array2<'py>(py: Python<'py>, m: &DMatrix<f64>) -> Bound<
         v.extend(m.row(i).iter());
     }
     to_array2(py, m.nrows(), m.ncols(), v)
+}
+
+/// beta-hat's options from the keywords `lam` and `k` (the rest default).
+pub(crate) fn confidence_options(lam: f64, k: Option<f64>) -> ConfidenceOptions {
+    ConfidenceOptions {
+        lambda: lam,
+        k,
+        ..ConfidenceOptions::default()
+    }
+}
+
+/// Algorithm 2's options from the keywords `lam`, `k` and `feature_tolerance`.
+pub(crate) fn diagnosis_options(lam: f64, k: Option<f64>, feature_tolerance: f64) -> DiagnosisOptions {
+    DiagnosisOptions {
+        confidence: confidence_options(lam, k),
+        feature_tolerance,
+        ..DiagnosisOptions::default()
+    }
 }

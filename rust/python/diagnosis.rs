@@ -2,10 +2,10 @@
 //! trajectory by an object's displacement, the per-feature beta_Delta, and
 //! realignment of proximity features.
 
-use super::convert::{native, to_array2, trajectory, vector, OrRaise, LONG_TRAJECTORY};
+use super::convert::{diagnosis_options, native, to_array2, trajectory, vector, OrRaise, LONG_TRAJECTORY};
 use super::core::{PyCorrection, PyDeformation, PyFeatureSet, PyRobot};
-use crate::confidence::{ConfidenceKind, ConfidenceOptions};
-use crate::diagnosis::{self, DiagnosisOptions};
+use crate::confidence::ConfidenceKind;
+use crate::diagnosis;
 use crate::kinematics::IkOptions;
 use crate::trajectory::Trajectory;
 use nalgebra::Vector3;
@@ -223,15 +223,7 @@ fn diagnose(
     let xi = trajectory(xi_r, "xi_r", dof)?;
     let u_h = vector(u_h, "u_h", Some(dof))?;
     let delta = delta_of(delta)?;
-    let opts = DiagnosisOptions {
-        confidence: ConfidenceOptions {
-            lambda: lam,
-            k,
-            ..ConfidenceOptions::default()
-        },
-        feature_tolerance,
-        ..DiagnosisOptions::default()
-    };
+    let opts = diagnosis_options(lam, k, feature_tolerance);
     let long = xi.n_waypoints() > LONG_TRAJECTORY;
     let inner = native(py, long, || {
         diagnosis::diagnose(fs, &xi, &u_h, &deformation.inner, index, &delta, &opts)
