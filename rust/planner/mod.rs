@@ -67,6 +67,7 @@
 //! file holds the options, the result and the entry points.
 
 mod collisions;
+mod ipm;
 mod problem;
 mod qp;
 mod sqp;

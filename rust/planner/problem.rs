@@ -2,6 +2,7 @@
 //! exactly, the features to first order plus their curvature (forward
 //! differences of analytic gradients, projected onto the PSD cone).
 
+use super::ipm::Ipm;
 use super::tridiagonal::{psd_part, BlockTridiagonal};
 use super::*;
 use crate::error::Result;
@@ -94,10 +95,12 @@ pub(super) struct QpData {
     /// [I; -I] d + s = [hi; -lo], s >= 0.
     pub(super) a: CscMatrix<f64>,
     pub(super) b: Vec<f64>,
+    pub(super) ipm: Ipm,
 }
 
 impl QpData {
-    pub(super) fn new(n: usize) -> Self {
+    pub(super) fn new(dof: usize, blocks: usize) -> Self {
+        let n = dof * blocks;
         let colptr: Vec<usize> = (0..=n).map(|c| 2 * c).collect();
         let rowval: Vec<usize> = (0..n).flat_map(|c| [c, n + c]).collect();
         let nzval: Vec<f64> = (0..n).flat_map(|_| [1.0, -1.0]).collect();
@@ -105,6 +108,7 @@ impl QpData {
             p: CscMatrix::new(n, n, vec![0; n + 1], Vec::new(), Vec::new()),
             a: CscMatrix::new(2 * n, n, colptr, rowval, nzval),
             b: Vec::with_capacity(2 * n),
+            ipm: Ipm::new(dof, blocks),
         }
     }
 }

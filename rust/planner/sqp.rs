@@ -30,7 +30,7 @@ impl<'a> Problem<'a> {
             hi: vec![0.0; n],
             by_trust: vec![(false, false); n],
         };
-        let mut qp = QpData::new(n);
+        let mut qp = QpData::new(dof, self.n_interior());
         let mut delta = opts.trust_radius;
         let mut iterations = 0;
         let status = loop {

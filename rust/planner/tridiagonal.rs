@@ -109,3 +109,122 @@ pub(super) fn psd_part(h: &DMatrix<f64>) -> DMatrix<f64> {
     let l = eig.eigenvalues.map(|l| l.max(0.0));
     &eig.eigenvectors * DMatrix::from_diagonal(&l) * eig.eigenvectors.transpose()
 }
+
+/// A symmetric positive definite block-tridiagonal matrix in flat column-major
+/// dof x dof blocks (`diag[i]` block (i, i), `off[i]` block (i, i + 1)), and its
+/// Cholesky factor in the same storage: M = L L^T with diagonal blocks L_i
+/// (lower triangular) and below them W_i^T, where L_i W_i = off_i. This is the
+/// interior-point solver's linear algebra: O(N dof^3) per factorisation where
+/// a general sparse LDL pays for its ordering and symbolic set-up.
+pub(super) struct BandedSpd {
+    pub(super) dof: usize,
+    pub(super) diag: Vec<f64>,
+    pub(super) off: Vec<f64>,
+}
+
+impl BandedSpd {
+    pub(super) fn new(dof: usize, blocks: usize) -> Self {
+        Self {
+            dof,
+            diag: vec![0.0; blocks * dof * dof],
+            off: vec![0.0; blocks.saturating_sub(1) * dof * dof],
+        }
+    }
+
+    fn blocks(&self) -> usize {
+        self.diag.len() / (self.dof * self.dof)
+    }
+
+    /// Factor in place: S_i = D_i - W_{i-1}^T W_{i-1} = L_i L_i^T, W_i = L_i^-1 E_i.
+    /// False when a pivot is not positive (the matrix is not positive definite).
+    pub(super) fn factor(&mut self) -> bool {
+        let n = self.dof;
+        let b2 = n * n;
+        let nb = self.blocks();
+        for i in 0..nb {
+            let l = &mut self.diag[i * b2..(i + 1) * b2];
+            if i > 0 {
+                let w = &self.off[(i - 1) * b2..i * b2];
+                // Lower triangle only: that is all the factorisation reads.
+                for c in 0..n {
+                    for r in c..n {
+                        let dot: f64 = (0..n).map(|k| w[r * n + k] * w[c * n + k]).sum();
+                        l[c * n + r] -= dot;
+                    }
+                }
+            }
+            if !cholesky_lower(l, n) {
+                return false;
+            }
+            if i + 1 < nb {
+                let w = &mut self.off[i * b2..(i + 1) * b2];
+                for c in 0..n {
+                    forward(l, n, &mut w[c * n..(c + 1) * n]);
+                }
+            }
+        }
+        true
+    }
+
+    /// Solve M x = b in place with the factor from `factor`.
+    pub(super) fn solve(&self, b: &mut [f64]) {
+        let n = self.dof;
+        let b2 = n * n;
+        let nb = self.blocks();
+        for i in 0..nb {
+            if i > 0 {
+                let w = &self.off[(i - 1) * b2..i * b2];
+                let (done, rest) = b.split_at_mut(i * n);
+                let y = &done[(i - 1) * n..];
+                for (r, v) in rest[..n].iter_mut().enumerate() {
+                    *v -= (0..n).map(|k| w[r * n + k] * y[k]).sum::<f64>();
+                }
+            }
+            forward(&self.diag[i * b2..(i + 1) * b2], n, &mut b[i * n..(i + 1) * n]);
+        }
+        for i in (0..nb).rev() {
+            if i + 1 < nb {
+                let w = &self.off[i * b2..(i + 1) * b2];
+                let (head, done) = b.split_at_mut((i + 1) * n);
+                let x = &done[..n];
+                for (k, v) in head[i * n..].iter_mut().enumerate() {
+                    *v -= (0..n).map(|c| w[c * n + k] * x[c]).sum::<f64>();
+                }
+            }
+            backward(&self.diag[i * b2..(i + 1) * b2], n, &mut b[i * n..(i + 1) * n]);
+        }
+    }
+}
+
+/// Cholesky factor of the lower triangle of the column-major n x n `a`, in place.
+fn cholesky_lower(a: &mut [f64], n: usize) -> bool {
+    for j in 0..n {
+        let s = a[j * n + j] - (0..j).map(|k| a[k * n + j] * a[k * n + j]).sum::<f64>();
+        if !(s > 0.0 && s.is_finite()) {
+            return false;
+        }
+        let p = s.sqrt();
+        a[j * n + j] = p;
+        for i in j + 1..n {
+            let dot: f64 = (0..j).map(|k| a[k * n + i] * a[k * n + j]).sum();
+            a[j * n + i] = (a[j * n + i] - dot) / p;
+        }
+    }
+    true
+}
+
+/// x <- L^-1 x for the lower-triangular column-major L.
+fn forward(l: &[f64], n: usize, x: &mut [f64]) {
+    for i in 0..n {
+        let dot: f64 = (0..i).map(|k| l[k * n + i] * x[k]).sum();
+        x[i] = (x[i] - dot) / l[i * n + i];
+    }
+}
+
+/// x <- L^-T x.
+fn backward(l: &[f64], n: usize, x: &mut [f64]) {
+    for i in (0..n).rev() {
+        let dot: f64 = (i + 1..n).map(|k| l[i * n + k] * x[k]).sum();
+        x[i] = (x[i] - dot) / l[i * n + i];
+    }
+}
