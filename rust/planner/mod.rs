@@ -22,8 +22,11 @@
 //!   Hessian keeps the block-tridiagonal pattern of the smoothness term.
 //!
 //! The step minimises the model over the box that intersects the joint
-//! limits with the trust region |x - x_k|_inf <= Delta; the QP is solved by
-//! Clarabel with P given as a sparse upper triangle built block by block.
+//! limits with the trust region |x - x_k|_inf <= Delta. When the model's
+//! unconstrained minimiser lies inside the box (and clear of the collision
+//! rows) it is the step, for one banded Cholesky factorisation; otherwise a
+//! primal-dual interior-point method that keeps the block-tridiagonal
+//! structure solves the QP (`ipm`), with Clarabel as the fallback.
 //! Variables the interior-point solution leaves within 1e-6 rad of a joint
 //! limit are put exactly on it, so waypoints never leave the limits.
 //! A step is accepted when actual / predicted improvement > 0.1 (and Delta
@@ -62,7 +65,8 @@
 
 //!
 //! Stage 7 of the pipeline: `problem` builds the convex model (with the
-//! block-tridiagonal Hessian of `tridiagonal`), `qp` solves one step,
+//! block-tridiagonal Hessian of `tridiagonal`), `qp` solves one step (by
+//! `ipm`, or Clarabel),
 //! `sqp` is the trust-region loop, `collisions` the obstacle rows; this
 //! file holds the options, the result and the entry points.
 
