@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from corrigible.diagnosis import CONFIDENCE, log_odds
 from corrigible.repair import _scatter
+from test_share_diagnosis import _vase_gap  # the moved vase and the gap it bounds
 
 
 def _log_marginal(pushes: np.ndarray, d: np.ndarray) -> float:
@@ -72,21 +73,6 @@ def test_the_confidence_level_is_odds_of_19_to_1():
     assert math.log(CONFIDENCE / (1 - CONFIDENCE)) == pytest.approx(math.log(19.0))
 
 
-def _vase_gap(panda):
-    """The vase moved; the robot has its proximity and the gap between laptop
-    and vase at the training place (as tests/test_share_diagnosis.py)."""
-    import corrigible as cg
-    from corrigible.loop import Learner
-
-    laptop, vase_train, vase_now = [0.60, -0.30, 0.1], [0.2, -0.5, 0.1], [0.48, 0.10, 0.26]
-    prox = cg.features.Proximity("vase", "vase", 0.12)
-    gap = cg.features.Between("gap", "laptop", "vase", 0.08)
-    fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_train})
-    learner = Learner(fs, [1.0, 1.0], cg.Deformation(20, 0.05, window=5))
-    true_fs = cg.FeatureSet(panda, [prox, gap], {"laptop": laptop, "vase": vase_now})
-    return {"laptop": laptop, "vase": vase_now}, learner, true_fs
-
-
 def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, endpoints):
     """A noisy human whose push does not settle which feature it is about: the
     robot keeps its plan and weights, the human pushes again at the same
@@ -95,7 +81,7 @@ def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, 
     from corrigible.loop import algorithm1
     from corrigible.repair import Diagnoser
 
-    now, learner, true_fs = _vase_gap(panda)
+    now, learner, true_fs, _ = _vase_gap(panda, endpoints)
     human = cg.SimulatedHuman(
         true_fs, [3.0, 0.1], effort=0.01, rationality=2.0, rng=np.random.default_rng(3)
     )
@@ -128,8 +114,7 @@ def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(panda, e
     import corrigible as cg
     from corrigible.repair import Diagnoser
 
-    now, learner, true_fs = _vase_gap(panda)
-    xi = np.linspace(*endpoints, 20)
+    now, learner, true_fs, xi = _vase_gap(panda, endpoints)
     u = (
         cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01)
         .correct(xi, learner.deformation, index=index)
@@ -153,8 +138,7 @@ def test_a_push_elsewhere_is_not_pooled_with_a_deferred_one(panda, endpoints):
     import corrigible as cg
     from corrigible.repair import Diagnoser
 
-    now, learner, true_fs = _vase_gap(panda)
-    xi = np.linspace(*endpoints, 20)
+    now, learner, true_fs, xi = _vase_gap(panda, endpoints)
     human = cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01)
     d = Diagnoser(now)
     assert d(learner, xi, human.correct(xi, learner.deformation, index=6).u, 6).decision == (

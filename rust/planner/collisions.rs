@@ -29,6 +29,21 @@ pub(super) struct Row {
     pub(super) parts: Vec<(usize, f64)>,
 }
 
+/// a_r^T x for a row over the interior waypoints' coordinates (`dof` per waypoint).
+pub(super) fn row_dot(row: &Row, dof: usize, x: &[f64]) -> f64 {
+    row.parts
+        .iter()
+        .map(|&(w, f)| {
+            f * row
+                .grad
+                .iter()
+                .zip(&x[w * dof..(w + 1) * dof])
+                .map(|(g, v)| g * v)
+                .sum::<f64>()
+        })
+        .sum()
+}
+
 /// The collision side of a solve.
 pub(super) struct Collide<'a> {
     pub(super) scene: &'a CollisionScene,
@@ -155,18 +170,7 @@ impl<'a> Collide<'a> {
 
     /// grad d . step for one row.
     pub(super) fn linear(&self, row: &Row, step: &[f64]) -> f64 {
-        let dof = self.robot.dof();
-        row.parts
-            .iter()
-            .map(|&(w, f)| {
-                f * row
-                    .grad
-                    .iter()
-                    .zip(&step[w * dof..(w + 1) * dof])
-                    .map(|(g, s)| g * s)
-                    .sum::<f64>()
-            })
-            .sum()
+        row_dot(row, self.robot.dof(), step)
     }
 
     /// mu * (linearised violation now - after `step`).

@@ -16,7 +16,7 @@
 //! functions of d and s, updated with the steps), so only the dual residual
 //! and the complementarity gap have to vanish.
 
-use super::collisions::Row;
+use super::collisions::{row_dot, Row};
 use super::tridiagonal::{BandedSpd, BlockTridiagonal};
 use nalgebra::DVector;
 
@@ -82,21 +82,6 @@ impl Dir {
             v.resize(m, 0.0);
         }
     }
-}
-
-/// a_r^T x for a row over the interior waypoints' coordinates.
-fn row_dot(row: &Row, dof: usize, x: &[f64]) -> f64 {
-    row.parts
-        .iter()
-        .map(|&(w, f)| {
-            f * row
-                .grad
-                .iter()
-                .zip(&x[w * dof..(w + 1) * dof])
-                .map(|(g, v)| g * v)
-                .sum::<f64>()
-        })
-        .sum()
 }
 
 /// out += y a_r.
