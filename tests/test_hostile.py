@@ -265,11 +265,12 @@ def test_set_object_during_a_batch_in_another_thread():
 
 
 # Long native calls and how each is started (after SETUP). The planner polls the
-# stop flag once per SQP step, not inside Clarabel's QP solve: at T = 4000 one step
-# takes ~0.4 s on this machine and the latency reached 0.514 s on an idle run, so
-# the plan case uses T = 2000 (a known limit, in the issue notes).
+# stop flag once per SQP step, not inside a step's QP solve. With the banded QP
+# solver (rust/planner/ipm.rs) a T = 2000 plan converges in 17 steps and ~1.2 s,
+# too close to the 1 s at which the signal is sent; at T = 4000 a step takes
+# ~0.14 s on this machine, so the latency bound keeps its margin.
 LONG_CALLS = {
-    "plan": "corrigible.plan(FS, [1.0, 1.0], HOME, GOAL, 2000, max_iterations=10**6,"
+    "plan": "corrigible.plan(FS, [1.0, 1.0], HOME, GOAL, 4000, max_iterations=10**6,"
     " tolerance=1e-300, min_trust_radius=1e-300)",
     "batch": "corrigible.batch_optimal_correction(FS, np.repeat(XI[None], 100000, axis=0),"
     " np.tile(FS.phi(XI) + [0.05, -0.05], (100000, 1)), D, np.full(100000, 3))",
