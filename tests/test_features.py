@@ -110,6 +110,35 @@ def test_values_are_each_configuration_alone(panda, xi, objects):
         fs.values(np.full((1, panda.dof), np.nan))
 
 
+def test_gradients_at_each_configuration_match_finite_differences(panda, xi, objects):
+    """FeatureSet.gradients(qs): the same values as FeatureSet.values, and each
+    feature's gradient at each configuration against central differences of
+    those values; efficiency (a segment feature) has neither."""
+    fs = corrigible.FeatureSet(
+        panda,
+        [F.Proximity("laptop", "laptop", 0.15), F.Height("h", 0.0, 0.5), F.Efficiency("e", 1.0)],
+        objects,
+    )
+    qs = xi[::4]
+    values, grads = fs.gradients(qs)
+    np.testing.assert_array_equal(values, fs.values(qs))
+    assert grads.shape == (len(qs), 3, panda.dof)
+    h = 1e-6
+    for p, q in enumerate(qs):
+        for j in range(panda.dof):
+            up, down = q.copy(), q.copy()
+            up[j] += h
+            down[j] -= h
+            fd = (fs.values(up[None])[0] - fs.values(down[None])[0]) / (2 * h)
+            np.testing.assert_allclose(grads[p, :, j], fd, rtol=1e-6, atol=1e-8)
+    assert np.all(grads[:, 2] == 0.0)
+    assert [f.is_segment for f in fs.features] == [False, False, True]
+    with pytest.raises(ShapeError, match="qs"):
+        fs.gradients(np.zeros((2, panda.dof + 1)))
+    with pytest.raises(NonFiniteError, match="qs"):
+        fs.gradients(np.full((1, panda.dof), np.nan))
+
+
 @pytest.mark.parametrize("sigma", [0.05, 0.15, 0.6])
 def test_planar_proximity_ignores_height(panda, xi, objects, sigma):
     fs = corrigible.FeatureSet(

@@ -134,6 +134,10 @@ class Feature:
     @property
     def kind(self) -> str: ...
     @property
+    def is_segment(self) -> bool:
+        """True for a feature of the motion between consecutive waypoints
+        (efficiency): it has no value at a single configuration."""
+    @property
     def objects(self) -> list[str]:
         """Names of the objects the feature refers to."""
     @property
@@ -176,6 +180,9 @@ class FeatureSet:
     def values(self, qs: _ArrayLike) -> _F64:
         """(P, M) each feature at each configuration of qs (P, dof), one by one
         (not a trajectory: efficiency, a motion, is 0)."""
+    def gradients(self, qs: _ArrayLike) -> tuple[_F64, _F64]:
+        """(values (P, M), gradients (P, M, dof)): each feature at each
+        configuration of qs (P, dof), one by one, and its gradient there."""
     def jacobian(self, xi: _ArrayLike) -> _F64:
         """(M, T*dof) d Phi / d xi, xi flattened row-major."""
 

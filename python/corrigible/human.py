@@ -340,11 +340,8 @@ class SimulatedHuman:
     # ------------------------------------------------------------ feature traces
 
     def _feature_value_and_gradient(self, i: int, q: np.ndarray):
-        value = float(self.feature_set.values(q[None, :])[0, i])
-        # d/dq of the first waypoint's term of Phi([q, q']): the feature's
-        # gradient at q (segment features are told apart by _is_segment).
-        grad = self.feature_set.jacobian(np.stack([q, q]))[i, : self.dof]
-        return value, grad
+        values, grads = self.feature_set.gradients(q[None, :])
+        return float(values[0, i]), grads[0, i]
 
     def feature_traces(
         self,
@@ -413,7 +410,7 @@ class SimulatedHuman:
             raise ShapeError(f"seed_q: expected shape ({self.dof},), got {seed_q.shape}")
         if not np.all(np.isfinite(seed_q)):
             raise NonFiniteError("seed_q: contains a non-finite value (NaN or infinity)")
-        if self._is_segment(i, seed_q):
+        if self.feature_set.features[i].is_segment:
             raise ParameterError(f"feature '{feature}' is a segment feature; it has no traces")
         limits = robot.joint_limits()
         lo = np.where(np.isfinite(limits[:, 0]), limits[:, 0], seed_q - np.pi)
@@ -484,14 +481,6 @@ class SimulatedHuman:
             if rise < 1e-5 * max(abs(value), 1e-12):
                 break
         return q, value, grad
-
-    def _is_segment(self, i: int, q: np.ndarray) -> bool:
-        # FeatureSet does not expose its features' kinds. A per-waypoint
-        # feature's value at waypoint 0 ignores waypoint 1; a segment feature's
-        # (efficiency) is the segment 0 -> 1 and changes when waypoint 1 moves.
-        same = self.feature_set.waypoint_values(np.stack([q, q]))[0, i]
-        moved = self.feature_set.waypoint_values(np.stack([q, q + 0.1]))[0, i]
-        return bool(same != moved)
 
     def __repr__(self) -> str:
         theta = dict(zip(self.names, map(float, self.theta)))

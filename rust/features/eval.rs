@@ -208,6 +208,18 @@ impl FeatureSet {
     /// segment feature (efficiency) is 0 at a single configuration: it measures
     /// motion between two.
     pub fn configuration_values(&self, qs: &[f64]) -> Result<Vec<f64>> {
+        Ok(self.at_configurations(qs, false)?.0)
+    }
+
+    /// Each feature's value at each configuration, as
+    /// [`configuration_values`](Self::configuration_values), and its gradient
+    /// with respect to that configuration: (P x M, P x M x dof), row-major. A
+    /// segment feature's gradient is 0 there (no motion, no change to first order).
+    pub fn configuration_gradients(&self, qs: &[f64]) -> Result<(Vec<f64>, Vec<f64>)> {
+        self.at_configurations(qs, true)
+    }
+
+    fn at_configurations(&self, qs: &[f64], gradients: bool) -> Result<(Vec<f64>, Vec<f64>)> {
         let dof = self.robot.dof();
         if !qs.len().is_multiple_of(dof) {
             return Err(Error::Shape {
@@ -222,11 +234,15 @@ impl FeatureSet {
         let m = self.len();
         let all: Vec<usize> = (0..m).collect();
         let mut ws = self.new_workspace();
-        let mut out = vec![0.0; qs.len() / dof * m];
-        for (row, q) in out.chunks_mut(m.max(1)).zip(qs.chunks(dof)) {
-            self.add_waypoint(q, &all, &mut ws, row, None);
+        let p = qs.len() / dof;
+        let mut values = vec![0.0; p * m];
+        let mut grads = vec![0.0; if gradients { p * m * dof } else { 0 }];
+        for (k, q) in qs.chunks(dof).enumerate() {
+            let row = &mut values[k * m..(k + 1) * m];
+            let grad = gradients.then(|| &mut grads[k * m * dof..(k + 1) * m * dof]);
+            self.add_waypoint(q, &all, &mut ws, row, grad);
         }
-        Ok(out)
+        Ok((values, grads))
     }
 
     /// Phi(xi) and its Jacobian d Phi / d xi (M x T*dof, xi flattened row-major).
@@ -389,6 +405,38 @@ mod tests {
         }
         assert!(fs.configuration_values(&flat[..flat.len() - 1]).is_err());
         assert!(fs.configuration_values(&[f64::NAN; 7]).is_err());
+    }
+
+    #[test]
+    fn configuration_gradients_match_finite_differences_of_the_values() {
+        let robot = panda();
+        let (fs, dof) = (all_kinds(&robot), robot.dof());
+        let mut seed = 9;
+        let qs: Vec<f64> = (0..3).flat_map(|_| random_q(&robot, &mut seed)).collect();
+        let (values, grads) = fs.configuration_gradients(&qs).unwrap();
+        assert_eq!(values, fs.configuration_values(&qs).unwrap());
+        assert_eq!(grads.len(), 3 * fs.len() * dof);
+        let h = 1e-6;
+        for p in 0..3 {
+            for j in 0..dof {
+                let (mut up, mut down) = (qs.clone(), qs.clone());
+                up[p * dof + j] += h;
+                down[p * dof + j] -= h;
+                let (vu, vd) = (
+                    fs.configuration_values(&up).unwrap(),
+                    fs.configuration_values(&down).unwrap(),
+                );
+                for k in 0..fs.len() {
+                    let fd = (vu[p * fs.len() + k] - vd[p * fs.len() + k]) / (2.0 * h);
+                    let g = grads[(p * fs.len() + k) * dof + j];
+                    assert!(
+                        (g - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+                        "q {p} joint {j} feature {k}: {g} vs {fd}"
+                    );
+                }
+            }
+        }
+        assert!(fs.configuration_gradients(&[f64::NAN; 7]).is_err());
     }
 
     #[test]

@@ -6,7 +6,7 @@ use crate::features::{self, FeatureKind};
 use crate::mlp::Mlp;
 use crate::python::convert::{array, error_class, matrix_to_array2, to_array2, trajectory, vector, OrRaise};
 use nalgebra::{DMatrix, DVector};
-use numpy::{PyArray1, PyArray2};
+use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
@@ -135,6 +135,13 @@ impl PyFeature {
     #[getter]
     fn kind(&self) -> &'static str {
         self.inner.kind.name()
+    }
+
+    /// True for a feature of the motion between consecutive waypoints
+    /// (efficiency): it has no value at a single configuration.
+    #[getter]
+    fn is_segment(&self) -> bool {
+        self.inner.is_segment()
     }
 
     fn __repr__(&self) -> String {
@@ -386,6 +393,29 @@ impl PyFeatureSet {
         }
         let out = fs.configuration_values(&v).or_raise(py)?;
         Ok(to_array2(py, shape[0], fs.len(), out))
+    }
+
+    /// (values (P, M), gradients (P, M, dof)): each feature at each
+    /// configuration of qs (P, dof), one by one, and its gradient there.
+    #[allow(clippy::type_complexity)]
+    fn gradients<'py>(
+        &self,
+        py: Python<'py>,
+        qs: &Bound<'py, PyAny>,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray3<f64>>)> {
+        let fs = self.get();
+        let dof = fs.robot().dof();
+        let (v, shape) = array(qs, "qs", 2)?;
+        if shape[1] != dof {
+            return Err(error_class(
+                py,
+                "ShapeError",
+                format!("qs: expected shape (P, {dof}), got {shape:?}"),
+            ));
+        }
+        let (values, grads) = fs.configuration_gradients(&v).or_raise(py)?;
+        let grads = PyArray1::from_vec(py, grads).reshape([shape[0], fs.len(), dof])?;
+        Ok((to_array2(py, shape[0], fs.len(), values), grads))
     }
 
     /// d Phi / d xi (M, T*dof), xi flattened row-major (waypoint after waypoint).
