@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from corrigible.diagnosis import CONFIDENCE, log_odds
+from corrigible.diagnosis import CONFIDENCE, SURE_LOG_ODDS, log_odds
 from corrigible.repair import _scatter
 from test_share_diagnosis import _vase_gap  # the moved vase and the gap it bounds
 
@@ -70,7 +70,7 @@ def test_scatter_is_zero_for_repeats_and_scale_free():
 
 
 def test_the_confidence_level_is_odds_of_19_to_1():
-    assert math.log(CONFIDENCE / (1 - CONFIDENCE)) == pytest.approx(math.log(19.0))
+    assert CONFIDENCE == 0.95 and SURE_LOG_ODDS == pytest.approx(math.log(19.0))
 
 
 def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, endpoints):

@@ -317,6 +317,8 @@ def evidence(h: Hypothesis, k: int) -> float:
 #: corrigible.repair.Diagnoser): posterior odds of 19 to 1, the 95 % the
 #: verdicts are asked to reach. A stated level, not a value fitted to results.
 CONFIDENCE = 0.95
+#: The :func:`margin` a verdict needs: log(CONFIDENCE / (1 - CONFIDENCE)).
+SURE_LOG_ODDS = math.log(CONFIDENCE / (1.0 - CONFIDENCE))
 
 
 def outcome_of(h: Hypothesis) -> tuple:
@@ -402,11 +404,6 @@ def log_odds(r_win: float, r_rival: float, n: int, k: int, scatter: float = 0.0)
     s of either sign, integrated flat, and noise sigma with the 1/sigma prior;
     checked against numerical integration in tests/test_pooling.py."""
     return 0.5 * (n * k - 1) * math.log((scatter + r_rival) / (scatter + r_win))
-
-
-def confident(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> bool:
-    """The verdict's outcome is at least :data:`CONFIDENCE` likely (:func:`margin`)."""
-    return margin(v, model, n, scatter) >= math.log(CONFIDENCE / (1.0 - CONFIDENCE))
 
 
 def _pick(explaining: list[Hypothesis], model: ShareModel, k: int = 3):

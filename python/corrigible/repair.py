@@ -732,7 +732,7 @@ class Diagnoser:
 
     def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
         from ._core import Feature, FeatureSet
-        from .diagnosis import RESIDUAL_FLOOR, confident, follow, judge, margin
+        from .diagnosis import RESIDUAL_FLOOR, SURE_LOG_ODDS, follow, judge, margin
         from .errors import Error
         from .explain import explained_shares, push_basis
 
@@ -758,7 +758,7 @@ class Diagnoser:
         m = margin(v, self.model, n, scatter)
         info["margin"] = m if math.isfinite(m) else None
         out = Outcome(v.decision, v, fs0, theta0, 0.0, info=info, pooled=pooled)
-        settled = confident(v, self.model, n, scatter) or (n > 1 and scatter < RESIDUAL_FLOOR)
+        settled = m >= SURE_LOG_ODDS or (n > 1 and scatter < RESIDUAL_FLOOR)
         if not settled and n < self.max_pooled and not (v.ambiguous and self.ask is not None):
             out.decision, out.pooled = "deferred", []
             self.pending = (np.asarray(xi_r, float).copy(), int(index), pooled)

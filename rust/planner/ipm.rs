@@ -600,29 +600,33 @@ mod tests {
         })
     }
 
+    /// Solves `qp` both ways and checks ours is no worse than Clarabel's
+    /// objective (to `slack`, relative), equal to `close`, and its step within
+    /// 1e-4 (Clarabel stops at 1e-8 on the gap, which leaves its steps about
+    /// 1e-5 from the optimum here); returns our step.
+    fn agrees_with_clarabel(qp: &Qp, slack: f64, close: f64, what: &str) -> Vec<f64> {
+        let (ours, theirs) = solve_both(qp);
+        let (fo, ft) = (objective(qp, &ours), objective(qp, &theirs));
+        assert!(
+            fo <= ft + slack * (1.0 + ft.abs()),
+            "{what}: {fo} vs Clarabel {ft}"
+        );
+        assert!((fo - ft).abs() < close * (1.0 + ft.abs()), "{what}: {fo} vs {ft}");
+        let diff = ours
+            .iter()
+            .zip(&theirs)
+            .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+        assert!(diff < 1e-4, "{what}: steps differ by {diff}");
+        ours
+    }
+
     #[test]
     fn it_agrees_with_clarabel_on_random_box_qps() {
         let mut rng = SplitMix64(11);
         for k in 0..40 {
             let qp = random_qp(&mut rng, 0, 0.0);
-            let (ours, theirs) = solve_both(&qp);
-            let (fo, ft) = (objective(&qp, &ours), objective(&qp, &theirs));
-            assert!(
-                fo <= ft + 1e-9 * (1.0 + ft.abs()),
-                "problem {k}: {fo} vs Clarabel {ft}"
-            );
-            assert!(
-                (fo - ft).abs() < 1e-7 * (1.0 + ft.abs()),
-                "problem {k}: {fo} vs {ft}"
-            );
-            let diff = ours
-                .iter()
-                .zip(&theirs)
-                .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
-            // Clarabel stops at 1e-8 on the gap, which leaves its steps about
-            // 1e-5 from the optimum here (projected gradients of 1e-5); ours is
-            // checked against first-order optimality directly.
-            assert!(diff < 1e-4, "problem {k}: steps differ by {diff}");
+            let ours = agrees_with_clarabel(&qp, 1e-9, 1e-7, &format!("problem {k}"));
+            // Ours is also checked against first-order optimality directly.
             let scale = 1.0 + qp.model.grad.iter().fold(0.0f64, |a, g| a.max(g.abs()));
             let pg = projected_gradient(&qp, &ours);
             assert!(pg < 1e-6 * scale, "problem {k}: projected gradient {pg}");
@@ -640,24 +644,7 @@ mod tests {
             let mu = [10.0, 1e3, 1e5][k % 3];
             let m = 1 + (rng.next_u64() % 40) as usize;
             let qp = random_qp(&mut rng, m, mu);
-            let (ours, theirs) = solve_both(&qp);
-            let (fo, ft) = (objective(&qp, &ours), objective(&qp, &theirs));
-            assert!(
-                fo <= ft + 1e-8 * (1.0 + ft.abs()),
-                "problem {k}: {fo} vs Clarabel {ft}"
-            );
-            assert!(
-                (fo - ft).abs() < 1e-6 * (1.0 + ft.abs()),
-                "problem {k}: {fo} vs {ft}"
-            );
-            let diff = ours
-                .iter()
-                .zip(&theirs)
-                .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
-            assert!(
-                diff < 1e-4,
-                "problem {k} (m = {m}, mu = {mu}): steps differ by {diff}"
-            );
+            agrees_with_clarabel(&qp, 1e-8, 1e-6, &format!("problem {k} (m = {m}, mu = {mu})"));
         }
     }
 

@@ -216,6 +216,23 @@ pub(crate) fn vector(obj: &Bound<'_, PyAny>, arg: &'static str, len: Option<usiz
     Ok(v)
 }
 
+/// Configurations, one per row of a (P, dof) array: (row-major values, P).
+pub(crate) fn configurations(
+    obj: &Bound<'_, PyAny>,
+    arg: &'static str,
+    dof: usize,
+) -> PyResult<(Vec<f64>, usize)> {
+    let (v, shape) = array(obj, arg, 2)?;
+    if shape[1] != dof {
+        return Err(error_class(
+            obj.py(),
+            "ShapeError",
+            format!("{arg}: expected shape (P, {dof}), got {shape:?}"),
+        ));
+    }
+    Ok((v, shape[0]))
+}
+
 pub(crate) fn trajectory(obj: &Bound<'_, PyAny>, arg: &'static str, dof: usize) -> PyResult<Trajectory> {
     let (v, shape) = array(obj, arg, 2)?;
     if shape[1] != dof {

@@ -1,7 +1,7 @@
 //! Bindings of learned-feature training (crate::training): `train_feature`
 //! and `raw_states`.
 
-use super::convert::{array, error_class, interruptible, to_array2, vector, OrRaise};
+use super::convert::{array, configurations, error_class, interruptible, to_array2, vector, OrRaise};
 use super::core::{PyFeature, PyRobot};
 use crate::features::{self, raw_state_dim};
 use crate::training::{self, StateParts, TrainOptions};
@@ -135,14 +135,7 @@ fn raw_states<'py>(
     objects: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let dof = robot.inner.dof();
-    let (v, shape) = array(qs, "qs", 2)?;
-    if shape[1] != dof {
-        return Err(error_class(
-            py,
-            "ShapeError",
-            format!("qs: expected shape (N, {dof}), got {shape:?}"),
-        ));
-    }
+    let (v, n) = configurations(qs, "qs", dof)?;
     let mut positions = Vec::new();
     if let Some(d) = objects {
         for (k, p) in d.iter() {
@@ -153,9 +146,7 @@ fn raw_states<'py>(
             positions.push([p[0], p[1], p[2]]);
         }
     }
-    let qs: Vec<Vec<f64>> = (0..shape[0])
-        .map(|r| v[r * dof..(r + 1) * dof].to_vec())
-        .collect();
+    let qs: Vec<Vec<f64>> = (0..n).map(|r| v[r * dof..(r + 1) * dof].to_vec()).collect();
     let states = training::raw_states(&robot.inner, &qs, &positions).or_raise(py)?;
     let d = raw_state_dim(positions.len());
     Ok(to_array2(py, states.len(), d, states.concat()))

@@ -4,7 +4,9 @@ use super::*;
 use crate::features::spec::{Default, Form, Value, KINDS};
 use crate::features::{self, FeatureKind};
 use crate::mlp::Mlp;
-use crate::python::convert::{array, error_class, matrix_to_array2, to_array2, trajectory, vector, OrRaise};
+use crate::python::convert::{
+    array, configurations, matrix_to_array2, to_array2, trajectory, vector, OrRaise,
+};
 use nalgebra::{DMatrix, DVector};
 use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods};
 use pyo3::exceptions::PyTypeError;
@@ -383,16 +385,9 @@ impl PyFeatureSet {
     fn values<'py>(&self, py: Python<'py>, qs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let fs = self.get();
         let dof = fs.robot().dof();
-        let (v, shape) = array(qs, "qs", 2)?;
-        if shape[1] != dof {
-            return Err(error_class(
-                py,
-                "ShapeError",
-                format!("qs: expected shape (P, {dof}), got {shape:?}"),
-            ));
-        }
+        let (v, p) = configurations(qs, "qs", dof)?;
         let out = fs.configuration_values(&v).or_raise(py)?;
-        Ok(to_array2(py, shape[0], fs.len(), out))
+        Ok(to_array2(py, p, fs.len(), out))
     }
 
     /// (values (P, M), gradients (P, M, dof)): each feature at each
@@ -405,17 +400,10 @@ impl PyFeatureSet {
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray3<f64>>)> {
         let fs = self.get();
         let dof = fs.robot().dof();
-        let (v, shape) = array(qs, "qs", 2)?;
-        if shape[1] != dof {
-            return Err(error_class(
-                py,
-                "ShapeError",
-                format!("qs: expected shape (P, {dof}), got {shape:?}"),
-            ));
-        }
+        let (v, p) = configurations(qs, "qs", dof)?;
         let (values, grads) = fs.configuration_gradients(&v).or_raise(py)?;
-        let grads = PyArray1::from_vec(py, grads).reshape([shape[0], fs.len(), dof])?;
-        Ok((to_array2(py, shape[0], fs.len(), values), grads))
+        let grads = PyArray1::from_vec(py, grads).reshape([p, fs.len(), dof])?;
+        Ok((to_array2(py, p, fs.len(), values), grads))
     }
 
     /// d Phi / d xi (M, T*dof), xi flattened row-major (waypoint after waypoint).
