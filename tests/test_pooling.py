@@ -69,6 +69,78 @@ def test_scatter_is_zero_for_repeats_and_scale_free():
     assert _scatter([10 * u, 10 * v], basis) == pytest.approx(_scatter([u, v], basis))
 
 
+def _hyp(kind, feature, share, name=None, profiled=False, touched=True):
+    """A scored hypothesis with the given share (cos^2) of one push."""
+    from corrigible.diagnosis import Hypothesis, ShareModel
+    from corrigible.explain import FeatureShare
+
+    score = FeatureShare(
+        name=name or feature,
+        share=share,
+        cosine=math.sqrt(share),
+        sensitivity=1.0,
+        activity=0.5 if touched else 0.0,
+        change=-0.1,
+    )
+    return Hypothesis(
+        feature=feature,
+        kind=kind,
+        object="vase" if kind == "moved" else None,
+        source="vase" if kind == "moved" else None,
+        delta=None,
+        score=score,
+        explains=ShareModel().explains(score),
+        profiled=profiled,
+    )
+
+
+def _verdict(best, hyps, suggested=None):
+    from corrigible.diagnosis import Verdict
+
+    decision = "missing" if best is None else "aligned" if best.kind == "as-is" else "misaligned"
+    return Verdict(decision, best, None, False, hyps, 1.0, 3, suggested=suggested)
+
+
+def test_a_rival_below_the_share_threshold_still_counts():
+    """The threshold decides what explains a push; the odds weigh every
+    explanation the push touches. A noisy push that leaves the true feature at
+    share 0.75 (below 0.8) is not 19:1 for a rival at 0.95: in k = 3 the odds
+    are the residuals' ratio, 0.25 / 0.05 = 5."""
+    from corrigible.diagnosis import ShareModel, margin
+
+    win = _hyp("moved", "vase", 0.95)
+    below = _hyp("as-is", "cup", 0.75)
+    untouched = _hyp("as-is", "laptop", 0.99, touched=False)
+    assert not below.explains
+    m = margin(_verdict(win, [win, below, untouched]), ShareModel())
+    assert m == pytest.approx(math.log(5.0))
+    assert m < SURE_LOG_ODDS
+    # A feature the push does not touch is no rival, whatever its share.
+    assert margin(_verdict(win, [win, untouched]), ShareModel()) == math.inf
+
+
+def test_a_missing_feature_counts_its_likelihood_over_the_unknown_width():
+    """A template's width is a free parameter: its likelihood is the mean over
+    the width grid (flat in log width), not the best width's, so a width that
+    happens to fit a noisy push does not make the verdict sure. The refined
+    (profiled) width picks the winner but is not a grid point."""
+    from corrigible.diagnosis import ShareModel, margin
+
+    grid = [_hyp("missing", "proximity to box", s, f"t@{w}") for s, w in
+            zip([0.99, 0.9, 0.5, 0.0], [0.05, 0.1, 0.2, 0.4])]
+    refined = _hyp("missing", "proximity to box", 0.999, "t@0.06", profiled=True)
+    as_is = _hyp("as-is", "cup", 0.9)
+    hyps = [as_is, *grid, refined]
+    m = margin(_verdict(None, hyps, suggested=refined), ShareModel())
+    # k = 3: the likelihood of a residual r is 1 / r; the template's is the
+    # mean of 1 / r over its four grid widths.
+    want = math.log(np.mean([1 / 0.01, 1 / 0.1, 1 / 0.5, 1 / 1.0]) / (1 / 0.1))
+    assert m == pytest.approx(want)
+    assert m < SURE_LOG_ODDS < math.log((1 / 0.001) / (1 / 0.1))
+    # The other way round, the as-is winner is as sure as the template is weak.
+    assert margin(_verdict(as_is, hyps), ShareModel()) == pytest.approx(-want)
+
+
 def test_the_confidence_level_is_odds_of_19_to_1():
     assert CONFIDENCE == 0.95 and SURE_LOG_ODDS == pytest.approx(math.log(19.0))
 

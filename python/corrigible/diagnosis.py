@@ -206,6 +206,8 @@ class Hypothesis:
     weight: float = 1.0
     #: The feature's gradient with respect to the push, in the push basis.
     gradient: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: A missing proximity at the width refined beyond the grid (:func:`_profiled`).
+    profiled: bool = False
 
     @property
     def strength(self) -> float:
@@ -332,8 +334,17 @@ def outcome_of(h: Hypothesis) -> tuple:
 
 def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> float:
     """Log posterior odds of the verdict's outcome against the most likely
-    different one (any explaining hypothesis that would have the robot act
-    otherwise), from n pushes pooled at one waypoint of one plan.
+    different one (any hypothesis the push touches that would have the robot
+    act otherwise), from n pushes pooled at one waypoint of one plan.
+
+    Rivals need not pass the share threshold: that is the rule for what
+    explains a push, while the odds weigh every explanation it may have (a
+    noisy push can leave its own feature below the threshold). A missing
+    feature's likelihood is averaged over its unknown width (the template
+    grid, flat in log width) instead of taken at the best width, the Occam
+    factor of a free parameter. Dev, first pushes, verdicts at 19:1: noisy
+    ones wrong 17 of 355 -> 3 of 229, rational ones 7 of 646 -> 2 of 617;
+    the rest are deferred and pooled.
 
     The pushes are y_i = s d + e_i with isotropic noise of unknown size sigma;
     integrating s and sigma (1/sigma) out as :func:`log_likelihood` does gives
@@ -386,15 +397,42 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
     mine = outcome_of(win) if v.best is not None else ("missing",)
 
     def rival(h: Hypothesis) -> bool:
-        if not h.explains or outcome_of(h) == mine:
+        if not model.touched(h.score) or outcome_of(h) == mine:
             return False
         return not (win.kind != "as-is" and h.kind == "as-is" and h.feature == win.feature)
 
     rivals = [h for h in v.hypotheses if rival(h)]
     if not rivals:
         return math.inf
-    r_c = min(model.residual(h.score.share) for h in rivals)
-    return log_odds(model.residual(win.score.share), r_c, n, k, scatter)
+
+    def log_p(share: float) -> float:
+        return pooled_log_likelihood(model.residual(share), n, k, scatter)
+
+    def evidence_of(h: Hypothesis) -> float:
+        if h.kind != "missing":
+            return log_p(h.score.share)
+        # A template's width is unknown, so its likelihood is the mean over the
+        # width grid (a flat prior in log width), not the best width's: a free
+        # parameter lets the best fit follow a noisy push (dev, first pushes:
+        # 13 of the 17 noisy verdicts that were sure and wrong named a missing
+        # feature). A width the push does not touch counts as share 0.
+        grid = [g for g in v.hypotheses if g.kind == "missing" and g.feature == h.feature]
+        grid = [g for g in grid if not g.profiled]
+        if len(grid) <= 1:
+            return log_p(h.score.share)
+        logs = np.array([log_p(g.score.share if model.touched(g.score) else 0.0) for g in grid])
+        top = float(logs.max())
+        return top + math.log(float(np.mean(np.exp(logs - top))))
+
+    return evidence_of(win) - max(evidence_of(h) for h in rivals)
+
+
+def pooled_log_likelihood(r: float, n: int, k: int, scatter: float = 0.0) -> float:
+    """log P(n pushes | direction d), up to a constant common to every
+    direction, for pushes whose mean leaves the residual r = 1 - cos^2 along d
+    and whose scatter is `scatter` (:func:`margin`): -(nk - 1)/2 log(scatter
+    + r). The size along d (flat) and the noise (1/sigma) are integrated out."""
+    return -0.5 * (n * k - 1) * math.log(scatter + r)
 
 
 def log_odds(r_win: float, r_rival: float, n: int, k: int, scatter: float = 0.0) -> float:
@@ -403,7 +441,9 @@ def log_odds(r_win: float, r_rival: float, n: int, k: int, scatter: float = 0.0)
     directions, with `scatter` their spread (:func:`margin`). Exact for a size
     s of either sign, integrated flat, and noise sigma with the 1/sigma prior;
     checked against numerical integration in tests/test_pooling.py."""
-    return 0.5 * (n * k - 1) * math.log((scatter + r_rival) / (scatter + r_win))
+    return pooled_log_likelihood(r_win, n, k, scatter) - pooled_log_likelihood(
+        r_rival, n, k, scatter
+    )
 
 
 def _pick(explaining: list[Hypothesis], model: ShareModel, k: int = 3):
@@ -777,6 +817,7 @@ def _profiled(fs: FeatureSet, hyps: list, push: tuple, model: ShareModel) -> lis
                 score=f,
                 explains=model.explains(f),
                 gradient=None if gm is None else gm[j],
+                profiled=True,
             )
         )
     return out
