@@ -6,7 +6,7 @@
 //! `pybullet_data.getDataPath()`.
 
 use corrigible::collision::{CollisionScene, Obstacle, Shape};
-use corrigible::correction::{optimal_correction, Correction, CorrectionOptions, CorrectionProblem};
+use corrigible::correction::{optimal_correction_from, Correction, CorrectionOptions, CorrectionProblem};
 use corrigible::deformation::Deformation;
 use corrigible::diagnosis::{diagnose, DiagnosisOptions};
 use corrigible::features::{Feature, FeatureSet};
@@ -100,7 +100,10 @@ struct SolveCase {
     index: usize,
     subset: Vec<usize>,
     target: Vec<f64>,
+    u_h: Vec<f64>,
     u_h_norm: f64,
+    /// Start the solve at u_H, the known feasible point (explain_push does).
+    from_push: bool,
 }
 
 impl SolveCase {
@@ -120,12 +123,21 @@ impl SolveCase {
             index,
             subset,
             target,
+            u_h,
             u_h_norm,
+            from_push: false,
+        }
+    }
+
+    fn started_at_push(self) -> Self {
+        Self {
+            from_push: true,
+            ..self
         }
     }
 
     fn solve(&self) -> Correction {
-        optimal_correction(
+        optimal_correction_from(
             &self.fs,
             &self.xi,
             &self.target,
@@ -133,6 +145,7 @@ impl SolveCase {
             self.index,
             &self.subset,
             &CorrectionOptions::default(),
+            self.from_push.then_some(&self.u_h[..]),
         )
         .expect("valid problem")
     }
@@ -196,6 +209,10 @@ fn bench_u_star(c: &mut Criterion) {
     let cases = [
         ("T=20,M=2", SolveCase::new(20, 2, vec![0, 1], windowed(20))),
         ("T=20,M=2,subset=1", SolveCase::new(20, 2, vec![0], windowed(20))),
+        (
+            "T=20,M=2,from_u_H",
+            SolveCase::new(20, 2, vec![0, 1], windowed(20)).started_at_push(),
+        ),
         ("T=50,M=2", SolveCase::new(50, 2, vec![0, 1], windowed(50))),
         ("T=100,M=2", SolveCase::new(100, 2, vec![0, 1], windowed(100))),
         (

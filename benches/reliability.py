@@ -293,6 +293,8 @@ def main() -> None:
                 worst_longer = max(worst_longer, c.norm / mag - 1)
         if c0.converged and c1.converged and c1.norm < c0.norm * (1 - 1e-6):
             stats["from u_H shorter than from 0 (other local minimum)"] += 1
+        if c0.converged and c1.converged and c0.norm < c1.norm * (1 - 1e-6):
+            stats["from 0 shorter than from u_H (other local minimum)"] += 1
         if i % every == 0 and p["M"] <= p["xi"].shape[1]:
             ref = reference(p, ref_rng)
             stats["reference solved"] += ref is not None

@@ -77,7 +77,7 @@ impl CorrectionProblem<'_> {
                 feasible = true;
                 radius = u.norm().max(1e-300);
             }
-            if feasible && in_row_space(&u, &ja) {
+            if feasible && in_row_space(&u, &ja, KKT_TOLERANCE) {
                 break met;
             }
             // Kinked (learned) features have no smooth KKT point: a feasible u
@@ -265,6 +265,13 @@ impl CorrectionProblem<'_> {
             let ratio = if back_on { actual / pred } else { f64::NEG_INFINITY };
             // Accepted only if shorter: from a feasible start ||u|| never grows.
             if !(ratio >= ACCEPT_RATIO && actual > 0.0) {
+                // Refused for rounding, not for a bad model: what is left to
+                // gain is below what the constraints' residual resolves.
+                if below_resolution(&hz, &cz, &t, pred, radius, &weights, &g)
+                    && in_row_space(&u, &ja, RESOLVED_KKT_TOLERANCE)
+                {
+                    break met;
+                }
                 radius = 0.5 * d_norm.min(radius);
                 continue;
             }
@@ -286,6 +293,35 @@ impl CorrectionProblem<'_> {
             iterations,
         }
     }
+}
+
+/// Whether the most the quadratic model could still take off ||u||^2 (the
+/// full Newton step's decrease; the trust-region step's when it is inside the
+/// radius) is below what the constraints' residuals leave undetermined:
+/// meeting g_a only to |g_a| changes the optimal ||u||^2 by up to
+/// sum |lambda_a g_a| (the multipliers are its sensitivities to the targets).
+/// Asked after a refused step. Then, if u is also in J's row space to [`RESOLVED_KKT_TOLERANCE`],
+/// it is a KKT point to the precision the constraints are met.
+/// Without this the radius halves for dozens of iterations at a point whose
+/// ||u|| agrees to 12 digits with the answer (the reliability sweep's
+/// `max_iterations` from u_H).
+fn below_resolution(
+    hz: &DMatrix<f64>,
+    cz: &DVector<f64>,
+    step: &DVector<f64>,
+    pred: f64,
+    radius: f64,
+    multipliers: &[f64],
+    g: &DVector<f64>,
+) -> bool {
+    let full = if step.norm() < radius {
+        pred
+    } else {
+        let f = tangent_minimiser(hz, cz, f64::INFINITY);
+        -(cz.dot(&f) + 0.5 * f.dot(&(hz * &f)))
+    };
+    let undetermined: f64 = multipliers.iter().zip(g.iter()).map(|(l, r)| (l * r).abs()).sum();
+    full.is_finite() && full <= undetermined
 }
 
 /// A trial that achieves less than this share of the predicted decrease is
@@ -392,8 +428,15 @@ fn tangent_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64>
     x
 }
 
-/// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some lambda.
-fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
+/// How far from J's row space (relative to 1 + ||u||) a KKT point may be.
+const KKT_TOLERANCE: f64 = 1e-9;
+/// The same, once no step the model can resolve shortens u any more
+/// ([`below_resolution`]): the level the KKT tests check answers at.
+const RESOLVED_KKT_TOLERANCE: f64 = 1e-8;
+
+/// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some
+/// lambda, to `tol` relative to 1 + ||u||.
+fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>, tol: f64) -> bool {
     let rows = if ja.nrows() <= ja.ncols() {
         (ja * ja.transpose()).cholesky()
     } else {
@@ -408,7 +451,7 @@ fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>) -> bool {
             None => return false,
         },
     };
-    (u - proj).norm() <= 1e-9 * (1.0 + u.norm())
+    (u - proj).norm() <= tol * (1.0 + u.norm())
 }
 
 /// J^T J by its eigenvectors, split into the row space of J and its null

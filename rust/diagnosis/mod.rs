@@ -33,7 +33,7 @@ use shift::{check_delta, shift};
 pub use shift::{shift_trajectory, Shifted};
 
 use crate::confidence::{confidence, ConfidenceKind, ConfidenceOptions};
-use crate::correction::{optimal_correction, Correction, CorrectionOptions, Status};
+use crate::correction::{optimal_correction_from, Correction, CorrectionOptions, Status};
 use crate::deformation::Deformation;
 use crate::error::{Error, Num, Result};
 use crate::features::FeatureSet;
@@ -189,7 +189,11 @@ pub fn diagnose(
                 residual: change.abs(),
             }
         } else {
-            optimal_correction(
+            // From the human's push: the shifted pair is xi_R's and xi_H's
+            // poses moved by Delta, so u_H nearly meets the shifted target
+            // and the restoration is short (from 0 it took 40 iterations for
+            // the criterion scene's first feature).
+            optimal_correction_from(
                 fs,
                 &shifted_r.xi,
                 &[phi_hs[i]],
@@ -197,6 +201,7 @@ pub fn diagnose(
                 index,
                 &[i],
                 &opts.correction,
+                Some(u_h),
             )?
         };
         let (beta, beta_kind) = if u_star.converged() {
