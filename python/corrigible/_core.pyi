@@ -275,8 +275,8 @@ def explain_push(
     feature_tolerance: float = 1e-3,
 ) -> tuple[Correction, list[str], _F64, _F64]:
     """u_H* as Algorithm 1 detects it: the features the push changed by more than
-    feature_tolerance are the constraints; a solve from 0 that fails or ends longer than
-    ||u_h|| is repeated from u_h. Returns (Correction, names of the features solved for --
+    feature_tolerance are the constraints, solved from u_h (which meets them, so u* is never
+    longer than the push). Returns (Correction, names of the features solved for --
     all of them, with u* = 0, when the push changed none -- Phi(xi_r) (M,), Phi(xi_h) (M,))."""
 
 def human_correction(

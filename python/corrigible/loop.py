@@ -172,9 +172,9 @@ class Learner:
     ) -> Detection:
         """u_H* over all features, beta-hat and P(E = 1 | beta-hat) for one push."""
         fs = feature_set or self.feature_set
-        # The features the push changed, and u* for them (retried from u_H when
-        # the solve from 0 fails or ends longer): corrigible.explain_push, which
-        # batch_detect runs too.
+        # The features the push changed, and u* for them (solved from u_H, which
+        # meets them, so never longer than the push): corrigible.explain_push,
+        # which batch_detect runs too.
         c, _, phi_r, phi_h = explain_push(
             fs, xi_r, u_h, self.deformation, index, feature_tolerance=self.feature_tolerance
         )

@@ -127,8 +127,8 @@ type Explanation<'py> = (
 
 /// u_H* for the push `u_h` at waypoint `index` of `xi_r`, as Algorithm 1
 /// detects it: the features the push changed by more than
-/// `feature_tolerance` are the constraints, and a solve from 0 that fails or
-/// ends longer than ||u_h|| is repeated from u_h. Returns (the Correction, the
+/// `feature_tolerance` are the constraints, solved from u_h (which meets
+/// them, so u* is never longer than the push). Returns (the Correction, the
 /// names of the features it was solved for, all of them with u* = 0 when the
 /// push changed none; Phi(xi_r) and Phi(xi_h) over all features).
 #[pyfunction]
