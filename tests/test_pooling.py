@@ -126,8 +126,10 @@ def test_a_missing_feature_counts_its_likelihood_over_the_unknown_width():
     (profiled) width picks the winner but is not a grid point."""
     from corrigible.diagnosis import ShareModel, margin
 
-    grid = [_hyp("missing", "proximity to box", s, f"t@{w}") for s, w in
-            zip([0.99, 0.9, 0.5, 0.0], [0.05, 0.1, 0.2, 0.4])]
+    grid = [
+        _hyp("missing", "proximity to box", s, f"t@{w}")
+        for s, w in zip([0.99, 0.9, 0.5, 0.0], [0.05, 0.1, 0.2, 0.4])
+    ]
     refined = _hyp("missing", "proximity to box", 0.999, "t@0.06", profiled=True)
     as_is = _hyp("as-is", "cup", 0.9)
     hyps = [as_is, *grid, refined]
