@@ -143,6 +143,58 @@ def test_a_missing_feature_counts_its_likelihood_over_the_unknown_width():
     assert margin(_verdict(as_is, hyps), ShareModel()) == pytest.approx(-want)
 
 
+def _posterior_by_quadrature(d_a, d_b, low_a, low_b, y, k):
+    """P(c_a low_a >= c_b low_b | y) for y = c_a d_a + c_b d_b + noise, by
+    numerical integration over c >= 0 of ||y - D c||^-k (flat c; noise sigma
+    with the 1/sigma prior integrated out), in polar coordinates."""
+    from scipy.integrate import quad
+
+    d = np.stack([d_a, d_b], axis=1)
+
+    def radial(phi):
+        v = d @ np.array([np.cos(phi), np.sin(phi)])
+        return quad(lambda r: r * float(np.sum((y - r * v) ** 2)) ** (-k / 2), 0, np.inf)[0]
+
+    split = math.atan2(low_a, low_b)
+    a = quad(radial, 0, split, limit=200)[0]
+    b = quad(radial, split, math.pi / 2, limit=200)[0]
+    return a / (a + b)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_follower_posterior_matches_numerical_integration(seed):
+    """The credit between two features that follow the moved object: the
+    closed-form size integral and the panelled angle integral against
+    scipy's nested quadrature, for noisy pushes in k = 3 and k = 7."""
+    from corrigible.diagnosis import follower_posterior
+
+    rng = np.random.default_rng(seed)
+    for k in (3, 7):
+        d_a, d_b = rng.normal(size=(2, k))
+        y = 1.5 * d_a + 0.7 * d_b + 0.6 * rng.normal(size=k)
+        low_a, low_b = rng.uniform(0.1, 2.0, size=2)
+        want = _posterior_by_quadrature(d_a, d_b, low_a, low_b, y, k)
+        got = follower_posterior(d_a, d_b, low_a, low_b, y, k)
+        assert got == pytest.approx(want, abs=1e-6)
+
+
+def test_an_exact_push_gives_the_credit_of_the_exact_fit():
+    """A rational push, exactly c_a d_a + c_b d_b, puts the posterior's mass at
+    the fit: the feature with the larger c_i low_i gets the credit, and nearly
+    surely; swapping the lowerings swaps it. Symmetric directions and equal
+    lowerings with a symmetric push give one half."""
+    from corrigible.diagnosis import follower_posterior
+
+    d_a, d_b = np.array([1.0, 0.2, 0.0]), np.array([0.9, 0.5, 0.1])
+    y = 1.0 * d_a + 3.0 * d_b
+    assert follower_posterior(d_a, d_b, 1.0, 0.2, y, 3) > 0.95  # 1.0 > 3 x 0.2
+    assert follower_posterior(d_a, d_b, 0.2, 1.0, y, 3) < 0.05
+    e_a, e_b = np.array([1.0, 0.3, 0.0]), np.array([1.0, -0.3, 0.0])
+    assert follower_posterior(e_a, e_b, 1.0, 1.0, e_a + e_b, 3) == pytest.approx(0.5, abs=1e-9)
+    # One push in two dimensions has no proper posterior.
+    assert follower_posterior(d_a[:2], d_b[:2], 1.0, 1.0, y[:2], 2) is None
+
+
 def test_the_confidence_level_is_odds_of_19_to_1():
     assert CONFIDENCE == 0.95 and SURE_LOG_ODDS == pytest.approx(math.log(19.0))
 
@@ -179,12 +231,13 @@ def test_a_deferred_push_keeps_plan_and_weights_and_the_repeat_is_pooled(panda, 
     assert max(r.extra["pooled"] for r in recs) <= 3
 
 
-@pytest.mark.parametrize("index", [6, 8, 10])
+@pytest.mark.parametrize("index", [9, 11, 13])
 def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(panda, endpoints, index):
-    """A rational human weighing the gap: the credit names the gap although
-    the vase's proximity leaves a smaller residual, so one push is not sure
-    and is deferred; the same push again (no scatter: a precise human) settles
-    it, with the verdict the push alone gives."""
+    """A rational human weighing the gap and, a little, the vase: the gap alone
+    leaves a residue of the push (the vase's part), and at these waypoints
+    another explanation comes within 19:1 of it, so one push is deferred; the
+    same push again (no scatter: a precise human) settles it, with the verdict
+    the push alone gives."""
     import corrigible as cg
     from corrigible.repair import Diagnoser
 
@@ -215,13 +268,13 @@ def test_a_push_elsewhere_is_not_pooled_with_a_deferred_one(panda, endpoints):
     now, learner, true_fs, xi = _vase_gap(panda, endpoints)
     human = cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01)
     d = Diagnoser(now)
-    assert d(learner, xi, human.correct(xi, learner.deformation, index=6).u, 6).decision == (
+    assert d(learner, xi, human.correct(xi, learner.deformation, index=9).u, 9).decision == (
         "deferred"
     )
-    other = d(learner, xi, human.correct(xi, learner.deformation, index=8).u, 8)
+    other = d(learner, xi, human.correct(xi, learner.deformation, index=11).u, 11)
     assert other.info["pooled"] == 1
     moved = xi + 1e-3
-    again = d(learner, moved, human.correct(moved, learner.deformation, index=8).u, 8)
+    again = d(learner, moved, human.correct(moved, learner.deformation, index=11).u, 11)
     assert again.info["pooled"] == 1
 
 

@@ -233,6 +233,91 @@ class Hypothesis:
 
 
 @dataclass
+class FollowerCredit:
+    """Two features that follow the moved object, and the push (the robot's
+    other touched features' parts taken out) they share: what the credit
+    between them rests on."""
+
+    keys: tuple  # Hypothesis.key of each
+    features: tuple  # their feature names
+    directions: np.ndarray  # (2, k) descent directions (minus the gradients)
+    lowerings: np.ndarray  # (2,) how much the push lowered each
+    y: np.ndarray  # (k,) the push minus the other features' fitted parts
+    k: int
+
+    def to_json(self) -> dict:
+        return {"features": list(self.features), "p_first": self.p_first()}
+
+    def p_first(self, n: int = 1, scatter: float = 0.0) -> float | None:
+        """P(the push is about the first feature), from n pushes pooled."""
+        return follower_posterior(
+            self.directions[0], self.directions[1], *self.lowerings, self.y, self.k, n, scatter
+        )
+
+
+def follower_posterior(
+    d_a, d_b, low_a: float, low_b: float, y, k: int, n: int = 1, scatter: float = 0.0
+) -> float | None:
+    """P(the push is about feature a rather than b | the pushes), for pushes
+    y = c_a d_a + c_b d_b + noise with c >= 0 (the human's weights over
+    2 lambda) flat, and isotropic noise with the 1/sigma prior. The push is
+    about a when c_a low_a >= c_b low_b (the human's weighted change, as in
+    :func:`_credit`). n pushes pooled with `scatter` as in :func:`margin`.
+
+    The size along each direction u of the cone integrates in closed form:
+    density(u) = I(cos(y, D u), 1 + scatter) / ||D u||^2 with I(c, q) =
+    q^(1-m) / (2 (m - 1)) + c e^(1/2 - m) int_{-atan(c / sqrt e)}^{pi/2}
+    cos^(2m-2) t dt, m = nk/2, e = q - c^2 (for one push in k = 3 it is
+    1 / (1 - c)). The angle is integrated numerically, refined geometrically
+    around the exact fit, where an exact push puts all the mass: a rational
+    human gets the least-squares credit. None when m <= 1 (no proper
+    posterior)."""
+    d = np.stack([np.asarray(d_a, float), np.asarray(d_b, float)], axis=1)  # (k, 2)
+    y = np.asarray(y, float)
+    ny = float(np.linalg.norm(y))
+    m = 0.5 * n * k
+    if m <= 1.0 or ny <= 0.0 or not np.all(np.isfinite(d)) or max(low_a, low_b) <= 0.0:
+        return None
+    yn = y / ny
+    q = 1.0 + max(float(scatter), 0.0)
+
+    def density(phi: np.ndarray) -> np.ndarray:
+        v = d @ np.stack([np.cos(phi), np.sin(phi)])  # (k, P)
+        a = np.maximum(np.sum(v * v, axis=0), 1e-300)
+        c = np.clip((yn @ v) / np.sqrt(a), -1.0, 1.0)
+        e = np.maximum(q - c * c, RESIDUAL_FLOOR)
+        x, w = _LEGENDRE
+        lo = -np.arctan(c / np.sqrt(e))
+        t = 0.5 * (np.pi / 2 - lo)[:, None] * x[None, :] + 0.5 * (np.pi / 2 + lo)[:, None]
+        tail = 0.5 * (np.pi / 2 - lo) * np.sum(w * np.cos(t) ** (2 * m - 2), axis=1)
+        integral = q ** (1 - m) / (2 * (m - 1)) + c * e ** (0.5 - m) * tail
+        return integral / a
+
+    split = math.atan2(float(low_a), float(low_b))  # c_b / c_a = low_a / low_b
+    cuts = {0.0, split, math.pi / 2}
+    fit = np.linalg.lstsq(d, y, rcond=None)[0]
+    if fit[0] > 0.0 and fit[1] > 0.0:
+        peak = math.atan2(fit[1], fit[0])
+        cuts |= {min(max(peak + s * 2.0**-j, 0.0), math.pi / 2) for s in (-1, 1) for j in range(45)}
+        cuts.add(peak)
+    edges = np.array(sorted(cuts))
+    x, w = _LEGENDRE_PANEL
+    mass = np.zeros(2)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        if hi <= lo:
+            continue
+        phi = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)
+        part = 0.5 * (hi - lo) * float(np.sum(w * density(phi)))
+        mass[0 if hi <= split else 1] += part
+    total = float(mass.sum())
+    return float(mass[0] / total) if total > 0.0 and math.isfinite(total) else None
+
+
+#: Gauss-Legendre nodes per panel of :func:`follower_posterior`'s angle.
+_LEGENDRE_PANEL = np.polynomial.legendre.leggauss(16)
+
+
+@dataclass
 class Verdict:
     """What the robot makes of one push."""
 
@@ -254,6 +339,9 @@ class Verdict:
     joint: bool = False
     #: For a joint verdict: the hypotheses scored alone (the first pass).
     single: list = field(default_factory=list, repr=False)
+    #: When two features follow the moved object: what the credit between them
+    #: rests on (:func:`follower_posterior`), so :func:`margin` can weigh it.
+    credit: FollowerCredit | None = field(default=None, repr=False)
 
     @property
     def share(self) -> float:
@@ -275,6 +363,7 @@ class Verdict:
             "suggested": None if self.suggested is None else self.suggested.to_json(),
             "share": self.share,
             "k": self.k,
+            "credit": None if self.credit is None else self.credit.to_json(),
             "hypotheses": [h.to_json() for h in self.hypotheses],
         }
 
@@ -386,6 +475,7 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
             push_norm=v.push_norm,
             k=v.k,
             suggested=best if v.best is None else None,
+            credit=v.credit,
         )
     win = v.best if v.best is not None else v.suggested
     if win is None:
@@ -396,14 +486,31 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
     k = max(int(v.k), 1)
     mine = outcome_of(win) if v.best is not None else ("missing",)
 
+    credit = v.credit if v.best is not None and v.credit is not None else None
+    if credit is not None and (win.kind != "moved" or win.feature not in credit.features):
+        credit = None
+    # The other follower of the moved object is weighed by the credit's
+    # posterior, not by its residual alone.
+    other = None if credit is None else credit.features[1 - credit.features.index(win.feature)]
+
     def rival(h: Hypothesis) -> bool:
         if not model.touched(h.score) or outcome_of(h) == mine:
             return False
+        if other is not None and h.kind == "moved" and h.object == win.object:
+            if h.feature == other:
+                return False
         return not (win.kind != "as-is" and h.kind == "as-is" and h.feature == win.feature)
 
     rivals = [h for h in v.hypotheses if rival(h)]
+    credit_odds = math.inf
+    if credit is not None:
+        p = credit.p_first(n, scatter)
+        if p is not None:
+            p_win = p if win.feature == credit.features[0] else 1.0 - p
+            p_win = min(max(p_win, 1e-300), 1.0 - 1e-16)
+            credit_odds = math.log(p_win / (1.0 - p_win))
     if not rivals:
-        return math.inf
+        return credit_odds
 
     def log_p(share: float) -> float:
         return pooled_log_likelihood(model.residual(share), n, k, scatter)
@@ -424,7 +531,7 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
         top = float(logs.max())
         return top + math.log(float(np.mean(np.exp(logs - top))))
 
-    return evidence_of(win) - max(evidence_of(h) for h in rivals)
+    return min(evidence_of(win) - max(evidence_of(h) for h in rivals), credit_odds)
 
 
 def pooled_log_likelihood(r: float, n: int, k: int, scatter: float = 0.0) -> float:
@@ -683,7 +790,15 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
     c_i x (its lowering -Delta Phi_i), the human's weighted change, the
     measure that defines what a push is about. The robot's weights would
     credit what it weighed in training, not what the human does now (dev,
-    first pushes: multi_object 82 -> 92 %, all 92.7 -> 94.3 %)."""
+    first pushes: multi_object 82 -> 92 %, all 92.7 -> 94.3 %).
+
+    With two followers (the moved object's proximity and a gap it bounds,
+    often nearly parallel), a noisy push makes the fit's split between them
+    unstable: the credit goes to the one the posterior over the split favours
+    (:func:`follower_posterior`; rational pushes get the fit's answer), and
+    :func:`margin` weighs the other follower by that posterior. Dev split,
+    full preset: 94.5 -> 94.9 % (noisy 91.3 -> 91.9 %, multi-object 88.0 ->
+    90.0 %, rational unchanged)."""
     from dataclasses import replace
 
     from .explain import joint_share
@@ -716,17 +831,35 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
     _, parts = joint_share(g, y)
     along = -(g @ y)  # parts_i = c_i * along_i / |y|^2
     c = np.divide(parts * float(y @ y), along, out=np.zeros_like(parts), where=along > 0.0)
-    weighted = c[: len(group)] * np.array([max(-h.score.change, 0.0) for h in group])
-    if weighted.max() <= 0.0:
+    lowerings = np.array([max(-h.score.change, 0.0) for h in group])
+    weighted = c[: len(group)] * lowerings
+    credit, p_first = None, None
+    if len(group) == 2:
+        # Under noise the fit's split between two nearly parallel followers is
+        # unstable; the posterior over the split is not (follower_posterior).
+        # The other touched features keep their fitted parts (y ~ sum c_i (-g_i)).
+        credit = FollowerCredit(
+            keys=(group[0].key, group[1].key),
+            features=(group[0].feature, group[1].feature),
+            directions=-g[:2],
+            lowerings=lowerings,
+            y=y + g[2:].T @ c[2:],
+            k=len(y),
+        )
+        p_first = credit.p_first()
+    if p_first is not None:
+        credited = group[0] if p_first >= 0.5 else group[1]
+    elif weighted.max() > 0.0:
+        credited = group[int(np.argmax(weighted))]
+    else:
         return v
-    credited = group[int(np.argmax(weighted))]
     if credited.feature == best.feature:
-        return v
+        return replace(v, credit=credit)
     # Scored as the verdict was: jointly (appended last) when it was a joint one.
     pool = v.hypotheses[::-1] if v.joint else v.hypotheses
     credited = next((h for h in pool if h.key == credited.key), credited)
     near = [credited, *(h for h in v.near if h.key not in (credited.key, best.key))]
-    return replace(v, best=credited, near=near)
+    return replace(v, best=credited, near=near, credit=credit)
 
 
 #: Refine each missing proximity's width beyond TEMPLATE_WIDTHS (:func:`_profiled`).
