@@ -235,14 +235,8 @@ impl CorrectionProblem<'_> {
             let mut back_on = false;
             let mut last = f64::INFINITY;
             for round in 0..=MAX_PROJECTIONS {
-                let finite = self.evaluate_trial(
-                    &try_u,
-                    target,
-                    exact.then_some((&weights[..], &mut try_hess)),
-                    &mut phi,
-                    &mut try_jac,
-                    &mut try_g,
-                );
+                // The Hessian only at the point kept (below), not at every round.
+                let finite = self.evaluate_trial(&try_u, target, None, &mut phi, &mut try_jac, &mut try_g);
                 if !finite {
                     break;
                 }
@@ -280,7 +274,17 @@ impl CorrectionProblem<'_> {
             std::mem::swap(&mut g, &mut try_g);
             std::mem::swap(&mut jac, &mut try_jac);
             if exact {
-                std::mem::swap(&mut hess, &mut try_hess);
+                // At the accepted point with the multipliers the step was
+                // taken with (the projection's rounds and refused trials need
+                // none): the same Hessian for one evaluation per iteration.
+                self.evaluate_trial(
+                    &u,
+                    target,
+                    Some((&weights[..], &mut hess)),
+                    &mut phi,
+                    &mut try_jac,
+                    &mut try_g,
+                );
                 hess = (&hess + hess.transpose()) * 0.5;
             } else {
                 have_hess = false;
