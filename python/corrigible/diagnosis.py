@@ -238,7 +238,6 @@ class FollowerCredit:
     other touched features' parts taken out) they share: what the credit
     between them rests on."""
 
-    keys: tuple  # Hypothesis.key of each
     features: tuple  # their feature names
     directions: np.ndarray  # (2, k) descent directions (minus the gradients)
     lowerings: np.ndarray  # (2,) how much the push lowered each
@@ -434,6 +433,8 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
     factor of a free parameter. Dev, first pushes, verdicts at 19:1: noisy
     ones wrong 17 of 355 -> 3 of 229, rational ones 7 of 646 -> 2 of 617;
     the rest are deferred and pooled.
+    Between two features that follow the moved object, the odds are the
+    credit's posterior (:func:`follower_posterior`), not their residuals.
 
     The pushes are y_i = s d + e_i with isotropic noise of unknown size sigma;
     integrating s and sigma (1/sigma) out as :func:`log_likelihood` does gives
@@ -496,9 +497,8 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
     def rival(h: Hypothesis) -> bool:
         if not model.touched(h.score) or outcome_of(h) == mine:
             return False
-        if other is not None and h.kind == "moved" and h.object == win.object:
-            if h.feature == other:
-                return False
+        if h.kind == "moved" and h.object == win.object and h.feature == other:
+            return False
         return not (win.kind != "as-is" and h.kind == "as-is" and h.feature == win.feature)
 
     rivals = [h for h in v.hypotheses if rival(h)]
@@ -839,7 +839,6 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
         # unstable; the posterior over the split is not (follower_posterior).
         # The other touched features keep their fitted parts (y ~ sum c_i (-g_i)).
         credit = FollowerCredit(
-            keys=(group[0].key, group[1].key),
             features=(group[0].feature, group[1].feature),
             directions=-g[:2],
             lowerings=lowerings,
