@@ -373,8 +373,10 @@ def _check(spec_doc: dict, label: dict, noisy: bool, rng) -> dict:
         raise Rejected("the push is outside 0.3-80 Nm")
     out = {"push_norm": norm}
     if noisy:
-        # Boltzmann noise whose size is a stated share nu of the push: the
-        # Laplace covariance is (beta H)^-1 with H ~ 2 lambda B^T B (B = J_v^T).
+        # Boltzmann noise whose size is a stated share nu of the push (the
+        # rms noise measured on dev scenes is 1.3x nu at the median, up to 1.9x):
+        # the Laplace covariance is (beta H)^-1, and beta is set from the mean
+        # scale of H ~ 2 lambda B^T B (B = J_v^T), while H is anisotropic.
         nu = float(rng.uniform(0.1, 0.3))
         b = np.asarray(robot.jacobian(plan.xi[push.index]))[:3].T
         f_norm = float(np.linalg.norm(push.force)) if push.force is not None else norm
