@@ -829,8 +829,7 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
         return v
     g = np.array([h.gradient for h in group + rest])
     _, parts = joint_share(g, y)
-    along = -(g @ y)  # parts_i = c_i * along_i / |y|^2
-    c = np.divide(parts * float(y @ y), along, out=np.zeros_like(parts), where=along > 0.0)
+    c = _fitted_weights(g, y, parts)
     lowerings = np.array([max(-h.score.change, 0.0) for h in group])
     weighted = c[: len(group)] * lowerings
     credit, p_first = None, None
@@ -859,6 +858,14 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
     credited = next((h for h in pool if h.key == credited.key), credited)
     near = [credited, *(h for h in v.near if h.key not in (credited.key, best.key))]
     return replace(v, best=credited, near=near, credit=credit)
+
+
+def _fitted_weights(g: np.ndarray, y, parts: np.ndarray) -> np.ndarray:
+    """The coefficients c_i of the non-negative fit y ~ sum_i c_i (-g_i) from
+    joint_share's parts (parts_i = c_i along_i / |y|^2, along_i = -g_i . y):
+    a rational human's theta_i / (2 lambda) (:func:`_credit`)."""
+    along = -(g @ y)
+    return np.divide(parts * float(y @ y), along, out=np.zeros_like(parts), where=along > 0.0)
 
 
 #: Refine each missing proximity's width beyond TEMPLATE_WIDTHS (:func:`_profiled`).
@@ -958,7 +965,8 @@ def _profiled(fs: FeatureSet, hyps: list, push: tuple, model: ShareModel) -> lis
 def _joint_hypotheses(hyps: list, model: ShareModel, y) -> list:
     """The hypotheses again, each scored together with the robot's other
     touched features as they are (:func:`corrigible.explain.joint_share`): the
-    robot's features as they are (named by the one explaining most), each
+    robot's features as they are (named by the human's largest weighted
+    change, as :func:`_credit` names a follower), each
     feature following a moved or new object instead of itself, and each
     missing feature of a known kind added."""
     from dataclasses import replace
@@ -976,8 +984,13 @@ def _joint_hypotheses(hyps: list, model: ShareModel, y) -> list:
         out = replace(h, score=s, explains=model.explains(s))
         return out if name is None else replace(out, feature=name)
 
-    share, parts = joint_share(np.array([h.gradient for h in as_is]), y)
-    main = as_is[int(np.argmax(parts))]
+    g = np.array([h.gradient for h in as_is])
+    share, parts = joint_share(g, y)
+    # Named as _credit names a follower: by the human's weighted change c_i x
+    # lowering_i, the measure that defines what a push is about (dev, first
+    # pushes: 2 verdicts right that the largest part got wrong, none lost).
+    weighted = _fitted_weights(g, y, parts) * np.array([max(-h.score.change, 0.0) for h in as_is])
+    main = as_is[int(np.argmax(weighted if weighted.max() > 0.0 else parts))]
     out = [scored(main, share)]
     for h in hyps:
         if h.kind == "as-is" or h.gradient is None or not model.touched(h.score):
