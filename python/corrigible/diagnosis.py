@@ -69,7 +69,9 @@ scored again together with the robot's other touched features as they are, by
 the share a non-negative combination of their descents explains
 (:func:`corrigible.explain.joint_share`), and the same rules pick the verdict
 (``Verdict.joint``). Dev split, full preset: 82.1 -> 82.9 % right, no family
-worse; as-is features named by the one that explains most.
+worse. The as-is features are named by the human's largest weighted change
+(the fit's coefficient x the feature's lowering, as :func:`_credit` names a
+follower), no longer by the largest part of the fit: dev 94.9 -> 95.0 %.
 
 Nothing here depends on the push's size, on the human's effort lambda or on the
 units of u: shares are cosines, activities are feature values in [0, 1], and
