@@ -190,15 +190,15 @@ impl CorrectionProblem<'_> {
             let weights = spread(m, &active, |a| lambda[a] / row_scale[a]);
             if !have_hess {
                 if exact {
-                    self.evaluate_trial(
+                    self.exact_hessian(
                         &u,
                         target,
-                        Some((&weights[..], &mut hess)),
+                        &weights,
+                        &mut hess,
                         &mut phi,
                         &mut try_jac,
                         &mut try_g,
                     );
-                    hess = (&hess + hess.transpose()) * 0.5;
                 } else {
                     hess = self.lagrangian_hessian_raw(&u, &jac, &active, &lambda);
                 }
@@ -277,15 +277,15 @@ impl CorrectionProblem<'_> {
                 // At the accepted point with the multipliers the step was
                 // taken with (the projection's rounds and refused trials need
                 // none): the same Hessian for one evaluation per iteration.
-                self.evaluate_trial(
+                self.exact_hessian(
                     &u,
                     target,
-                    Some((&weights[..], &mut hess)),
+                    &weights,
+                    &mut hess,
                     &mut phi,
                     &mut try_jac,
                     &mut try_g,
                 );
-                hess = (&hess + hess.transpose()) * 0.5;
             } else {
                 have_hess = false;
             }
@@ -296,6 +296,25 @@ impl CorrectionProblem<'_> {
             status,
             iterations,
         }
+    }
+}
+
+impl CorrectionProblem<'_> {
+    /// The analytic Lagrangian Hessian at u for `weights` (multipliers),
+    /// symmetrised; phi, jac and g are scratch.
+    #[allow(clippy::too_many_arguments)]
+    fn exact_hessian(
+        &mut self,
+        u: &DVector<f64>,
+        target: &[f64],
+        weights: &[f64],
+        hess: &mut DMatrix<f64>,
+        phi: &mut [f64],
+        jac: &mut DMatrix<f64>,
+        g: &mut DVector<f64>,
+    ) {
+        self.evaluate_trial(u, target, Some((weights, &mut *hess)), phi, jac, g);
+        *hess = (&*hess + hess.transpose()) * 0.5;
     }
 }
 
