@@ -259,6 +259,26 @@ def test_an_identical_repeat_settles_with_the_verdict_of_the_push_alone(panda, e
     assert sorted(second.realigned) == sorted(alone.realigned) == ["gap", "vase"]
 
 
+def test_the_report_shows_the_credit_between_the_followers(panda, endpoints):
+    """The text report of a push about the moved vase's gap says how the credit
+    splits between the two features that follow the vase, as the verdict's
+    JSON holds it."""
+    import corrigible as cg
+    from corrigible import runner
+    from corrigible.repair import Diagnoser
+
+    now, learner, true_fs, xi = _vase_gap(panda, endpoints)
+    u = cg.SimulatedHuman(true_fs, [0.2, 1.0], effort=0.01).correct(xi, learner.deformation, 6).u
+    out = Diagnoser(now, max_pooled=1)(learner, xi, u, 6)
+    credit = out.to_json()["verdict"]["credit"]
+    assert sorted(credit["features"]) == ["gap", "vase"]
+    p_gap = credit["p_first"] if credit["features"][0] == "gap" else 1.0 - credit["p_first"]
+    assert p_gap > 0.5 and out.verdict.best.feature == "gap"
+    extra = {**out.to_json(), "beta_detected": 1.0, "beta_repaired": 1.0}
+    lines = [line for line in runner._diagnosis_lines(extra) if "credit between" in line]
+    assert len(lines) == 1 and "follow vase" in lines[0] and f"gap {p_gap:.2f}" in lines[0]
+
+
 def test_a_push_elsewhere_is_not_pooled_with_a_deferred_one(panda, endpoints):
     """Pooling averages repeats of one push: a push at another waypoint (or on
     another plan) starts afresh."""

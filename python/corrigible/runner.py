@@ -528,6 +528,13 @@ def _diagnosis_lines(extra: dict) -> list[str]:
                 f"  best explanation: {best['feature']} {where} (share {best['share']:.3f}, "
                 f"activity {best['activity']:.3g})" + ("  AMBIGUOUS" if extra["ambiguous"] else "")
             )
+        credit = verdict.get("credit")
+        if best and credit and credit.get("p_first") is not None:
+            (a, b), p = credit["features"], credit["p_first"]
+            out.append(
+                f"  credit between the features that follow {best['object']}: {a} {p:.2f}, "
+                f"{b} {1.0 - p:.2f} (posterior over how this push splits between them)"
+            )
         if extra.get("reason"):
             out.append(f"  repair failed: {extra['reason']}")
         pooled, odds = extra.get("pooled", 1), extra.get("margin")
