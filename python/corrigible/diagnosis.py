@@ -245,12 +245,21 @@ class FollowerCredit:
     lowerings: np.ndarray  # (2,) how much the push lowered each
     y: np.ndarray  # (k,) the push minus the other features' fitted parts
     k: int
+    #: p_first() for this push alone: the credit, the margin of an unpooled
+    #: verdict and the JSON all ask for it, so it is computed once.
+    single: float | None = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.single = self._posterior(1, 0.0)
 
     def to_json(self) -> dict:
-        return {"features": list(self.features), "p_first": self.p_first()}
+        return {"features": list(self.features), "p_first": self.single}
 
     def p_first(self, n: int = 1, scatter: float = 0.0) -> float | None:
         """P(the push is about the first feature), from n pushes pooled."""
+        return self.single if (n, scatter) == (1, 0.0) else self._posterior(n, scatter)
+
+    def _posterior(self, n: int, scatter: float) -> float | None:
         return follower_posterior(
             self.directions[0], self.directions[1], *self.lowerings, self.y, self.k, n, scatter
         )
@@ -302,16 +311,16 @@ def follower_posterior(
         cuts |= {min(max(peak + s * 2.0**-j, 0.0), math.pi / 2) for s in (-1, 1) for j in range(45)}
         cuts.add(peak)
     edges = np.array(sorted(cuts))
+    lo, hi = edges[:-1], edges[1:]
     x, w = _LEGENDRE_PANEL
-    mass = np.zeros(2)
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        if hi <= lo:
-            continue
-        phi = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)
-        part = 0.5 * (hi - lo) * float(np.sum(w * density(phi)))
-        mass[0 if hi <= split else 1] += part
-    total = float(mass.sum())
-    return float(mass[0] / total) if total > 0.0 and math.isfinite(total) else None
+    # Every panel's nodes in one evaluation (rows: panels).
+    phi = 0.5 * (hi - lo)[:, None] * x[None, :] + 0.5 * (hi + lo)[:, None]
+    parts = 0.5 * (hi - lo) * (density(phi.ravel()).reshape(phi.shape) @ w)
+    a_side = hi <= split
+    total = float(parts.sum())
+    if not (total > 0.0 and math.isfinite(total)):
+        return None
+    return float(parts[a_side].sum() / total)
 
 
 #: Gauss-Legendre nodes per panel of :func:`follower_posterior`'s angle.
@@ -846,7 +855,7 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
             y=y + g[2:].T @ c[2:],
             k=len(y),
         )
-        p_first = credit.p_first()
+        p_first = credit.single
     if p_first is not None:
         credited = group[0] if p_first >= 0.5 else group[1]
     elif weighted.max() > 0.0:
