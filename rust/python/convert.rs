@@ -222,27 +222,26 @@ pub(crate) fn configurations(
     arg: &'static str,
     dof: usize,
 ) -> PyResult<(Vec<f64>, usize)> {
+    rows_of(obj, arg, dof, "P")
+}
+
+/// A (rows, dof) array as row-major values and its row count; `rows` names
+/// the first dimension in the error.
+fn rows_of(obj: &Bound<'_, PyAny>, arg: &'static str, dof: usize, rows: &str) -> PyResult<(Vec<f64>, usize)> {
     let (v, shape) = array(obj, arg, 2)?;
     if shape[1] != dof {
         return Err(error_class(
             obj.py(),
             "ShapeError",
-            format!("{arg}: expected shape (P, {dof}), got {shape:?}"),
+            format!("{arg}: expected shape ({rows}, {dof}), got {shape:?}"),
         ));
     }
     Ok((v, shape[0]))
 }
 
 pub(crate) fn trajectory(obj: &Bound<'_, PyAny>, arg: &'static str, dof: usize) -> PyResult<Trajectory> {
-    let (v, shape) = array(obj, arg, 2)?;
-    if shape[1] != dof {
-        return Err(error_class(
-            obj.py(),
-            "ShapeError",
-            format!("{arg}: expected shape (T, {dof}), got {shape:?}"),
-        ));
-    }
-    Trajectory::new(shape[0], shape[1], v).or_raise(obj.py())
+    let (v, t) = rows_of(obj, arg, dof, "T")?;
+    Trajectory::new(t, dof, v).or_raise(obj.py())
 }
 
 pub(crate) fn to_array2<'py>(
