@@ -39,6 +39,9 @@ impl CorrectionProblem<'_> {
         let mut try_g = DVector::zeros(m);
         let exact = self.fs.has_hessian(&self.subset);
         let mut try_hess = DMatrix::zeros(n, n);
+        // ||u||^2 at the first feasible iterate: no later one is longer, so
+        // started at a known feasible point the answer is never longer than it.
+        let mut entry_norm2 = f64::INFINITY;
 
         let status = loop {
             let (active, met) = active_rows(&jac, &g, opts);
@@ -50,6 +53,9 @@ impl CorrectionProblem<'_> {
             // Convergence is judged on the features u can move; flat unmet
             // ones make the answer `Degenerate`, not a reason to keep going.
             let res = ga.amax();
+            if res <= opts.tolerance && entry_norm2.is_infinite() {
+                entry_norm2 = u.norm_squared();
+            }
             // Kinked (learned) features: constraints met while ||u|| stops shrinking.
             if stall.stalled(res <= opts.tolerance, u.norm_squared()) {
                 break met;
@@ -128,7 +134,8 @@ impl CorrectionProblem<'_> {
                     && !restoring
                     && try_ga.amax() <= opts.tolerance
                     && try_u.norm_squared() <= u.norm_squared() + 1e-14;
-                if feasible_and_shorter || try_merit <= merit + 1e-4 * alpha * slope.min(0.0) {
+                let within = try_u.norm_squared() <= entry_norm2;
+                if within && (feasible_and_shorter || try_merit <= merit + 1e-4 * alpha * slope.min(0.0)) {
                     accepted = true;
                     break;
                 }

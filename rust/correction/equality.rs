@@ -14,9 +14,10 @@ impl CorrectionProblem<'_> {
     /// from a feasible u, each step minimises the quadratic model of the
     /// Lagrangian in the null space of J inside the radius and is then
     /// projected back onto g = 0 by Gauss-Newton least-norm corrections; it
-    /// is accepted only if the projected point is feasible and shorter. So
-    /// from a feasible point ||u|| never grows: started at a known feasible
-    /// point (the human's push) the answer is never longer than it, and the
+    /// is accepted only if the projected point is feasible, lowers ||u||^2
+    /// (or the Lagrangian) by a share of the model's decrease, and is no
+    /// longer than the point where the phase began. So started at a known
+    /// feasible point (the human's push) the answer is never longer than it, and the
     /// iterates cannot wander off where the linearisation means nothing,
     /// which the merit-function SQP this replaces did with nearly parallel
     /// feature gradients. Stops at a KKT point (u in the row space of J).
@@ -55,9 +56,15 @@ impl CorrectionProblem<'_> {
             }
         };
         let mut feasible = false;
+        // ||u||^2 where the optimality phase began: no answer is longer.
+        let mut entry_norm2 = f64::INFINITY;
         // The Hessian of the scaled residuals' sum sum_k g_k H_k at u
         // (restoration, analytic features).
         let mut rhess: Option<DMatrix<f64>> = None;
+        // Set once an accepted restoration step takes less than
+        // SLOW_RESTORATION of ||g||^2 off: the fit is heading for a nonzero
+        // residual, and its Newton model is then taken in the full space.
+        let mut slow_restoration = false;
         let mut iterations = 0;
         let mut stall = StallWatch::default();
 
@@ -76,6 +83,7 @@ impl CorrectionProblem<'_> {
                 // Optimality from here on; its steps are on the scale of u.
                 feasible = true;
                 radius = u.norm().max(1e-300);
+                entry_norm2 = u.norm_squared();
             }
             if feasible && in_row_space(&u, &ja, KKT_TOLERANCE) {
                 break met;
@@ -117,17 +125,26 @@ impl CorrectionProblem<'_> {
                 let jtg = ja.transpose() * &ga;
                 let (d, pred) = match &rhess {
                     Some(s) => {
-                        // In the row space of J only: along its null space
-                        // g does not change to first order, and the faint
-                        // curvature sum g_k H_k there would send the step to
-                        // the boundary for nothing (a least-norm restoration).
-                        let y = DMatrix::from_columns(
-                            &gram
-                                .range
-                                .iter()
-                                .map(|&i| gram.eig.eigenvectors.column(i))
-                                .collect::<Vec<_>>(),
-                        );
+                        // In the row space of J only while the targets look
+                        // reachable: along its null space g does not change
+                        // to first order, and the faint curvature sum g_k H_k
+                        // there would send the step to the boundary for
+                        // nothing (a least-norm restoration). Once progress is
+                        // slow the residual will not reach 0, and the fit's
+                        // stationary point (`Infeasible`) needs that curvature:
+                        // restricted to the row space, the steps zig-zag
+                        // towards it like steepest descent.
+                        let y = if slow_restoration {
+                            DMatrix::identity(n, n)
+                        } else {
+                            DMatrix::from_columns(
+                                &gram
+                                    .range
+                                    .iter()
+                                    .map(|&i| gram.eig.eigenvectors.column(i))
+                                    .collect::<Vec<_>>(),
+                            )
+                        };
                         let hy = y.transpose() * (ja.transpose() * &ja + s) * &y;
                         let cy = y.transpose() * &jtg;
                         let t = tangent_minimiser(&hy, &cy, radius);
@@ -170,6 +187,9 @@ impl CorrectionProblem<'_> {
                     continue;
                 }
                 update_radius(&mut radius, ratio, d_norm);
+                if actual < SLOW_RESTORATION * 0.5 * ga.norm_squared() {
+                    slow_restoration = true;
+                }
                 std::mem::swap(&mut u, &mut try_u);
                 std::mem::swap(&mut g, &mut try_g);
                 std::mem::swap(&mut jac, &mut try_jac);
@@ -255,10 +275,22 @@ impl CorrectionProblem<'_> {
             }
             // ||u||^2 - ||u + s||^2 = -(2u + s).s, exact to the size of s.
             let s = &try_u - &u;
-            let actual = -(&u * 2.0 + &s).dot(&s);
+            let shorter = -(&u * 2.0 + &s).dot(&s);
+            // The decrease of the Lagrangian ||u||^2 + lambda.g, which the
+            // model predicts too. Its constraint term cancels what moving back
+            // onto g = 0 adds to ||u||^2 at first order (lambda times the
+            // residuals' change): measured on ||u||^2 alone, that refuses every
+            // projected step once the gain left is below it, long before u is
+            // stationary when the gradients are faint and u is long. But the
+            // term also carries the rounding of g times lambda, so a step
+            // that needed no projection is better judged on ||u||^2 itself,
+            // which is then exact. A step passes on either.
+            let residual_change: f64 = active.iter().map(|&a| weights[a] * (try_g[a] - g[a])).sum();
+            let actual = shorter.max(shorter - residual_change);
             let ratio = if back_on { actual / pred } else { f64::NEG_INFINITY };
-            // Accepted only if shorter: from a feasible start ||u|| never grows.
-            if !(ratio >= ACCEPT_RATIO && actual > 0.0) {
+            // From a feasible start ||u|| never grows past where it began.
+            let bounded = try_u.norm_squared() <= entry_norm2;
+            if !(ratio >= ACCEPT_RATIO && actual > 0.0 && bounded) {
                 // Refused for rounding, not for a bad model: what is left to
                 // gain is below what the constraints' residual resolves.
                 if below_resolution(&hz, &cz, &t, pred, radius, &weights, &g)
@@ -350,6 +382,13 @@ fn below_resolution(
 /// A trial that achieves less than this share of the predicted decrease is
 /// refused (Nocedal & Wright's eta, Algorithm 4.1).
 const ACCEPT_RATIO: f64 = 0.05;
+
+/// A restoration step that takes less than this share of ||g||^2 off marks
+/// a fit that is converging to a nonzero residual (Gauss-Newton on reachable
+/// targets takes most of it per step). In the reliability sweep (seed 14) any
+/// value from 0.001 to 0.01 detected the same unreachable targets, within 4
+/// of 221.
+const SLOW_RESTORATION: f64 = 0.01;
 
 /// Gauss-Newton corrections that bring a tangential trial back onto g = 0.
 const MAX_PROJECTIONS: usize = 8;
@@ -691,10 +730,7 @@ mod tests {
         // Only five waypoints move and each contributes at most 1.
         let target = [phi[0] + 10.0];
         let c = optimal_correction(&fs, &xi, &target, &d, 6, &[0], &CorrectionOptions::default()).unwrap();
-        assert!(
-            matches!(c.status, Status::Infeasible | Status::MaxIterations),
-            "{c:?}"
-        );
+        assert_eq!(c.status, Status::Infeasible, "{c:?}");
         assert!(c.u.iter().all(|v| v.is_finite()));
         // The fit did move toward the target: the residual shrank from 10.
         assert!(c.residual < 10.0 && c.residual > 5.0, "{c:?}");
