@@ -106,9 +106,6 @@ impl CorrectionProblem<'_> {
                     Status::Infeasible
                 };
             }
-            let Some(gram) = Gram::new(&ja) else {
-                break Status::Infeasible;
-            };
             iterations += 1;
             if !feasible {
                 // Restoration: a trust-region step on 1/2 ||g||^2 (rows
@@ -206,6 +203,9 @@ impl CorrectionProblem<'_> {
             }
 
             // Optimality. Least-squares multipliers: J^T lambda ~ -2u.
+            let Some(gram) = Gram::new(&ja) else {
+                break Status::Infeasible;
+            };
             let lambda = &ja * gram.pinv_mul(&(&u * -2.0));
             let weights = spread(m, &active, |a| lambda[a] / row_scale[a]);
             if !have_hess {
