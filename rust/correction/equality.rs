@@ -345,7 +345,9 @@ impl CorrectionProblem<'_> {
         jac: &mut DMatrix<f64>,
         g: &mut DVector<f64>,
     ) {
-        self.evaluate_trial(u, target, Some((weights, &mut *hess)), phi, jac, g);
+        if !self.hessian_from_poses(u.as_slice(), weights, hess) {
+            self.evaluate_trial(u, target, Some((weights, &mut *hess)), phi, jac, g);
+        }
         *hess = (&*hess + hess.transpose()) * 0.5;
     }
 }

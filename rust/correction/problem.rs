@@ -5,7 +5,7 @@
 use super::*;
 use crate::deformation::{Deformation, Shape};
 use crate::error::{check_finite, Error, Result};
-use crate::features::{FeatureSet, Workspace};
+use crate::features::{EePose, FeatureSet, Workspace};
 use crate::trajectory::Trajectory;
 use nalgebra::{DMatrix, DVector};
 
@@ -24,6 +24,12 @@ pub struct CorrectionProblem<'a> {
     grad_b: Vec<f64>,
     /// One waypoint's Hessian block, reused.
     ht: DMatrix<f64>,
+    /// The end-effector pose at each moved waypoint in the last evaluation,
+    /// and the u it was made at (empty before the first): the solver asks
+    /// for the Hessian at the point it has just evaluated and accepted, and
+    /// this spares that request a second kinematics pass.
+    poses: Vec<EePose>,
+    posed_at: Vec<f64>,
 }
 
 impl<'a> CorrectionProblem<'a> {
@@ -63,7 +69,10 @@ impl<'a> CorrectionProblem<'a> {
             grad: vec![0.0; m * dof],
             grad_b: vec![0.0; m * dof],
             ht: DMatrix::zeros(dof, dof),
+            poses: Vec::new(),
+            posed_at: Vec::new(),
         };
+        p.poses = vec![p.ws.ee_pose(); p.shape.range().len()];
         let moved = p.shape.range();
         let mut fixed = vec![0.0; m];
         for (t, q) in base.waypoints().enumerate() {
@@ -141,6 +150,7 @@ impl<'a> CorrectionProblem<'a> {
             self.grad.fill(0.0);
             self.fs
                 .add_waypoint(&self.q, &self.subset, &mut self.ws, phi, Some(&mut self.grad));
+            self.ws.ee_pose_into(&mut self.poses[t - self.shape.first]);
             for k in 0..self.subset.len() {
                 for j in 0..dof {
                     jac[(k, j)] += w * self.grad[k * dof + j];
@@ -153,6 +163,8 @@ impl<'a> CorrectionProblem<'a> {
                 **h += &self.ht * (w * w);
             }
         }
+        self.posed_at.clear();
+        self.posed_at.extend_from_slice(u);
         if self.fs.has_segment(&self.subset) {
             let r = self.shape.range();
             let first = r.start.saturating_sub(1);
@@ -183,6 +195,29 @@ impl<'a> CorrectionProblem<'a> {
                 }
             }
         }
+    }
+
+    /// 2I + sum_k weights_k Hess_u Phi_k at u from the poses kept by the
+    /// last evaluation, when that was at u (the same numbers as evaluating
+    /// again with `hess`). False, with `h` untouched, when it was elsewhere
+    /// or a segment feature is in the subset (its Hessian needs both ends).
+    pub(super) fn hessian_from_poses(&mut self, u: &[f64], weights: &[f64], h: &mut DMatrix<f64>) -> bool {
+        if self.posed_at.as_slice() != u || self.fs.has_segment(&self.subset) {
+            return false;
+        }
+        h.fill(0.0);
+        for j in 0..self.dof() {
+            h[(j, j)] = 2.0;
+        }
+        for t in self.shape.range() {
+            let w = self.weight(t);
+            self.ht.fill(0.0);
+            let pose = &self.poses[t - self.shape.first];
+            self.fs
+                .add_hessian_at_pose(&self.subset, weights, pose, &mut self.ht);
+            *h += &self.ht * (w * w);
+        }
+        true
     }
 
     /// Evaluate a trial point in one forward-kinematics pass: Phi, the

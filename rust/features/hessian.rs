@@ -46,13 +46,23 @@ impl FeatureSet {
         ws: &Workspace,
         hess: &mut DMatrix<f64>,
     ) {
-        let ee = *ws.frames.ee();
-        let p = ee.translation.vector;
-        let rot = *ee.rotation.to_rotation_matrix().matrix();
+        let pose = ws.ee_pose();
+        self.add_hessian_at_pose(subset, weights, &pose, hess);
+    }
+
+    /// `add_hessian_at_workspace` from a pose kept by [`Workspace::ee_pose`].
+    pub fn add_hessian_at_pose(
+        &self,
+        subset: &[usize],
+        weights: &[f64],
+        pose: &EePose,
+        hess: &mut DMatrix<f64>,
+    ) {
         for (k, &f) in subset.iter().enumerate() {
             if weights[k] != 0.0 && !self.features[f].is_segment() {
                 let kind = &self.features[f].kind;
-                self.point_hessian(kind, &self.object_of[f], &p, &rot, &ws.jac, weights[k], hess);
+                let (p, rot, jac) = (&pose.position, &pose.rotation, &pose.jacobian);
+                self.point_hessian(kind, &self.object_of[f], p, rot, jac, weights[k], hess);
             }
         }
     }

@@ -272,7 +272,36 @@ pub struct Workspace {
     grad_b: Vec<f64>,
 }
 
+/// The end effector's position, rotation and 6 x dof Jacobian at one
+/// configuration: all that a per-waypoint feature's Hessian needs.
+#[derive(Clone, Debug)]
+pub struct EePose {
+    pub position: Vector3<f64>,
+    pub rotation: Matrix3<f64>,
+    pub jacobian: Matrix6xX<f64>,
+}
+
 impl Workspace {
+    /// The end-effector pose of the last waypoint `FeatureSet::add_waypoint`
+    /// evaluated, kept so its Hessian can be added later without a second
+    /// kinematics pass.
+    pub fn ee_pose(&self) -> EePose {
+        let ee = self.frames.ee();
+        EePose {
+            position: ee.translation.vector,
+            rotation: *ee.rotation.to_rotation_matrix().matrix(),
+            jacobian: self.jac.clone(),
+        }
+    }
+
+    /// [`Workspace::ee_pose`] into `out`, reusing its Jacobian's storage.
+    pub fn ee_pose_into(&self, out: &mut EePose) {
+        let ee = self.frames.ee();
+        out.position = ee.translation.vector;
+        out.rotation = *ee.rotation.to_rotation_matrix().matrix();
+        out.jacobian.copy_from(&self.jac);
+    }
+
     /// The forward kinematics of the last waypoint `FeatureSet::add_waypoint`
     /// evaluated (it evaluates none when every feature is a segment one).
     pub(crate) fn frames_mut(&mut self) -> &mut Frames {
