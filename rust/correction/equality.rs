@@ -203,10 +203,10 @@ impl CorrectionProblem<'_> {
             }
 
             // Optimality. Least-squares multipliers: J^T lambda ~ -2u.
-            let Some(gram) = Gram::new(&ja) else {
+            let Some(tangent) = Tangent::new(&ja, &u) else {
                 break Status::Infeasible;
             };
-            let lambda = &ja * gram.pinv_mul(&(&u * -2.0));
+            let lambda = &tangent.lambda;
             let weights = spread(m, &active, |a| lambda[a] / row_scale[a]);
             if !have_hess {
                 if exact {
@@ -220,23 +220,17 @@ impl CorrectionProblem<'_> {
                         &mut try_g,
                     );
                 } else {
-                    hess = self.lagrangian_hessian_raw(&u, &jac, &active, &lambda);
+                    hess = self.lagrangian_hessian_raw(&u, &jac, &active, lambda);
                 }
                 have_hess = true;
             }
-            if gram.null.is_empty() {
+            if tangent.null.ncols() == 0 {
                 // The constraints fix u locally; in_row_space held above
                 // unless rounding kept it from it.
                 break met;
             }
-            let z = DMatrix::from_columns(
-                &gram
-                    .null
-                    .iter()
-                    .map(|&i| gram.eig.eigenvectors.column(i))
-                    .collect::<Vec<_>>(),
-            );
-            let hz = z.transpose() * &hess * &z;
+            let z = &tangent.null;
+            let hz = z.transpose() * &hess * z;
             let cz = z.transpose() * (&u * 2.0);
             // KKT: no component of u along the constraints' null space (with
             // dependent rows this is stabler than projecting with J's pinv).
@@ -245,7 +239,7 @@ impl CorrectionProblem<'_> {
             }
             let t = tangent_minimiser(&hz, &cz, radius);
             let pred = -(cz.dot(&t) + 0.5 * t.dot(&(&hz * &t)));
-            let d = &z * &t;
+            let d = z * &t;
             let d_norm = d.norm();
             if !(pred > 0.0 && d.iter().all(|v| v.is_finite())) {
                 break Status::MaxIterations;
@@ -550,6 +544,45 @@ impl Gram {
     }
 }
 
+/// What the optimality phase needs of the (scaled) constraint rows at u:
+/// the least-squares multipliers of J^T lambda = -2u and an orthonormal
+/// basis of J's null space (no columns when the constraints fix u).
+struct Tangent {
+    lambda: DVector<f64>,
+    null: DMatrix<f64>,
+}
+
+impl Tangent {
+    fn new(ja: &DMatrix<f64>, u: &DVector<f64>) -> Option<Self> {
+        let (m, n) = ja.shape();
+        if m < n {
+            // Independent rows (the common case): J J^T is m x m, and the
+            // null space is the tail of J^T's Householder Q, so no n x n
+            // eigendecomposition. The rank test is Gram's: the nonzero
+            // eigenvalues of J J^T and J^T J are the same.
+            let jjt = ja * ja.transpose();
+            let eig = jjt.clone().symmetric_eigen();
+            let top = eig.eigenvalues.amax();
+            if top > 0.0 && top.is_finite() && eig.eigenvalues.min() > 1e-14 * top {
+                if let Some(chol) = jjt.cholesky() {
+                    let lambda = chol.solve(&(ja * u)) * -2.0;
+                    let mut qt = DMatrix::identity(n, n);
+                    ja.transpose().qr().q_tr_mul(&mut qt);
+                    let null = qt.rows(m, n - m).transpose();
+                    return Some(Self { lambda, null });
+                }
+            }
+        }
+        let gram = Gram::new(ja)?;
+        let lambda = ja * gram.pinv_mul(&(u * -2.0));
+        let mut null = DMatrix::zeros(n, gram.null.len());
+        for (c, &i) in gram.null.iter().enumerate() {
+            null.set_column(c, &gram.eig.eigenvectors.column(i));
+        }
+        Some(Self { lambda, null })
+    }
+}
+
 /// Least-norm solves with J: by a Cholesky factor of J J^T when its rows
 /// are independent (the common, cheap case), else by [`Gram`].
 enum Projector {
@@ -696,6 +729,32 @@ mod tests {
             } else {
                 assert!(c.residual > 1e-10 || c.iterations == 50, "{c:?}");
             }
+        }
+    }
+
+    /// The null-space basis must be orthonormal and annihilated by J even
+    /// when the rows are nearly parallel. The eigenvectors of J^T J, which
+    /// the optimality phase used before, square J's condition number.
+    #[test]
+    fn tangent_basis_is_exact_for_nearly_parallel_rows() {
+        let mut rng = crate::rng::SplitMix64(7);
+        for angle in [1.0, 1e-3, 1e-6] {
+            let a = DVector::from_iterator(7, (0..7).map(|_| rng.next_normal()));
+            let b = DVector::from_iterator(7, (0..7).map(|_| rng.next_normal()));
+            let a = a.normalize();
+            let b = (&b - &a * a.dot(&b)).normalize();
+            let second = (&a * f64::cos(angle) + &b * f64::sin(angle)).transpose();
+            let ja = DMatrix::from_rows(&[a.transpose(), second]);
+            let u = DVector::from_iterator(7, (0..7).map(|_| rng.next_normal()));
+            let t = Tangent::new(&ja, &u).unwrap();
+            assert_eq!(t.null.ncols(), 5);
+            let off = (&ja * &t.null).amax();
+            assert!(off < 1e-15, "angle {angle}: |J Z| = {off:e}");
+            let eye = (t.null.transpose() * &t.null - DMatrix::identity(5, 5)).amax();
+            assert!(eye < 1e-14, "angle {angle}: Z^T Z - I = {eye:e}");
+            // lambda solves J J^T lambda = -2 J u.
+            let r = (&ja * ja.transpose() * &t.lambda + &ja * &u * 2.0).amax();
+            assert!(r < 1e-12 * (1.0 + t.lambda.amax()), "angle {angle}: {r:e}");
         }
     }
 
