@@ -418,11 +418,16 @@ fn scaled_rows(
     (ja, ga, norms)
 }
 
-/// Least-norm solves with J: Cholesky of J J^T when the rows are independent.
+/// Least-norm solves with J: by J^T = Q R when the rows are independent
+/// (R's diagonal within the same 1e-7 of its largest that Gram's 1e-14 on
+/// squared singular values allows).
 fn projector_of(ja: &DMatrix<f64>) -> Option<Projector> {
     if ja.nrows() <= ja.ncols() {
-        if let Some(c) = (ja * ja.transpose()).cholesky() {
-            return Some(Projector::Rows(c));
+        let qr = ja.transpose().qr();
+        let r = qr.r();
+        let diag = r.diagonal().map(f64::abs);
+        if diag.min() > 1e-7 * diag.max() && diag.max().is_finite() {
+            return Some(Projector::Rows(qr.q(), r));
         }
     }
     Gram::new(ja).map(Projector::Gram)
@@ -583,10 +588,12 @@ impl Tangent {
     }
 }
 
-/// Least-norm solves with J: by a Cholesky factor of J J^T when its rows
-/// are independent (the common, cheap case), else by [`Gram`].
+/// Least-norm solves with J: by J^T's QR factors when its rows are
+/// independent (the common, cheap case), else by [`Gram`].
 enum Projector {
-    Rows(nalgebra::Cholesky<f64, nalgebra::Dyn>),
+    /// J^T's thin Q and R: J = R^T Q^T, so the least-norm x is Q R^-T r,
+    /// accurate to J's condition number (J J^T's Cholesky squares it).
+    Rows(DMatrix<f64>, DMatrix<f64>),
     Gram(Gram),
 }
 
@@ -594,7 +601,10 @@ impl Projector {
     /// The least-norm x with J x = r (least squares when r is out of reach).
     fn least_norm(&self, ja: &DMatrix<f64>, r: &DVector<f64>) -> DVector<f64> {
         match self {
-            Projector::Rows(c) => ja.transpose() * c.solve(r),
+            Projector::Rows(q, rr) => match rr.tr_solve_upper_triangular(r) {
+                Some(y) => q * y,
+                None => DVector::from_element(ja.ncols(), f64::NAN),
+            },
             Projector::Gram(g) => g.pinv_mul(&(ja.transpose() * r)),
         }
     }
