@@ -418,9 +418,9 @@ fn scaled_rows(
     (ja, ga, norms)
 }
 
-/// Least-norm solves with J: by J^T = Q R when the rows are independent
-/// (R's diagonal within the same 1e-7 of its largest that Gram's 1e-14 on
-/// squared singular values allows).
+/// Least-norm solves with J: by J^T = Q R when the rows look independent
+/// (R's diagonal within 1e-7 of its largest, a proxy for Gram's 1e-14 on
+/// squared singular values), else by [`Gram`].
 fn projector_of(ja: &DMatrix<f64>) -> Option<Projector> {
     if ja.nrows() <= ja.ncols() {
         let qr = ja.transpose().qr();
