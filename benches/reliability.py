@@ -274,6 +274,10 @@ def main() -> None:
         mag = float(np.linalg.norm(p["u_h"]))
         c1 = corrigible.optimal_correction(*args_c, **p["opts"], initial=p["u_h"])
         for tag, c in (("from 0", c0), ("from u_H", c1)):
+            if c.status == "infeasible":
+                # A local method's `infeasible` is a stationary least-squares
+                # fit; here u_H shows that the targets are reachable.
+                stats[f"said infeasible {tag}, though u_H is feasible"] += 1
             if not c.converged:
                 failures.append((i, f"{tag}: {c}, |u_H| {mag:.4g}"))
                 continue

@@ -192,7 +192,10 @@ class Correction:
     def u(self) -> _F64: ...
     @property
     def status(self) -> _CorrectionStatus:
-        """'converged', 'infeasible', 'max_iterations' or 'degenerate'."""
+        """'converged' (the only answer), 'infeasible' (the least-squares fit of the targets
+        stopped at a nonzero residual; the search is local, so from 0 a reachable target can end
+        here too, never after an iterate met the targets), 'max_iterations' or 'degenerate' (a
+        feature the moved waypoints cannot change was asked to)."""
     @property
     def converged(self) -> bool: ...
     @property

@@ -160,6 +160,13 @@ impl CorrectionProblem<'_> {
                 self.lagrangian_hessian(&u, &jac, &active, &lambda)
             };
         };
+        // A feasible iterate was seen (a feasible start, say): whatever
+        // stopped the solve, "no u meets the targets" would be false.
+        let status = if status == Status::Infeasible && entry_norm2.is_finite() {
+            Status::MaxIterations
+        } else {
+            status
+        };
         Ok(Correction {
             residual: g.amax(),
             u: u.iter().copied().collect(),

@@ -42,7 +42,11 @@ use nalgebra::{DMatrix, DVector};
 pub enum Status {
     /// Constraints met to `tolerance` and the step has vanished (KKT point).
     Converged,
-    /// No u meets the target (within bounds); `u` is the best least-squares fit.
+    /// The least-squares fit of the targets (within bounds) stopped at a
+    /// nonzero residual; `u` is that fit. The search is local: from 0 with
+    /// nearly dependent or more features than joints, a reachable target can
+    /// end here too (benches/README.md, the reliability sweep). A solve that
+    /// met the targets at some iterate never says it.
     Infeasible,
     /// The iteration limit was hit before convergence.
     MaxIterations,
