@@ -500,19 +500,14 @@ const RESOLVED_KKT_TOLERANCE: f64 = 1e-8;
 /// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some
 /// lambda, to `tol` relative to 1 + ||u||.
 fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>, tol: f64) -> bool {
-    let rows = if ja.nrows() <= ja.ncols() {
-        (ja * ja.transpose()).cholesky()
-    } else {
-        None
-    };
-    let proj = match rows {
-        Some(chol) => ja.transpose() * chol.solve(&(ja * u)),
-        // Dependent rows (more features than joints): project with the
-        // pseudo-inverse instead.
-        None => match Gram::new(ja) {
-            Some(gram) => gram.pinv_mul(&(ja.transpose() * (ja * u))),
-            None => return false,
-        },
+    // The projection onto the row space by J^T's thin Q (Q Q^T u) when the
+    // rows look independent, as in [`projector_of`]: J J^T's Cholesky would
+    // square J's condition number.
+    let proj = match projector_of(ja) {
+        Some(Projector::Rows(q, _)) => &q * (q.transpose() * u),
+        // Dependent rows (more features than joints): the pseudo-inverse.
+        Some(Projector::Gram(gram)) => gram.pinv_mul(&(ja.transpose() * (ja * u))),
+        None => return false,
     };
     (u - proj).norm() <= tol * (1.0 + u.norm())
 }
