@@ -85,8 +85,20 @@ impl CorrectionProblem<'_> {
                 radius = u.norm().max(1e-300);
                 entry_norm2 = u.norm_squared();
             }
-            if feasible && in_row_space(&u, &ja, KKT_TOLERANCE) {
-                break met;
+            // The optimality phase's view of the constraints at u: the KKT
+            // test here, and the multipliers and null space of its step.
+            let tangent = if feasible {
+                let Some(t) = Tangent::new(&ja, &u) else {
+                    break Status::Infeasible;
+                };
+                Some(t)
+            } else {
+                None
+            };
+            if let Some(t) = &tangent {
+                if t.off_row_space(&u) <= KKT_TOLERANCE * (1.0 + u.norm()) {
+                    break met;
+                }
             }
             // Kinked (learned) features have no smooth KKT point: a feasible u
             // whose norm stops shrinking is the answer.
@@ -203,8 +215,8 @@ impl CorrectionProblem<'_> {
             }
 
             // Optimality. Least-squares multipliers: J^T lambda ~ -2u.
-            let Some(tangent) = Tangent::new(&ja, &u) else {
-                break Status::Infeasible;
+            let Some(tangent) = tangent else {
+                break Status::Infeasible; // set above whenever feasible
             };
             let lambda = &tangent.lambda;
             let weights = spread(m, &active, |a| lambda[a] / row_scale[a]);
@@ -224,19 +236,10 @@ impl CorrectionProblem<'_> {
                 }
                 have_hess = true;
             }
-            if tangent.null.ncols() == 0 {
-                // The constraints fix u locally; in_row_space held above
-                // unless rounding kept it from it.
-                break met;
-            }
+            // Not KKT (tested above), so the null space has columns.
             let z = &tangent.null;
             let hz = z.transpose() * &hess * z;
             let cz = z.transpose() * (&u * 2.0);
-            // KKT: no component of u along the constraints' null space (with
-            // dependent rows this is stabler than projecting with J's pinv).
-            if cz.norm() <= 2e-9 * (1.0 + u.norm()) {
-                break met;
-            }
             let t = tangent_minimiser(&hz, &cz, radius);
             let pred = -(cz.dot(&t) + 0.5 * t.dot(&(&hz * &t)));
             let d = z * &t;
@@ -288,7 +291,7 @@ impl CorrectionProblem<'_> {
                 // Refused for rounding, not for a bad model: what is left to
                 // gain is below what the constraints' residual resolves.
                 if below_resolution(&hz, &cz, &t, pred, radius, &weights, &g)
-                    && in_row_space(&u, &ja, RESOLVED_KKT_TOLERANCE)
+                    && tangent.off_row_space(&u) <= RESOLVED_KKT_TOLERANCE * (1.0 + u.norm())
                 {
                     break met;
                 }
@@ -497,21 +500,6 @@ const KKT_TOLERANCE: f64 = 1e-9;
 /// ([`below_resolution`]): the level the KKT tests check answers at.
 const RESOLVED_KKT_TOLERANCE: f64 = 1e-8;
 
-/// KKT stationarity of min ||u||^2 s.t. g(u) = 0: u = J^T lambda for some
-/// lambda, to `tol` relative to 1 + ||u||.
-fn in_row_space(u: &DVector<f64>, ja: &DMatrix<f64>, tol: f64) -> bool {
-    // The projection onto the row space by J^T's thin Q (Q Q^T u) when the
-    // rows look independent, as in [`projector_of`]: J J^T's Cholesky would
-    // square J's condition number.
-    let proj = match projector_of(ja) {
-        Some(Projector::Rows(q, _)) => &q * (q.transpose() * u),
-        // Dependent rows (more features than joints): the pseudo-inverse.
-        Some(Projector::Gram(gram)) => gram.pinv_mul(&(ja.transpose() * (ja * u))),
-        None => return false,
-    };
-    (u - proj).norm() <= tol * (1.0 + u.norm())
-}
-
 /// J^T J by its eigenvectors, split into the row space of J and its null
 /// space: directions whose squared singular value is below 1e-14 of the
 /// largest count as null (numerically dependent rows: more features than
@@ -553,21 +541,30 @@ struct Tangent {
 }
 
 impl Tangent {
+    /// How far u is from J's row space, ||Z^T u||: 0 at a KKT point of
+    /// min ||u||^2 s.t. g(u) = 0 (u = J^T lambda).
+    fn off_row_space(&self, u: &DVector<f64>) -> f64 {
+        (self.null.transpose() * u).norm()
+    }
+
     fn new(ja: &DMatrix<f64>, u: &DVector<f64>) -> Option<Self> {
         let (m, n) = ja.shape();
         if m < n {
-            // Independent rows (the common case): J J^T is m x m, and the
-            // null space is the tail of J^T's Householder Q, so no n x n
-            // eigendecomposition. The rank test is Gram's: the nonzero
-            // eigenvalues of J J^T and J^T J are the same.
-            let jjt = ja * ja.transpose();
-            let eig = jjt.clone().symmetric_eigen();
-            let top = eig.eigenvalues.amax();
-            if top > 0.0 && top.is_finite() && eig.eigenvalues.min() > 1e-14 * top {
-                if let Some(chol) = jjt.cholesky() {
-                    let lambda = chol.solve(&(ja * u)) * -2.0;
+            // Independent rows (the common case; the rank test of
+            // [`projector_of`]): with J^T = QR the null space is the tail of
+            // the Householder Q and J J^T = R^T R gives the multipliers, with
+            // no n x n eigendecomposition and J's own condition number.
+            let qr = ja.transpose().qr();
+            let r = qr.r();
+            let diag = r.diagonal().map(f64::abs);
+            if diag.min() > 1e-7 * diag.max() && diag.max().is_finite() {
+                let rhs = ja * u * -2.0;
+                if let Some(lambda) = r
+                    .tr_solve_upper_triangular(&rhs)
+                    .and_then(|y| r.solve_upper_triangular(&y))
+                {
                     let mut qt = DMatrix::identity(n, n);
-                    ja.transpose().qr().q_tr_mul(&mut qt);
+                    qr.q_tr_mul(&mut qt);
                     let null = qt.rows(m, n - m).transpose();
                     return Some(Self { lambda, null });
                 }
