@@ -148,9 +148,13 @@ def test_the_sensed_push_points_the_way_of_the_exact_one(panda):
     xi = learner.plan(start, goal, s.waypoints).xi
     push = human.correct(xi, learner.deformation)
     with make_scene(s) as scene:
-        sensed = scene.execute(xi, push=(push.index, push.force, 0.25)).u_h
+        run = scene.execute(xi, push=(push.index, push.force, 0.25))
+    sensed = run.u_h
     cos = sensed @ push.u / (np.linalg.norm(sensed) * np.linalg.norm(push.u))
     assert cos > 0.95, cos  # measured 0.9992
+    # What the loop is given: the sensed force mapped to the push's waypoint.
+    err = np.linalg.norm(run.u_h_at_waypoint - push.u) / np.linalg.norm(push.u)
+    assert err < 1e-6, err
 
 
 def test_format_report_names_what_happened(runs):

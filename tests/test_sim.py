@@ -217,6 +217,24 @@ def test_push_during_execute(scene, plan, force):
     assert np.any(ex.tau_ext[ex.push_mask] != 0.0)
 
 
+def test_the_push_is_read_at_its_waypoint_while_the_arm_moves_on(scene, plan):
+    """A 0.3 s push on an arm crossing 6 segments meanwhile: the mean sensed
+    torque averages J^T F over configurations far from the waypoint, while the
+    force behind the torques, and so u_H at the waypoint, is recovered."""
+    index, force = 6, np.array([12.0, -20.0, -8.0])
+    ex = scene.execute(plan, 0.05, push=(index, force, 0.3))
+    ref = sim.jacobian_transpose_force(scene.robot, plan[index], force)
+    assert rel_err(ex.u_h, ref) > 0.05  # the mean is off (so the test means something)
+    assert rel_err(ex.force, force) < 1e-6
+    assert rel_err(ex.u_h_at_waypoint, ref) < 1e-6
+    # The estimate itself: exact on torques made from a known force.
+    qs = plan[3:9]
+    torques = np.array([sim.jacobian_transpose_force(scene.robot, q, force) for q in qs])
+    np.testing.assert_allclose(sim.estimate_force(scene.robot, qs, torques), force, rtol=1e-10)
+    with pytest.raises(ShapeError):
+        sim.estimate_force(scene.robot, qs, torques[:, :3])
+
+
 def test_push_object_and_beyond_the_plan(scene, plan):
     push = sim.Push(index=19, force=[0.0, 0.0, -20.0], duration=0.5)
     ex = scene.execute(plan, 0.1, push=push)

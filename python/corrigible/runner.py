@@ -280,7 +280,7 @@ def run_scenario(
                 return push.u
             scene.draw_path(xi, (0.6, 0.6, 0.6), 2.0)
             run = scene.execute(xi, push=(push.index, push.force, PUSH_SECONDS))
-            return run.u_h, run.sensing
+            return run.u_h_at_waypoint, run.sensing
 
     try:
         result = algorithm1(

@@ -314,6 +314,21 @@ class StepInfo:
     joints_at_limit: list = field(default_factory=list)
 
 
+def estimate_force(robot: Robot, qs, torques) -> np.ndarray:
+    """The end-effector force F (3,) that best explains sensed joint torques
+    ``torques[t] ~ J_v(qs[t])^T F`` (least squares over the steps): the
+    external force a torque-sensing arm reads, free of where it was when."""
+    qs, torques = np.asarray(qs, float), np.asarray(torques, float)
+    if qs.ndim != 2 or torques.shape != qs.shape or len(qs) == 0:
+        raise ShapeError(
+            f"qs and torques must have one shape (N, dof), got {qs.shape} and {torques.shape}"
+        )
+    if not (np.all(np.isfinite(qs)) and np.all(np.isfinite(torques))):
+        raise ParameterError("qs and torques must be finite")
+    a = np.concatenate([robot.jacobian(q)[:3].T for q in qs])  # (N dof, 3)
+    return np.linalg.lstsq(a, torques.reshape(-1), rcond=None)[0]
+
+
 @dataclass
 class Execution:
     """The log of :meth:`Scene.execute`: one row per simulation step.
@@ -325,6 +340,15 @@ class Execution:
     single step's estimate of largest norm; ``u_h_model`` is the mean of
     ``J_v(q)^T F`` over the same steps, at the measured q each step started
     from (what a perfect sensor reads). All three are None without a push.
+
+    The arm keeps moving along the plan while the human pushes (a 0.25 s push
+    spans 2.5 segments at 0.1 s each), so ``u_h`` averages ``J_v(q)^T F`` over
+    configurations that differ from the correction waypoint's: on generated
+    scenes it was 9 to 51 degrees off ``J_v(xi[index])^T F``. For a push at the
+    end effector, ``force`` is the least-squares force behind the sensed
+    torques at the sensed configurations, and ``u_h_at_waypoint`` is
+    ``J_v(xi[index])^T force``: the correction u_H at the waypoint it is
+    about, which Algorithm 1 and 2 take it to be.
     ``waypoint_steps[k]`` is the step at whose end waypoint k was due, so
     ``ee_path[waypoint_steps]`` compares with ``robot.fk(xi[k])``.
     """
@@ -342,6 +366,8 @@ class Execution:
     u_h: np.ndarray | None = None
     u_h_peak: np.ndarray | None = None
     u_h_model: np.ndarray | None = None
+    force: np.ndarray | None = None
+    u_h_at_waypoint: np.ndarray | None = None
     stopped: bool = False  # on_step asked to stop before the end
     extra: dict = field(default_factory=dict)
     #: (N, dof): the part of tau_raw the arm's contacts with the world account for.
@@ -1091,13 +1117,12 @@ class Scene:
             raw_mean = ex.tau_raw[ex.push_mask].mean(axis=0)
             ex.sensing = _sensing(self, raw_mean, world, touched, limited)
             if push.link is None:
+                qs = np.array(log_qs)[ex.push_mask]
                 ex.u_h_model = np.mean(
-                    [
-                        jacobian_transpose_force(self.robot, q, force)
-                        for q in np.array(log_qs)[ex.push_mask]
-                    ],
-                    axis=0,
+                    [jacobian_transpose_force(self.robot, q, force) for q in qs], axis=0
                 )
+                ex.force = estimate_force(self.robot, qs, raw)
+                ex.u_h_at_waypoint = jacobian_transpose_force(self.robot, xi[push.index], ex.force)
         return ex
 
     def move_to(self, q, seconds: float = 1.0, **kw) -> Execution:

@@ -228,7 +228,8 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     if scene is not None:
 
         def execute(xi, push):
-            return scene.execute(xi, push=(push.index, push.force, runner.PUSH_SECONDS)).u_h
+            run = scene.execute(xi, push=(push.index, push.force, runner.PUSH_SECONDS))
+            return run.u_h_at_waypoint
 
         kw["execute"] = execute
     n0 = len(learner.feature_set)
