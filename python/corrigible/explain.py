@@ -43,6 +43,7 @@ Both are independent of the push's size to first order.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,7 +151,10 @@ def explained_shares(
     for i, name in enumerate(feature_set.names):
         gn2 = float(g[i] @ g[i])
         # cos > 0: the push lowers the feature, as a positive weight wants.
-        cos = float(-(g[i] @ y) / np.sqrt(gn2 * y2)) if gn2 > 0.0 and y2 > 0.0 else 0.0
+        # The norms are taken apart: gn2 * y2 underflows to 0 for a tiny
+        # gradient and a tiny push, each of which is still positive.
+        den = math.sqrt(gn2) * math.sqrt(y2)
+        cos = float(-(g[i] @ y) / den) if den > 0.0 else 0.0
         cos = min(max(cos, -1.0), 1.0)
         out.append(
             FeatureShare(
