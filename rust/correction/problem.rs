@@ -150,7 +150,8 @@ impl<'a> CorrectionProblem<'a> {
             self.grad.fill(0.0);
             self.fs
                 .add_waypoint(&self.q, &self.subset, &mut self.ws, phi, Some(&mut self.grad));
-            self.ws.ee_pose_into(&mut self.poses[t - self.shape.first]);
+            let pose = &mut self.poses[t - self.shape.first];
+            self.ws.ee_pose_into(pose);
             for k in 0..self.subset.len() {
                 for j in 0..dof {
                     jac[(k, j)] += w * self.grad[k * dof + j];
@@ -159,8 +160,9 @@ impl<'a> CorrectionProblem<'a> {
             if let Some((weights, h)) = hess.as_mut() {
                 self.ht.fill(0.0);
                 self.fs
-                    .add_hessian_at_workspace(&self.subset, weights, &self.ws, &mut self.ht);
-                **h += &self.ht * (w * w);
+                    .add_hessian_at_pose(&self.subset, weights, pose, &mut self.ht);
+                let s = w * w;
+                h.zip_apply(&self.ht, |a, b| *a += s * b);
             }
         }
         self.posed_at.clear();
@@ -191,7 +193,8 @@ impl<'a> CorrectionProblem<'a> {
                     self.ht.fill(0.0);
                     self.fs
                         .add_segment_hessian(&self.q, &self.qb, &self.subset, weights, &mut self.ht);
-                    **h += &self.ht * ((wb - wa) * (wb - wa));
+                    let s = (wb - wa) * (wb - wa);
+                    h.zip_apply(&self.ht, |a, b| *a += s * b);
                 }
             }
         }
@@ -215,7 +218,8 @@ impl<'a> CorrectionProblem<'a> {
             let pose = &self.poses[t - self.shape.first];
             self.fs
                 .add_hessian_at_pose(&self.subset, weights, pose, &mut self.ht);
-            *h += &self.ht * (w * w);
+            let s = w * w;
+            h.zip_apply(&self.ht, |a, b| *a += s * b);
         }
         true
     }

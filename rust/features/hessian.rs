@@ -51,6 +51,11 @@ impl FeatureSet {
     }
 
     /// `add_hessian_at_workspace` from a pose kept by [`Workspace::ee_pose`].
+    ///
+    /// Every analytic per-waypoint feature is a function of the end-effector
+    /// position (gradient gp, Hessian A in p) or of its rotation (upright),
+    /// and the Hessian in q is linear in those, so the features' weighted
+    /// terms are summed first and pulled back to the joints in one pass.
     pub fn add_hessian_at_pose(
         &self,
         subset: &[usize],
@@ -58,44 +63,35 @@ impl FeatureSet {
         pose: &EePose,
         hess: &mut DMatrix<f64>,
     ) {
+        let mut terms = PoseTerms::default();
         for (k, &f) in subset.iter().enumerate() {
             if weights[k] != 0.0 && !self.features[f].is_segment() {
                 let kind = &self.features[f].kind;
-                let (p, rot, jac) = (&pose.position, &pose.rotation, &pose.jacobian);
-                self.point_hessian(kind, &self.object_of[f], p, rot, jac, weights[k], hess);
+                self.pose_terms(
+                    kind,
+                    &self.object_of[f],
+                    &pose.position,
+                    &pose.rotation,
+                    weights[k],
+                    &mut terms,
+                );
             }
+        }
+        if terms.any {
+            terms.pull_back(&pose.jacobian, hess);
         }
     }
 
-    /// lam * Hess_q of one per-waypoint analytic feature, added to `hess`.
-    #[allow(clippy::too_many_arguments)]
-    fn point_hessian(
+    /// Add lam times one analytic feature's derivatives in the pose to `terms`.
+    fn pose_terms(
         &self,
         kind: &FeatureKind,
         objs: &[usize],
         p: &Vector3<f64>,
         rot: &Matrix3<f64>,
-        jac: &Matrix6xX<f64>,
         lam: f64,
-        hess: &mut DMatrix<f64>,
+        terms: &mut PoseTerms,
     ) {
-        let dof = jac.ncols();
-        // d^2 p / d q_i d q_j (i <= j), the only FK second derivative needed.
-        let p2 = |i: usize, j: usize| angular(jac, i.min(j)).cross(&linear(jac, i.max(j)));
-        // lam (Jv^T A Jv + gp . d2p): the Hessian of a function of p with
-        // gradient gp and Hessian A in p.
-        let mut add_position_hessian = |gp: Vector3<f64>, a: Matrix3<f64>| {
-            for i in 0..dof {
-                let ai = a * linear(jac, i);
-                for j in i..dof {
-                    let h = lam * (ai.dot(&linear(jac, j)) + gp.dot(&p2(i, j)));
-                    hess[(i, j)] += h;
-                    if i != j {
-                        hess[(j, i)] += h;
-                    }
-                }
-            }
-        };
         match kind {
             FeatureKind::Proximity { sigma, planar, .. } => {
                 let mut d = p - self.objects[objs[0]];
@@ -104,14 +100,16 @@ impl FeatureSet {
                     d.z = 0.0;
                     projector[(2, 2)] = 0.0;
                 }
-                add_position_hessian(
+                terms.add_position(
+                    lam,
                     gaussian_gradient(&d, *sigma),
                     gaussian_hessian(&d, &projector, *sigma),
                 );
             }
             FeatureKind::Between { sigma, .. } => {
                 let (d, projector) = to_segment(p, &self.objects[objs[0]], &self.objects[objs[1]]);
-                add_position_hessian(
+                terms.add_position(
+                    lam,
                     gaussian_gradient(&d, *sigma),
                     gaussian_hessian(&d, &projector, *sigma),
                 );
@@ -122,22 +120,14 @@ impl FeatureSet {
                 let d2 = d1 * 4.0 * (1.0 - 2.0 * v) / range;
                 let mut a = Matrix3::zeros();
                 a[(2, 2)] = d2;
-                add_position_hessian(Vector3::new(0.0, 0.0, d1), a);
+                terms.add_position(lam, Vector3::new(0.0, 0.0, d1), a);
             }
             FeatureKind::Upright { axis } => {
-                let a = rot * axis.normalize();
-                for i in 0..dof {
-                    for j in i..dof {
-                        let h = -0.5 * lam * angular(jac, i).cross(&angular(jac, j).cross(&a)).z;
-                        hess[(i, j)] += h;
-                        if i != j {
-                            hess[(j, i)] += h;
-                        }
-                    }
-                }
+                terms.upright += (rot * axis.normalize()) * lam;
+                terms.any = true;
             }
             FeatureKind::Shifted { inner, delta } => {
-                self.point_hessian(&inner.kind, objs, &(p + delta), rot, jac, lam, hess)
+                self.pose_terms(&inner.kind, objs, &(p + delta), rot, lam, terms)
             }
             FeatureKind::Efficiency { .. } => {}
             FeatureKind::Learned(_) => unreachable!("has_hessian excludes learned features"),
@@ -172,6 +162,63 @@ impl FeatureSet {
     }
 }
 
+/// The weighted sum of the features' derivatives in the end-effector pose at
+/// one waypoint: sum lam gp and sum lam A for functions of the position, sum
+/// lam a for upright ones ((1 - a . z) / 2 with a the cup axis in the world).
+#[derive(Default)]
+struct PoseTerms {
+    gp: Vector3<f64>,
+    a: Matrix3<f64>,
+    upright: Vector3<f64>,
+    any: bool,
+}
+
+impl PoseTerms {
+    fn add_position(&mut self, lam: f64, gp: Vector3<f64>, a: Matrix3<f64>) {
+        self.gp += gp * lam;
+        self.a += a * lam;
+        self.any = true;
+    }
+
+    /// Add the Hessian in q to `hess`. For revolute joints i <= j, with v_j
+    /// and w_j the linear and angular columns of the geometric Jacobian,
+    /// d^2 p / dq_i dq_j = w_i x v_j and d^2 a / dq_i dq_j = w_i x (w_j x a), so
+    /// H_ij = (A v_i) . v_j + gp . (w_i x v_j) - (w_i x (w_j x a)).z / 2, and
+    /// gp . (w_i x v_j) = w_i . (v_j x gp): the j-only factors are formed once.
+    fn pull_back(&self, jac: &Matrix6xX<f64>, hess: &mut DMatrix<f64>) {
+        const STACK: usize = 16;
+        let dof = jac.ncols();
+        let mut stack = [Vector3::zeros(); 4 * STACK];
+        let mut heap = Vec::new();
+        let cols: &mut [Vector3<f64>] = if dof <= STACK {
+            &mut stack[..4 * dof]
+        } else {
+            heap.resize(4 * dof, Vector3::zeros());
+            &mut heap
+        };
+        let (v, rest) = cols.split_at_mut(dof);
+        let (w, rest) = rest.split_at_mut(dof);
+        let (av, vxg) = rest.split_at_mut(dof);
+        for j in 0..dof {
+            v[j] = linear(jac, j);
+            w[j] = angular(jac, j);
+            av[j] = self.a * v[j];
+            // v_j x gp, and w_j x a folded in: (w_i x e).z = w_i . (e x z).
+            let e = w[j].cross(&self.upright);
+            vxg[j] = v[j].cross(&self.gp) - 0.5 * Vector3::new(e.y, -e.x, 0.0);
+        }
+        for i in 0..dof {
+            for j in i..dof {
+                let h = av[i].dot(&v[j]) + w[i].dot(&vxg[j]);
+                hess[(i, j)] += h;
+                if i != j {
+                    hess[(j, i)] += h;
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -193,9 +240,15 @@ mod tests {
         let mut seed = 5;
         for _ in 0..20 {
             let q = random_q(&robot, &mut seed);
-            for k in 0..m {
+            // Each feature alone, then all at once with mixed signs (their
+            // terms are summed before the pull-back).
+            for k in 0..=m {
                 let mut weights = vec![0.0; m];
-                weights[k] = 1.0;
+                if k < m {
+                    weights[k] = 1.0;
+                } else {
+                    weights = (0..m).map(|i| if i % 2 == 0 { 0.7 } else { -1.3 }).collect();
+                }
                 let mut h = DMatrix::zeros(dof, dof);
                 fs.add_waypoint_hessian(&q, &subset, &weights, &mut ws, &mut h);
                 let eps = 1e-6;
@@ -208,11 +261,12 @@ mod tests {
                     fs.add_waypoint(&qp, &subset, &mut ws, &mut phi, Some(&mut gp));
                     fs.add_waypoint(&qm, &subset, &mut ws, &mut phi, Some(&mut gm));
                     for i in 0..dof {
-                        let fd = (gp[k * dof + i] - gm[k * dof + i]) / (2.0 * eps);
+                        let fd: f64 = (0..m)
+                            .map(|f| weights[f] * (gp[f * dof + i] - gm[f * dof + i]) / (2.0 * eps))
+                            .sum();
                         assert!(
                             (fd - h[(i, j)]).abs() < 1e-5 * (1.0 + fd.abs()),
-                            "feature {} H[{i},{j}] analytic {} fd {fd}",
-                            fs.features()[subset[k]].name,
+                            "weights {weights:?} H[{i},{j}] analytic {} fd {fd}",
                             h[(i, j)]
                         );
                     }
