@@ -195,6 +195,39 @@ def test_an_exact_push_gives_the_credit_of_the_exact_fit():
     assert follower_posterior(d_a[:2], d_b[:2], 1.0, 1.0, y[:2], 2) is None
 
 
+def test_the_credit_weighs_the_strengths_as_every_explanation_does():
+    """The robot's weight x lowering are prior odds on the credit: they decide
+    between nearly parallel followers, which a push cannot split, and do not
+    overturn an exact push along distinct ones."""
+    from corrigible.diagnosis import FollowerCredit, follower_posterior
+
+    def odds(p):
+        return p / (1.0 - p)
+
+    rng = np.random.default_rng(3)
+    d_a = np.array([1.0, 0.0, 0.0])
+    d_b = np.array([np.cos(0.01), np.sin(0.01), 0.0])
+    y = 1.0 * d_a + 1.0 * d_b + 0.3 * rng.normal(size=3)
+    low = np.array([1.0, 0.8])
+    flat = follower_posterior(d_a, d_b, *low, y, 3)
+    for w in ((5.0, 1.0), (1.0, 5.0)):
+        c = FollowerCredit(("a", "b"), np.stack([d_a, d_b]), low, y, 3, weights=w)
+        want = odds(flat) * (w[0] * low[0]) / (w[1] * low[1])
+        assert odds(c.p_first()) == pytest.approx(want, rel=1e-9)
+        assert (c.p_first() > 0.5) == (w[0] > w[1])
+    # An exact push along distinct followers: the data outweigh a prior of 1:5.
+    e_a, e_b = np.array([1.0, 0.2, 0.0]), np.array([0.9, 0.5, 0.1])
+    c = FollowerCredit(
+        ("a", "b"),
+        np.stack([e_a, e_b]),
+        np.array([1.0, 0.2]),
+        e_a + 3 * e_b,
+        3,
+        weights=(1.0, 25.0),
+    )
+    assert c.p_first() > 0.95
+
+
 def test_the_confidence_level_is_odds_of_19_to_1():
     assert CONFIDENCE == 0.95 and SURE_LOG_ODDS == pytest.approx(math.log(19.0))
 

@@ -245,6 +245,9 @@ class FollowerCredit:
     lowerings: np.ndarray  # (2,) how much the push lowered each
     y: np.ndarray  # (k,) the push minus the other features' fitted parts
     k: int
+    #: The robot's weights of the two features: the strengths (weight x
+    #: lowering) weigh the credit as they weigh every other explanation.
+    weights: tuple = (1.0, 1.0)
     #: p_first() for this push alone: the credit, the margin of an unpooled
     #: verdict and the JSON all ask for it, so it is computed once.
     single: float | None = field(init=False, repr=False)
@@ -260,9 +263,18 @@ class FollowerCredit:
         return self.single if (n, scatter) == (1, 0.0) else self._posterior(n, scatter)
 
     def _posterior(self, n: int, scatter: float) -> float | None:
-        return follower_posterior(
+        p = follower_posterior(
             self.directions[0], self.directions[1], *self.lowerings, self.y, self.k, n, scatter
         )
+        strength = np.asarray(self.weights, float) * np.maximum(self.lowerings, 0.0)
+        if p is None or not np.all(strength > 0.0):
+            return p
+        # Prior odds strength_a / strength_b, as :func:`evidence` weighs
+        # explanations: decisive where the push cannot split the two (nearly
+        # parallel followers), outweighed where it can.
+        p = min(max(p, 1e-300), 1.0 - 1e-16)
+        log_odds = math.log(p / (1.0 - p)) + math.log(strength[0] / strength[1])
+        return float(1.0 / (1.0 + math.exp(-max(min(log_odds, 700.0), -700.0))))
 
 
 def follower_posterior(
@@ -809,7 +821,17 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
     (:func:`follower_posterior`; rational pushes get the fit's answer), and
     :func:`margin` weighs the other follower by that posterior. Dev split,
     full preset: 94.5 -> 94.9 % (noisy 91.3 -> 91.9 %, multi-object 88.0 ->
-    90.0 %, rational unchanged)."""
+    90.0 %, rational unchanged).
+
+    The posterior's odds are then multiplied by the followers' strengths'
+    ratio (the robot's weight x lowering), the prior :func:`evidence` puts on
+    every explanation. Where the followers are nearly parallel no push splits
+    them (a 3-D push and four touched features leave even a rational push's
+    fit non-unique) and the flat posterior is about the geometry, not the
+    human; there the robot's weights decide. Dev, full preset: 95.9 -> 96.3 %
+    (noisy 93.4 -> 94.3 %, multi-object 90.4 -> 92.8 %, rational 98.5 ->
+    98.4 %); test, reported only: 94.5 -> 94.9 % (noisy 91.4 -> 92.3 %,
+    multi-object 87.2 -> 89.6 %, rational 97.9 -> 97.7 %)."""
     from dataclasses import replace
 
     from .explain import joint_share
@@ -854,6 +876,7 @@ def _credit(v: Verdict, hyps: list, model: ShareModel, y) -> Verdict:
             lowerings=lowerings,
             y=y + g[2:].T @ c[2:],
             k=len(y),
+            weights=(group[0].weight, group[1].weight),
         )
         p_first = credit.single
     if p_first is not None:
