@@ -228,6 +228,8 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     if scene is not None:
 
         def execute(xi, push):
+            if push.force is None:  # a joint-torque push has no physical stand-in
+                return push.u
             run = scene.execute(xi, push=(push.index, push.force, runner.PUSH_SECONDS))
             return run.u_h_at_waypoint
 
