@@ -76,6 +76,7 @@ __all__ = [
     "Scene",
     "SceneObject",
     "StepInfo",
+    "estimate_force",
     "jacobian_transpose_force",
 ]
 
