@@ -73,7 +73,7 @@ def gamma_of(beta: float) -> float:
 def test_vase_is_explained_the_weight_rises_and_the_true_cost_drops(runs, simulate):
     s, r = runs("vase", simulate)
     c = only_correction(r)
-    # Measured: beta 338 (exact) / 397 (PyBullet), Gamma 1.000 in both.
+    # Measured: beta 338 in both (397 with the mean sensed torque), Gamma 1.000.
     assert c.beta_kind == "finite" and c.beta > 10
     assert gamma_of(c.beta) > 0.5 and c.gamma > 0.5
     assert c.gamma == pytest.approx(gamma_of(c.beta))
@@ -117,7 +117,7 @@ def test_missing_feature_is_not_explained_and_theta_barely_moves(runs, simulate)
     _, r = runs("missing_feature", simulate)
     c = only_correction(r)
     # The push is down, toward the table; neither far-away object's feature changes,
-    # so u* = 0. Measured: beta 0.067 / 0.063, Gamma 0.136 / 0.131.
+    # so u* = 0. Measured: beta 0.067, Gamma 0.136 (exact and sensed alike).
     assert c.u_star_norm == 0.0
     assert c.beta < 0.5 and c.gamma < 0.5
     for n in c.theta_before:
@@ -132,10 +132,12 @@ def test_the_sensed_push_is_close_to_the_exact_one(runs, name):
     a, b = only_correction(exact), only_correction(sensed)
     # The same human pushes at the same waypoint with the same force ...
     assert a.index == b.index and np.allclose(a.force, b.force)
-    # ... and the torques the arm sensed are within 15% of J^T F.
-    # Measured ratio sensed/exact: 1.012 (vase), 1.012 (laptop_moved), 1.035 (missing_feature).
+    # ... and the force read off the sensed torques gives u_H at that waypoint
+    # (sim.estimate_force). Measured ratio sensed/exact: 1 + 8e-9 (vase), 2e-9
+    # (laptop_moved), 3e-9 (missing_feature); the mean sensed torque, which the
+    # loop used before, was 1.012, 1.012 and 1.035.
     ratio = b.u_h_norm / a.u_h_norm
-    assert 0.85 < ratio < 1.15, ratio
+    assert abs(ratio - 1.0) < 1e-6, ratio
     # The conclusion about the push does not depend on how u_H was obtained.
     assert (a.gamma > 0.5) == (b.gamma > 0.5)
 
