@@ -223,12 +223,13 @@ def test_controls_turn_key_presses_into_actions():
 
 def _push_away_from(scene, session, obj, index=8, newtons=25.0):
     """A scripted 25 N push of the EE at waypoint `index`, away from `obj`, felt
-    by the simulated sensor; handed to the session as gui_loop would."""
+    by the simulated sensor; handed to the session as gui_loop would (read at
+    the waypoint)."""
     ee = scene.robot.fk(session.xi[index])
     d = ee - scene.object_position(obj)
     ex = scene.execute(session.xi, 0.1, push=sim.Push(index, newtons * d / np.linalg.norm(d), 0.3))
     scene.last_push_sensing = ex.sensing
-    return session.on_push(index, ex.u_h)
+    return session.on_push(index, ex.u_h_at_waypoint)
 
 
 def test_an_object_moved_by_keys_is_seen_moved_and_the_next_push_is_misaligned():

@@ -351,9 +351,21 @@ def test_gui_loop_headless_drag(plan, drag, expected_index):
             [sim.jacobian_transpose_force(s.robot, q, f) for q, f in s.constraint_forces], axis=0
         )
         assert cosine(u_h, ref) > 0.95
+        # Read at the waypoint: the dragging force (its mean over the drag) there.
+        force = np.mean([f for _, f in s.constraint_forces], axis=0)
+        at = sim.jacobian_transpose_force(s.robot, plan[index], force)
+        # Measured: cosine 0.99929 and 0.9999999994, norm ratio 1.024 and 0.99994 (the
+        # spring's force varies over the drag, so the least-squares force is not its mean).
+        assert cosine(u_h, at) > 0.999
+        assert abs(np.linalg.norm(u_h) / np.linalg.norm(at) - 1.0) < 0.05
         np.testing.assert_allclose(out, plan + 0.01)
         # The second loop drove back to the new plan's start and ran it.
         assert np.abs(s.configuration() - out[-1]).max() < 1e-3
+
+
+def test_gui_loop_refuses_an_unknown_push_model(scene, plan):
+    with pytest.raises(ParameterError, match="push"):
+        scene.gui_loop(plan, lambda index, u_h: None, max_loops=1, push="elbow")
 
 
 # ------------------------------------------------------------ objects, errors

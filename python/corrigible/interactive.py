@@ -330,4 +330,5 @@ class Session:
             max_loops=max_loops,
             on_keys=self.on_keys,
             events=events,
+            push=self.scenario.human_push,
         )

@@ -1217,6 +1217,7 @@ class Scene:
         max_loops: int | None = None,
         on_keys: Callable[[dict], Any] | None = None,
         events: Callable[[], tuple[dict, list]] | None = None,
+        push: str = "force",
     ) -> np.ndarray:
         """Repeat the plan ``xi`` until the window is closed (or ``max_loops`` passes,
         or ``on_keys`` says "quit"); drag the arm with the mouse to correct it.
@@ -1233,8 +1234,13 @@ class Scene:
         A push starts when the dead-banded estimate is non-zero for
         ``min_push_steps`` consecutive steps and ends after ``release_steps``
         steps of zeros. Then ``on_push(index, u_h)`` is called with the waypoint
-        passed when the push started and u_h the mean raw estimate over the push;
-        if it returns a plan (T', dof), the arm continues along it from the next
+        passed when the push started and u_h read at that waypoint: with
+        ``push="force"`` (a push at the end effector, as the diagnosis takes it),
+        the least-squares force behind the raw estimates at the configurations
+        they were felt in (:func:`estimate_force`) mapped to J_v(xi[index])^T F,
+        since the arm moves on while it is dragged; with ``push="torque"`` the
+        mean raw estimate over the push. If it returns a plan (T', dof), the arm
+        continues along it from the next
         waypoint and repeats it from then on. Between passes the arm drives back
         to the plan's start. Returns the last plan. In DIRECT mode it runs the
         same way, with scripted forces or ``events`` the only input.
@@ -1242,6 +1248,8 @@ class Scene:
         full = np.asarray(xi, float)
         if full.ndim != 2 or full.shape[1] != self.dof or len(full) < 2:
             raise ShapeError(f"xi must have shape (T >= 2, {self.dof}), got {full.shape}")
+        if push not in ("force", "torque"):
+            raise ParameterError(f"push: must be 'force' or 'torque', got {push!r}")
         if events is None and self.gui:
             events = self._events
         if self.gui and on_keys is not None:
@@ -1257,6 +1265,7 @@ class Scene:
                 max_loops,
                 on_keys,
                 events,
+                push,
             )
         except self._p.error:
             if self._p.isConnected(physicsClientId=self.client):
@@ -1281,6 +1290,7 @@ class Scene:
         max_loops,
         on_keys,
         events,
+        push,
     ):
         pb = self._p
         command: dict = {}
@@ -1364,7 +1374,11 @@ class Scene:
                 index = min(offset + det.index, len(full) - 1)
                 # How the push was told from the world, for on_push to read.
                 self.last_push_sensing = det.sensing(self)
-                new = on_push(index, det.u_h)
+                u_h = det.u_h
+                if push == "force":
+                    force = estimate_force(self.robot, det.configurations, det.samples)
+                    u_h = jacobian_transpose_force(self.robot, full[index], force)
+                new = on_push(index, u_h)
                 if new is not None:
                     full = self._plan_from(new, "on_push")
                 # Go on from the current state towards the waypoint after the push.
@@ -1402,6 +1416,7 @@ class _PushDetector:
         self.min_steps, self.release_steps = min_steps, release_steps
         self.run = self.quiet = 0
         self.samples: list[np.ndarray] = []
+        self.configurations: list[np.ndarray] = []  # where each sample was felt
         self.touched: dict = {}
         self.limited: set = set()
         self.index = 0
@@ -1413,7 +1428,7 @@ class _PushDetector:
         if not self.active:
             if felt:
                 if self.run == 0:
-                    self.index, self.samples = info.segment, []
+                    self.index, self.samples, self.configurations = info.segment, [], []
                     self.touched, self.limited = {}, set()
                 self.run += 1
                 self._note(info)
@@ -1435,6 +1450,7 @@ class _PushDetector:
 
     def _note(self, info: StepInfo) -> None:
         self.samples.append(info.tau_raw)
+        self.configurations.append(info.q)
         for obstacle, link, normal in info.contacts:
             self.touched[(obstacle, link)] = max(self.touched.get((obstacle, link), 0.0), normal)
         self.limited.update(info.joints_at_limit)
