@@ -1240,9 +1240,8 @@ class Scene:
         they were felt in (:func:`estimate_force`) mapped to J_v(xi[index])^T F,
         since the arm moves on while it is dragged; with ``push="torque"`` the
         mean raw estimate over the push. If it returns a plan (T', dof), the arm
-        continues along it from the next
-        waypoint and repeats it from then on. Between passes the arm drives back
-        to the plan's start. Returns the last plan. In DIRECT mode it runs the
+        continues along it from the next waypoint and repeats it from then on.
+        Between passes the arm drives back to the plan's start. Returns the last plan. In DIRECT mode it runs the
         same way, with scripted forces or ``events`` the only input.
         """
         full = np.asarray(xi, float)
