@@ -151,3 +151,11 @@ def test_demo_json(tmp_path):
         assert len(data[name]["figures"]) == len(KINDS)
         assert data[name]["table"][0]["decision"] in ("aligned", "misaligned", "missing")
     assert data["laptop_moved"]["table"][0]["features"][0]["phi_r_shifted"] is not None
+    # The main job shows the paper's first result: the vase push is explained by the
+    # robot's own features (u* nearly u_H), the vase weight rises, the true cost falls.
+    # Measured: |u*| 4.3025 of 4.3065 Nm, vase 0.2 -> 0.231, cost 2.474 -> 2.414.
+    c = data["vase"]["corrections"][0]
+    assert c["u_star_norm"] >= 0.8 * c["u_h_norm"]
+    assert c["theta_after"]["vase"] > c["theta_before"]["vase"] + 0.02
+    assert c["true_cost_after"] < c["true_cost_before"]
+    assert data["vase"]["table"][0]["decision"] == "aligned"

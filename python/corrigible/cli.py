@@ -141,13 +141,18 @@ def _demo(args: argparse.Namespace) -> int:
     from .scenario import load
 
     _writable_folder(args.out)
-    relevance = _relevance(args, args.model)  # read once, before the first scenario runs
+    # The robot's features are the scenario's (frozen analytic copies in the
+    # bundled ones), as `run` has them; --model learned trains them from traces
+    # in the training layout first (FERL), which the vase case does not survive
+    # (README, known limits).
+    scenarios = [load(name) for name in DEMO_SCENARIOS]
+    if args.model is not None:
+        scenarios = [dataclasses.replace(s, learner_model=args.model) for s in scenarios]
+    # The calibration is read once, before the first scenario runs.
+    relevance = {m: _relevance(args, m) for m in {s.learner_model for s in scenarios}}
     say = _progress(args.json)
     results = {}
-    for name in DEMO_SCENARIOS:
-        # The paper's robot learned its features in training (FERL); --model
-        # frozen swaps in exact analytic copies, which is faster.
-        scenario = dataclasses.replace(load(name), learner_model=args.model)
+    for name, scenario in zip(DEMO_SCENARIOS, scenarios):
         if say:
             say(f"scenario '{scenario.name}' ...")
         results[name] = (
@@ -157,7 +162,7 @@ def _demo(args: argparse.Namespace) -> int:
                 simulate=not args.no_sim,
                 repair=True,
                 progress=say,
-                relevance=relevance,
+                relevance=relevance[scenario.learner_model],
                 # The paper's procedure and its table (beta_Delta per feature);
                 # `corrigible run` decides by the explained share instead.
                 diagnosis="beta",
@@ -430,9 +435,9 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument(
         "--model",
         choices=("learned", "frozen"),
-        default="learned",
-        help="the robot's features: learned from traces in training (default, as in the paper) "
-        "or frozen analytic copies (faster)",
+        default=None,
+        help="the robot's features: learned from traces in training or frozen analytic "
+        "copies (default: the scenario's, as `run`; frozen in the bundled ones)",
     )
     demo.set_defaults(func=_demo)
     cal = sub.add_parser(
@@ -451,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         choices=("frozen", "learned"),
         default="frozen",
         help="the robot's features to fit for: frozen analytic copies (default; what `run` "
-        "uses on the bundled scenarios) or learned networks (what `demo` uses; slower)",
+        "and `demo` use on the bundled scenarios) or learned networks (`--model learned`; slower)",
     )
     cal.add_argument(
         "--out", default="calibration.json", metavar="FILE", help="where to write the JSON"

@@ -1241,8 +1241,9 @@ class Scene:
         since the arm moves on while it is dragged; with ``push="torque"`` the
         mean raw estimate over the push. If it returns a plan (T', dof), the arm
         continues along it from the next waypoint and repeats it from then on.
-        Between passes the arm drives back to the plan's start. Returns the last plan. In DIRECT mode it runs the
-        same way, with scripted forces or ``events`` the only input.
+        Between passes the arm drives back to the plan's start. Returns the last
+        plan. In DIRECT mode it runs the same way, with scripted forces or
+        ``events`` the only input.
         """
         full = np.asarray(xi, float)
         if full.ndim != 2 or full.shape[1] != self.dof or len(full) < 2:
