@@ -3,7 +3,8 @@
 
 use super::*;
 use crate::interrupt;
-use nalgebra::{DMatrix, DVector};
+use nalgebra::linalg::QR;
+use nalgebra::{DMatrix, DVector, Dyn};
 
 impl CorrectionProblem<'_> {
     /// Equality constraints alone, by a feasible-path trust-region method in
@@ -203,8 +204,8 @@ impl CorrectionProblem<'_> {
                 std::mem::swap(&mut g, &mut try_g);
                 std::mem::swap(&mut jac, &mut try_jac);
                 rhess = exact.then(|| {
-                    let mut s = &try_hess + try_hess.transpose();
-                    s *= 0.5;
+                    // Exactly symmetric as assembled (PoseTerms::pull_back).
+                    let mut s = try_hess.clone();
                     for j in 0..n {
                         s[(j, j)] -= 2.0;
                     }
@@ -330,7 +331,8 @@ impl CorrectionProblem<'_> {
 
 impl CorrectionProblem<'_> {
     /// The analytic Lagrangian Hessian at u for `weights` (multipliers),
-    /// symmetrised; phi, jac and g are scratch.
+    /// exactly symmetric as assembled (no symmetrising); phi, jac and g are
+    /// scratch.
     #[allow(clippy::too_many_arguments)]
     fn exact_hessian(
         &mut self,
@@ -345,7 +347,6 @@ impl CorrectionProblem<'_> {
         if !self.hessian_from_poses(u.as_slice(), weights, hess) {
             self.evaluate_trial(u, target, Some((weights, &mut *hess)), phi, jac, g);
         }
-        *hess = (&*hess + hess.transpose()) * 0.5;
     }
 }
 
@@ -426,14 +427,21 @@ fn scaled_rows(
 /// squared singular values), else by [`Gram`].
 fn projector_of(ja: &DMatrix<f64>) -> Option<Projector> {
     if ja.nrows() <= ja.ncols() {
-        let qr = ja.transpose().qr();
-        let r = qr.r();
-        let diag = r.diagonal().map(f64::abs);
-        if diag.min() > 1e-7 * diag.max() && diag.max().is_finite() {
+        if let Some((qr, r)) = independent_rows(ja) {
             return Some(Projector::Rows(qr.q(), r));
         }
     }
     Gram::new(ja).map(Projector::Gram)
+}
+
+/// J^T = Q R and its R when J's rows are independent by R's diagonal (within
+/// 1e-7 of its largest): the one rank rule of the QR paths
+/// ([`projector_of`], [`Tangent::new`]).
+fn independent_rows(ja: &DMatrix<f64>) -> Option<(QR<f64, Dyn, Dyn>, DMatrix<f64>)> {
+    let qr = ja.transpose().qr();
+    let r = qr.r();
+    let diag = r.diagonal().map(f64::abs);
+    (diag.min() > 1e-7 * diag.max() && diag.max().is_finite()).then_some((qr, r))
 }
 
 /// The Levenberg-Marquardt step on ||g + J d|| with ||d|| <= radius (the
@@ -554,10 +562,7 @@ impl Tangent {
             // [`projector_of`]): with J^T = QR the null space is the tail of
             // the Householder Q and J J^T = R^T R gives the multipliers, with
             // no n x n eigendecomposition and J's own condition number.
-            let qr = ja.transpose().qr();
-            let r = qr.r();
-            let diag = r.diagonal().map(f64::abs);
-            if diag.min() > 1e-7 * diag.max() && diag.max().is_finite() {
+            if let Some((qr, r)) = independent_rows(ja) {
                 let rhs = ja * u * -2.0;
                 if let Some(lambda) = r
                     .tr_solve_upper_triangular(&rhs)

@@ -33,24 +33,12 @@ impl FeatureSet {
         }
         self.robot.forward(q, &mut ws.frames);
         ws.frames.jacobian_into(&self.robot, &mut ws.jac);
-        self.add_hessian_at_workspace(subset, weights, ws, hess);
+        self.add_hessian_at_pose(subset, weights, &ws.ee_pose(), hess);
     }
 
-    /// `add_waypoint_hessian` at the configuration the last `add_waypoint`
-    /// with a gradient evaluated (its frames and Jacobian are still in `ws`),
-    /// so a solver that needs both pays for forward kinematics once.
-    pub fn add_hessian_at_workspace(
-        &self,
-        subset: &[usize],
-        weights: &[f64],
-        ws: &Workspace,
-        hess: &mut DMatrix<f64>,
-    ) {
-        let pose = ws.ee_pose();
-        self.add_hessian_at_pose(subset, weights, &pose, hess);
-    }
-
-    /// `add_hessian_at_workspace` from a pose kept by [`Workspace::ee_pose`].
+    /// `add_waypoint_hessian` from a pose kept by [`Workspace::ee_pose_into`]
+    /// when a waypoint was evaluated, so a solver that needs the gradient and
+    /// the Hessian pays for forward kinematics once.
     ///
     /// Every analytic per-waypoint feature is a function of the end-effector
     /// position (gradient gp, Hessian A in p) or of its rotation (upright),
@@ -185,6 +173,8 @@ impl PoseTerms {
     /// d^2 p / dq_i dq_j = w_i x v_j and d^2 a / dq_i dq_j = w_i x (w_j x a), so
     /// H_ij = (A v_i) . v_j + gp . (w_i x v_j) - (w_i x (w_j x a)).z / 2, and
     /// gp . (w_i x v_j) = w_i . (v_j x gp): the j-only factors are formed once.
+    /// Each pair is written to (i, j) and (j, i) from one value, so the sum is
+    /// exactly symmetric and the solvers need not symmetrise it.
     fn pull_back(&self, jac: &Matrix6xX<f64>, hess: &mut DMatrix<f64>) {
         const STACK: usize = 16;
         let dof = jac.ncols();
@@ -261,6 +251,7 @@ mod tests {
                     fs.add_waypoint(&qp, &subset, &mut ws, &mut phi, Some(&mut gp));
                     fs.add_waypoint(&qm, &subset, &mut ws, &mut phi, Some(&mut gm));
                     for i in 0..dof {
+                        assert_eq!(h[(i, j)], h[(j, i)], "not exactly symmetric");
                         let fd: f64 = (0..m)
                             .map(|f| weights[f] * (gp[f * dof + i] - gm[f * dof + i]) / (2.0 * eps))
                             .sum();
@@ -286,6 +277,7 @@ mod tests {
             fs.add_segment(&qa, &bp, &[4], &mut phi, Some((&mut ga, &mut gbp)));
             fs.add_segment(&qa, &bm, &[4], &mut phi, Some((&mut ga, &mut gbm)));
             for i in 0..dof {
+                assert_eq!(block[(i, j)], block[(j, i)], "not exactly symmetric");
                 let fd = (gbp[i] - gbm[i]) / 2e-6;
                 assert!((fd - block[(i, j)]).abs() < 1e-6 * (1.0 + fd.abs()));
             }
