@@ -247,7 +247,7 @@ class FollowerCredit:
     k: int
     #: The robot's weights of the two features: the strengths (weight x
     #: lowering) weigh the credit as they weigh every other explanation.
-    weights: tuple = (1.0, 1.0)
+    weights: tuple
     #: p_first() for this push alone: the credit, the margin of an unpooled
     #: verdict and the JSON all ask for it, so it is computed once.
     single: float | None = field(init=False, repr=False)

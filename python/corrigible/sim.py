@@ -313,6 +313,9 @@ class StepInfo:
     contacts: list = field(default_factory=list)
     #: Chain joints within LIMIT_BAND of a limit after this step.
     joints_at_limit: list = field(default_factory=list)
+    #: (dof,) the configuration the torque estimate was made at (the step's
+    #: start; None: take ``q``).
+    sensed_q: np.ndarray | None = None
 
 
 def estimate_force(robot: Robot, qs, torques) -> np.ndarray:
@@ -1092,6 +1095,7 @@ class Scene:
                     min(int(t / seconds_per_segment + 1e-9), len(xi) - 1),
                     list(self._touching),
                     list(self._at_limit),
+                    self._sensed_q.copy(),
                 )
                 if on_step(info):
                     stopped = True
@@ -1450,7 +1454,7 @@ class _PushDetector:
 
     def _note(self, info: StepInfo) -> None:
         self.samples.append(info.tau_raw)
-        self.configurations.append(info.q)
+        self.configurations.append(info.q if info.sensed_q is None else info.sensed_q)
         for obstacle, link, normal in info.contacts:
             self.touched[(obstacle, link)] = max(self.touched.get((obstacle, link), 0.0), normal)
         self.limited.update(info.joints_at_limit)
