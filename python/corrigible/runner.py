@@ -274,13 +274,8 @@ def run_scenario(
     if scene is not None:
 
         def execute(xi, push):
-            # A force push is applied to the simulated arm and sensed through its
-            # joint torques; a pure joint-torque push has no physical stand-in here.
-            if push.force is None:
-                return push.u
             scene.draw_path(xi, (0.6, 0.6, 0.6), 2.0)
-            run = scene.execute(xi, push=(push.index, push.force, PUSH_SECONDS))
-            return run.u_h_at_waypoint, run.sensing
+            return sensed_push(scene, xi, push)
 
     try:
         result = algorithm1(
@@ -466,6 +461,18 @@ def format_report(scenario: Scenario, result: RunResult) -> str:
         f"true cost: {result.true_cost_before:.4f} before, {result.true_cost_after:.4f} after"
     )
     return "\n".join(out)
+
+
+def sensed_push(scene, xi, push):
+    """What the simulated arm makes of `push` on the plan `xi`, as
+    `algorithm1`'s `execute` returns it: (u_H read at the push's waypoint,
+    how it was told from the world; see `sim.Execution`). A force is applied
+    to the arm and sensed through its joint torques; a joint-torque push has no
+    physical stand-in and is handed over as it is."""
+    if push.force is None:
+        return push.u
+    run = scene.execute(xi, push=(push.index, push.force, PUSH_SECONDS))
+    return run.u_h_at_waypoint, run.sensing
 
 
 def max_pooled(corrections: int) -> int:

@@ -228,10 +228,12 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     if scene is not None:
 
         def execute(xi, push):
-            if push.force is None:  # a joint-torque push has no physical stand-in
-                return push.u
-            run = scene.execute(xi, push=(push.index, push.force, runner.PUSH_SECONDS))
-            return run.u_h_at_waypoint
+            # u_H only: the sensing flags are not applied here (unlike `run`).
+            # Applied, they drop 13 sensed test scenes whose every push has iiwa
+            # joint 7 at its limit, a flag that cannot matter to the force
+            # estimate (that joint's J_v column is 0); see the issue notes.
+            out = runner.sensed_push(scene, xi, push)
+            return out[0] if isinstance(out, tuple) else out
 
         kw["execute"] = execute
     n0 = len(learner.feature_set)
