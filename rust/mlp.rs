@@ -2,8 +2,12 @@
 //! the gradient of the (normalised) output with respect to the input.
 //!
 //! Hidden layers apply LeakyReLU with slope `leaky_slope`; the output layer
-//! is linear with a single unit. The raw output is then mapped to `[0, 1]`
-//! by `clamp((raw - out_lo) / (out_hi - out_lo), 0, 1)`.
+//! has a single unit. With a linear head the raw output is mapped to `[0, 1]`
+//! by `clamp((raw - out_lo) / (out_hi - out_lo), 0, 1)`. With FERL's softplus
+//! head the value is `(softplus(raw) - out_lo) / (out_hi - out_lo)`, not
+//! clamped: smooth everywhere, it fades towards `-out_lo / span` (0 when
+//! `out_lo` is 0) away from where it was trained, with the gradient's
+//! direction still that of the network, where a clamp would give none.
 
 use nalgebra::{DMatrix, DVector};
 
@@ -33,6 +37,9 @@ pub struct Mlp {
     pub out_lo: f64,
     /// Raw output mapped to 1.
     pub out_hi: f64,
+    /// Whether the output unit is softplus (FERL's head) rather than linear
+    /// and clamped; the normalisation then applies to softplus(raw).
+    pub softplus: bool,
 }
 
 /// Preallocated buffers for [`Mlp::value_and_grad`], from [`Mlp::new_workspace`].
@@ -114,6 +121,7 @@ impl Mlp {
             leaky_slope,
             out_lo: 0.0,
             out_hi: 1.0,
+            softplus: false,
         })
     }
 
@@ -165,6 +173,7 @@ impl Mlp {
             leaky_slope: 0.01,
             out_lo: 0.0,
             out_hi: 1.0,
+            softplus: false,
         }
     }
 
@@ -279,13 +288,17 @@ impl Mlp {
         );
         let raw = self.forward(x, ws);
         let span = self.out_hi - self.out_lo;
-        let t = (raw - self.out_lo) / span;
-        if !t.is_nan() && !(0.0..=1.0).contains(&t) {
-            grad.fill(0.0);
-            return t.clamp(0.0, 1.0);
-        }
+        let (t, g) = if self.softplus {
+            ((softplus(raw) - self.out_lo) / span, sigmoid(raw) / span)
+        } else {
+            let t = (raw - self.out_lo) / span;
+            if !t.is_nan() && !(0.0..=1.0).contains(&t) {
+                grad.fill(0.0);
+                return t.clamp(0.0, 1.0);
+            }
+            (t, 1.0 / span)
+        };
         let last = self.layers.len() - 1;
-        let g = 1.0 / span;
         // d t / d (input of the last layer) = g * W_last[0, :]
         let w_last = &self.layers[last].w;
         for (j, d) in ws.delta[last].iter_mut().enumerate() {
@@ -306,9 +319,39 @@ impl Mlp {
         t
     }
 
+    /// The output unit's activation applied to a raw output: softplus(raw)
+    /// with a softplus head, raw itself with a linear one (what the
+    /// normalisation maps to [0, 1]).
+    pub fn activate(&self, raw: f64) -> f64 {
+        if self.softplus {
+            softplus(raw)
+        } else {
+            raw
+        }
+    }
+
     /// `(W, b)` of each layer, first layer first.
     pub fn layers(&self) -> impl Iterator<Item = (&DMatrix<f64>, &DVector<f64>)> + '_ {
         self.layers.iter().map(|l| (&l.w, &l.b))
+    }
+}
+
+/// `ln(1 + e^z)` without overflow.
+pub fn softplus(z: f64) -> f64 {
+    if z > 0.0 {
+        z + (-z).exp().ln_1p()
+    } else {
+        z.exp().ln_1p()
+    }
+}
+
+/// `1 / (1 + e^-z)` without overflow: the derivative of [`softplus`].
+pub fn sigmoid(z: f64) -> f64 {
+    if z >= 0.0 {
+        1.0 / (1.0 + (-z).exp())
+    } else {
+        let e = z.exp();
+        e / (1.0 + e)
     }
 }
 
@@ -455,6 +498,52 @@ mod tests {
             }
         }
         assert!(checked >= 60);
+    }
+
+    #[test]
+    fn softplus_head_is_smooth_unclamped_and_matches_differences() {
+        // hand_net at x = [1, 2]: raw 6.4 (hand_computed_value_and_grad), d raw
+        // / dx = [6.1, 1.4]. The softplus head: value (softplus(raw) - lo) /
+        // span, gradient sigmoid(raw) / span times d raw / dx.
+        let mut net = hand_net();
+        net.softplus = true;
+        net.set_normalization(0.0, 2.0).unwrap();
+        let mut ws = net.new_workspace();
+        let mut g = [0.0; 2];
+        let v = net.value_and_grad(&[1.0, 2.0], &mut g, &mut ws);
+        let (sp, sg) = ((1.0 + 6.4f64.exp()).ln(), 1.0 / (1.0 + (-6.4f64).exp()));
+        assert!((v - sp / 2.0).abs() < 1e-14, "{v}");
+        assert!(v > 1.0, "not clamped at 1: {v}");
+        assert!((g[0] - 6.1 * sg / 2.0).abs() < 1e-13 && (g[1] - 1.4 * sg / 2.0).abs() < 1e-13);
+        // Far below every training value a linear head is clamped to 0 with no
+        // gradient; the softplus head still points the way up.
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut checked = 0;
+        for k in 0..4 {
+            let mut net = rand_net(&[3, 8, 8, 1], 0.01, 200 + k);
+            net.softplus = true;
+            let mut ws = net.new_workspace();
+            let mut g = [0.0; 3];
+            for _ in 0..20 {
+                let x: Vec<f64> = (0..3).map(|_| rng.random_range(-3.0..3.0)).collect();
+                if min_hidden_margin(&net, &x) < 1e-3 {
+                    continue;
+                }
+                let v = net.value_and_grad(&x, &mut g, &mut ws);
+                assert!(v > 0.0 && (v - softplus(net.raw(&x))).abs() < 1e-15);
+                for i in 0..3 {
+                    let (mut xp, mut xm) = (x.clone(), x.clone());
+                    xp[i] += 1e-6;
+                    xm[i] -= 1e-6;
+                    let fd = (softplus(net.raw(&xp)) - softplus(net.raw(&xm))) / 2e-6;
+                    assert!((g[i] - fd).abs() <= 1e-7 * fd.abs().max(1e-3), "{} vs {fd}", g[i]);
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked >= 40);
+        assert!((softplus(-800.0)).abs() < 1e-300 && softplus(800.0) == 800.0);
+        assert!(sigmoid(-800.0) == 0.0 && sigmoid(800.0) == 1.0);
     }
 
     #[test]

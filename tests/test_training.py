@@ -101,11 +101,19 @@ def test_learns_the_missing_height_feature(panda, objects):
         print(f"Spearman rho on {name}: {rho:.3f}")
         assert rho >= 0.9, name
 
-    # Normalised over the training states: the lowest gets 0, the highest 1 (so
-    # raw_states feeds the network exactly what the FeatureSet does).
+    # Normalised over the training states (so raw_states feeds the network
+    # exactly what the FeatureSet does): FERL's softplus head gives the highest
+    # 1 and every state a positive value; a linear head gives the lowest 0.
     values = learned_fs.waypoint_values(np.concatenate(traces))[:, 0]
-    assert values.min() == pytest.approx(0.0, abs=1e-12)
     assert values.max() == pytest.approx(1.0, abs=1e-12)
+    assert values.min() > 0.0 and learned.to_dict()["softplus"] is True
+    linear, _ = corrigible.train_feature("linear_table", raw, equal_ends=False, head="linear")
+    lin = corrigible.FeatureSet(panda, [linear], objects).waypoint_values(np.concatenate(traces))
+    assert lin[:, 0].min() == pytest.approx(0.0, abs=1e-12)
+    assert lin[:, 0].max() == pytest.approx(1.0, abs=1e-12)
+    assert "softplus" not in linear.to_dict()  # written as before heads could be softplus
+    with pytest.raises(errors.ParameterError, match="head"):
+        corrigible.train_feature("f", raw, head="relu")
     # Phi of a 2-waypoint trajectory (q, q) is twice the waypoint value.
     q = traces[0][3]
     assert learned_fs.phi(np.stack([q, q]))[0] == pytest.approx(2 * values[3], abs=1e-14)

@@ -127,8 +127,10 @@ class Feature:
         layers: Sequence[tuple[_ArrayLike, _ArrayLike]],
         leaky_slope: float = 0.01,
         output_range: tuple[float, float] = ...,
+        softplus: bool = False,
     ) -> Feature:
-        """An MLP on the task state; output_range defaults to (0, 1)."""
+        """An MLP on the task state; output_range defaults to (0, 1); softplus:
+        FERL's unclamped softplus head instead of a clamped linear one."""
     @property
     def name(self) -> str: ...
     @property
@@ -499,6 +501,7 @@ def train_feature(
     seed: int = 0,
     equal_ends: bool = True,
     inputs: Sequence[_StatePart] | None = None,
+    head: Literal["softplus", "linear"] = "softplus",
     progress: Callable[[int, float], object] | None = None,
 ) -> tuple[Feature, dict[str, Any]]:
     """Learn a feature from traces (list of (L_i, D) raw states, each from HIGH to LOW

@@ -47,15 +47,19 @@ def Learned(
     layers: Sequence[tuple[np.ndarray, np.ndarray]],
     leaky_slope: float = 0.01,
     output_range: tuple[float, float] = (0.0, 1.0),
+    softplus: bool = False,
 ) -> Feature:
     """A small MLP on the task state [p_ee, R_ee (row-major), object positions],
     given its layers [(W (out, in), b (out,)), ...]. Hidden layers are LeakyReLU,
-    the last is linear with one output, mapped to [0, 1] by `output_range`."""
+    the last has one output. Linear head: mapped to [0, 1] by `output_range`
+    and clamped. `softplus`: the head is softplus (FERL's), mapped by
+    `output_range` and not clamped, so it is smooth everywhere."""
     return Feature.learned(
         name,
         [(np.asarray(w, float), np.asarray(b, float)) for w, b in layers],
         float(leaky_slope),
         (float(output_range[0]), float(output_range[1])),
+        bool(softplus),
     )
 
 

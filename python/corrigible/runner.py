@@ -27,6 +27,7 @@ def learn_training_features(
     seed: int = 0,
     end_fraction: float = TRAINING_TRACE_END,
     tail_margin: float = 0.0,
+    head: str = "softplus",
 ):
     """The robot's features as FERL would have learned them in training: for
     each learner feature, traces from the simulated human in the training
@@ -39,7 +40,10 @@ def learn_training_features(
     order the feature does not have there, and the network then keeps a slope
     far from the object, as no proximity does. The network reads the parts
     of the task state in `[learner] inputs`; the objects, which stand still
-    in one layout, it cannot read anyway (corrigible._core.train_feature)."""
+    in one layout, it cannot read anyway (corrigible._core.train_feature).
+    `head` is the network's output unit: FERL's softplus (smooth, fading to 0
+    beyond the traces with its gradient kept) or a linear one clamped to
+    [0, 1] (benches/learned_fidelity.py compares them)."""
     from ._core import FeatureSet, raw_states, train_feature
     from .human import SimulatedHuman
 
@@ -61,7 +65,9 @@ def learn_training_features(
             wander=0.5,
         )
         states = [raw_states(robot, t, train) for t in traces]
-        feature, _ = train_feature(name, states, seed=seed + i, inputs=scenario.learner_inputs)
+        feature, _ = train_feature(
+            name, states, seed=seed + i, inputs=scenario.learner_inputs, head=head
+        )
         learned.append(with_tail(feature, tail_margin))
     return FeatureSet(robot, learned, train)
 
@@ -78,7 +84,9 @@ def with_tail(feature, margin: float):
     d = feature.to_dict()
     lo, hi = d["output_range"]
     layers = [(np.asarray(w, float), np.asarray(b, float)) for w, b in d["layers"]]
-    return Feature.learned(d["name"], layers, d["leaky_slope"], (lo - margin * (hi - lo), hi))
+    return Feature.learned(
+        d["name"], layers, d["leaky_slope"], (lo - margin * (hi - lo), hi), d.get("softplus", False)
+    )
 
 
 def irl_weights(scenario: Scenario, robot: Robot, feature_set) -> np.ndarray:

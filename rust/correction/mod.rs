@@ -109,13 +109,22 @@ impl Correction {
     }
 }
 
-/// Feasible iterations without any decrease of ||u|| after which a point is
-/// accepted as the (nonsmooth) minimum.
+/// Feasible iterations without a decrease of ||u||^2 by more than
+/// [`STALL_SHARE`] after which a point is accepted as the (nonsmooth) minimum.
 const STALL_ITERATIONS: usize = 5;
 
+/// A decrease of ||u||^2 smaller than this share of it is no progress for
+/// [`StallWatch`]: far below what any reader of u* resolves (beta-hat and
+/// the explained share change by about as much), and a kinked feature's
+/// iterates can crawl along a kink by such steps for dozens of iterations
+/// (a learned feature's u* in `missing_feature`: ||u|| 12.799222 at
+/// iteration 10, 12.799210 at 60).
+const STALL_SHARE: f64 = 1e-8;
+
 /// Features with kinks (a learned network's LeakyReLU units, its [0, 1]
-/// clamp) have no smooth KKT point: a feasible iterate whose ||u|| has not
-/// shrunk for [`STALL_ITERATIONS`] feasible iterations is the answer.
+/// clamp) have no smooth KKT point: a feasible iterate whose ||u||^2 has not
+/// shrunk by more than [`STALL_SHARE`] for [`STALL_ITERATIONS`] feasible
+/// iterations is the answer.
 #[derive(Debug)]
 struct StallWatch {
     count: usize,
@@ -138,12 +147,12 @@ impl StallWatch {
             self.count = 0;
             return false;
         }
-        self.count = if norm2 >= self.best_norm2 * (1.0 - 1e-12) {
-            self.count + 1
+        if norm2 < self.best_norm2 * (1.0 - STALL_SHARE) {
+            self.count = 0;
+            self.best_norm2 = norm2;
         } else {
-            0
-        };
-        self.best_norm2 = self.best_norm2.min(norm2);
+            self.count += 1;
+        }
         self.count >= STALL_ITERATIONS
     }
 }

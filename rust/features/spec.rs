@@ -235,7 +235,13 @@ pub const KINDS: &[Kind] = &[
                 "output_range",
                 FieldType::Range,
                 None,
-                "Raw outputs mapped to 0 and 1.",
+                "Outputs of the head mapped to 0 and 1.",
+            ),
+            field(
+                "softplus",
+                FieldType::Flag,
+                Some(Default::Flag(false)),
+                "A softplus output unit (unclamped) instead of a linear, clamped one.",
             ),
         ],
     },
@@ -324,6 +330,7 @@ impl Feature {
                     Value::List(layers),
                     number(mlp.leaky_slope),
                     numbers(&[mlp.out_lo, mlp.out_hi]),
+                    Value::Bool(mlp.softplus),
                 ]
             }
             FeatureKind::Shifted { inner, delta } => vec![inner.to_value(), numbers(delta.as_slice())],
@@ -341,6 +348,13 @@ impl Feature {
             ("kind".to_string(), text(kind.name)),
         ];
         map.extend(kind.fields.iter().map(|f| f.name.to_string()).zip(fields));
+        if let FeatureKind::Learned(mlp) = &self.kind {
+            // A linear head is written as before heads could be softplus, so
+            // files saved then load and save back byte for byte.
+            if !mlp.softplus {
+                map.retain(|(k, _)| k != "softplus");
+            }
+        }
         Value::Map(map)
     }
 
@@ -396,6 +410,8 @@ impl Feature {
                 let [lo, hi] = r.range("output_range")?;
                 mlp.set_normalization(lo, hi)
                     .map_err(|e| r.located("output_range", e))?;
+                // Saved before heads could be softplus: a linear one.
+                mlp.softplus = r.get("softplus").is_some() && r.flag("softplus")?;
                 Feature::learned(&name, mlp)
             }
             "shifted" => {

@@ -20,16 +20,20 @@ use pyo3::types::PyDict;
 /// ends; leave it on only when the traces start equally high and end equally
 /// low. `inputs` names the parts of the task state the network reads, any of
 /// "position", "rotation", "objects" (all when None); the others, and any
-/// coordinate constant over the traces, get zero weights. `progress(epoch, loss)`, if given, is called after every epoch (epoch from
+/// coordinate constant over the traces, get zero weights. `head` is the
+/// output unit: "softplus" (FERL's; the feature is softplus(raw) over its
+/// largest on the training states, unclamped, so it fades smoothly beyond
+/// the traces and keeps a gradient there) or "linear" (min-max over the
+/// training states, clamped to [0, 1]). `progress(epoch, loss)`, if given, is called after every epoch (epoch from
 /// 1) with the GIL held; an exception it raises stops training and
 /// propagates, as does Ctrl-C.
 #[pyfunction]
 #[pyo3(signature = (name, traces, *, hidden=vec![64, 64], epochs=100, learning_rate=1e-3,
                     weight_decay=1e-3, batch_size=32, seed=0, equal_ends=true, inputs=None,
-                    progress=None),
+                    head="softplus", progress=None),
            text_signature = "(name, traces, *, hidden=(64, 64), epochs=100, learning_rate=1e-3, \
                              weight_decay=1e-3, batch_size=32, seed=0, equal_ends=True, inputs=None, \
-                             progress=None)")]
+                             head='softplus', progress=None)")]
 #[allow(clippy::too_many_arguments)]
 fn train_feature<'py>(
     py: Python<'py>,
@@ -43,8 +47,20 @@ fn train_feature<'py>(
     seed: u64,
     equal_ends: bool,
     inputs: Option<Vec<String>>,
+    head: &str,
     progress: Option<Py<PyAny>>,
 ) -> PyResult<(PyFeature, Bound<'py, PyDict>)> {
+    let softplus = match head {
+        "softplus" => true,
+        "linear" => false,
+        other => {
+            return Err(error_class(
+                py,
+                "ParameterError",
+                format!("head: must be 'softplus' or 'linear', got '{other}'"),
+            ))
+        }
+    };
     let parts = match inputs {
         None => StateParts::ALL,
         Some(names) => state_parts(py, &names)?,
@@ -87,6 +103,7 @@ fn train_feature<'py>(
         seed,
         equal_ends,
         inputs: parts,
+        softplus,
     };
     let mut failure: Option<PyErr> = None;
     // Ctrl-C is watched by `interruptible` and stops training at the next

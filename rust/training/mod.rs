@@ -37,9 +37,17 @@
 //! training states get zero first-layer weights: the network cannot have
 //! learned anything about them, so it does not read them (a feature learned in
 //! one layout stays tied to that layout, which is what eq. 14 repairs).
-//! Finally the raw output is mapped to [0, 1] by min-max over all training
-//! states ([`Mlp::set_normalization`]): the highest training state gets 1, the
-//! lowest 0, so, like every feature of the crate, larger means "more of it".
+//! Finally the output is normalised ([`Mlp::set_normalization`]) so that, like
+//! every feature of the crate, larger means "more of it". With FERL's softplus
+//! head (the default) the feature is softplus(raw) divided by its largest
+//! value on the training states: 1 at the highest, positive everywhere, and
+//! fading smoothly to 0 beyond the lowest, where the plan usually passes (a
+//! trace ends where the feature has fallen to a few percent of its top), with
+//! the network's gradient still there. With a linear head, min-max over the
+//! training states: the highest gets 1, the lowest 0, and the value is
+//! clamped to [0, 1], so beyond the traces it is 0 with no gradient at all.
+//! On 150 generated dev scenes with learned features the softplus head took
+//! the right verdicts from 48 to 70 (see the README).
 
 mod network;
 mod pairs;
@@ -58,8 +66,9 @@ use crate::rng::SplitMix64;
 use nalgebra::DMatrix;
 
 /// Hyperparameters of [`train_feature`]. The defaults follow FERL (Adam, lr
-/// 1e-3, weight decay 1e-3, batch 32, 100 epochs, equivalence pairs on) with
-/// two hidden layers of 64 instead of FERL's three of 128.
+/// 1e-3, weight decay 1e-3, batch 32, 100 epochs, equivalence pairs on, a
+/// softplus output unit) with two hidden layers of 64 instead of FERL's three
+/// of 128.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainOptions {
     /// Widths of the hidden layers (may be empty: a linear feature).
@@ -83,6 +92,10 @@ pub struct TrainOptions {
     /// position only learns faster without the rotation, which otherwise
     /// picks up whatever drift the traces happen to share.
     pub inputs: StateParts,
+    /// FERL's softplus output unit instead of a linear one. The feature is
+    /// then `softplus(raw) / max over the training states`: no clamp, so it
+    /// fades smoothly beyond the traces and keeps a gradient there.
+    pub softplus: bool,
 }
 
 /// A choice of parts of the task state (see [`TrainOptions::inputs`]).
@@ -121,6 +134,7 @@ impl Default for TrainOptions {
             seed: 0,
             equal_ends: true,
             inputs: StateParts::ALL,
+            softplus: true,
         }
     }
 }
@@ -208,7 +222,9 @@ pub fn train_feature_until(
     sizes.push(dim);
     sizes.extend_from_slice(&opts.hidden);
     sizes.push(1);
-    let mut params = Params::from_mlp(&Mlp::random(&sizes, opts.seed));
+    let mut start = Mlp::random(&sizes, opts.seed);
+    start.softplus = opts.softplus;
+    let mut params = Params::from_mlp(&start);
     // An input that never varied in the traces (an object that stood still,
     // as every object does in one layout) carries no information: its
     // centred value is 0 on every training state, so its first-layer weights
@@ -255,9 +271,14 @@ pub fn train_feature_until(
     let mut mlp = params.into_mlp(&mean, &scale)?;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for s in &states {
-        let r = mlp.raw(s);
+        let r = mlp.activate(mlp.raw(s));
         lo = lo.min(r);
         hi = hi.max(r);
+    }
+    if mlp.softplus {
+        // Softplus is positive: 0 stays 0, so the feature fades to 0 away
+        // from the traces instead of below it.
+        lo = 0.0;
     }
     mlp.set_normalization(lo, hi).map_err(|_| Error::Value {
         arg: "traces",
@@ -458,7 +479,7 @@ mod tests {
         assert_eq!(o.hidden, vec![64, 64]);
         assert_eq!((o.epochs, o.batch_size, o.seed), (100, 32, 0));
         assert_eq!((o.learning_rate, o.weight_decay), (1e-3, 1e-3));
-        assert!(o.equal_ends);
+        assert!(o.equal_ends && o.softplus);
     }
 
     #[test]
@@ -533,6 +554,7 @@ mod tests {
         let traces = planted_traces(4, 6, 1, 2);
         let opts = TrainOptions {
             epochs: 3,
+            softplus: false,
             ..small_opts(1)
         };
         let (mlp, _) = train_feature(&traces, &opts, None).unwrap();
@@ -547,6 +569,48 @@ mod tests {
         let hi = values.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         assert!(lo.abs() < 1e-12 && (hi - 1.0).abs() < 1e-12, "{lo} {hi}");
         assert_eq!(mlp.leaky_slope, network::LEAKY_SLOPE);
+    }
+
+    #[test]
+    fn a_softplus_head_keeps_0_and_a_gradient_beyond_the_traces() {
+        // Traces walk in from g ~ 1 towards the centre.
+        let traces = planted_traces(10, 12, 2, 4);
+        let opts = TrainOptions {
+            softplus: true,
+            ..small_opts(3)
+        };
+        let (mlp, _) = train_feature(&traces, &opts, None).unwrap();
+        assert!(mlp.softplus && mlp.out_lo == 0.0);
+        let mut ws = mlp.new_workspace();
+        let mut grad = vec![0.0; traces[0][0].len()];
+        let on_traces: Vec<f64> = traces
+            .iter()
+            .flatten()
+            .map(|s| mlp.value_and_grad(s, &mut grad, &mut ws))
+            .collect();
+        let hi = on_traces.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        assert!((hi - 1.0).abs() < 1e-12 && on_traces.iter().all(|v| *v > 0.0));
+        // The feature is the distance g. Twice as far out as any trace
+        // started (g = 2, the traces' top is g ~ 1): no clamp at 1, and a
+        // gradient pointing on outwards. At the centre, closer in than any
+        // trace ended, the value stays above 0 (what it is there the traces
+        // do not say).
+        let mut rng = StdRng::seed_from_u64(5);
+        let mut outward = 0;
+        for _ in 0..50 {
+            let d = unit(&mut rng);
+            let p = [0, 1, 2].map(|k| CENTRE[k] + 2.0 * d[k]);
+            let s = planted_state(&mut rng, p, 2);
+            let v = mlp.value_and_grad(&s, &mut grad, &mut ws);
+            assert!(v > 1.0, "{v} clamped");
+            let norm = grad.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let along: f64 = (0..3).map(|k| grad[k] * d[k]).sum::<f64>() / norm;
+            outward += usize::from(along > 0.5);
+            let p = [0, 1, 2].map(|k| CENTRE[k] + 0.05 * d[k]);
+            let v = mlp.value_and_grad(&planted_state(&mut rng, p, 2), &mut grad, &mut ws);
+            assert!(v > 0.0, "{v} at the centre");
+        }
+        assert!(outward >= 45, "{outward} of 50 gradients point outwards");
     }
 
     #[test]

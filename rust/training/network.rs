@@ -1,7 +1,7 @@
 //! The network during FERL training: its parameters, the batch loss and
 //! its gradient by backpropagation, and Adam.
 
-use super::pairs::{bce_with_logits, sigmoid, Pair};
+use super::pairs::{bce_with_logits, sigmoid, softplus, Pair};
 use crate::error::Result;
 use crate::mlp::Mlp;
 use nalgebra::{DMatrix, DVector};
@@ -17,12 +17,18 @@ pub(super) const ADAM_EPS: f64 = 1e-8;
 pub(super) struct Params {
     pub(super) w: Vec<DMatrix<f64>>,
     pub(super) b: Vec<DVector<f64>>,
+    /// A softplus output unit (FERL's head) instead of a linear one.
+    pub(super) softplus: bool,
 }
 
 impl Params {
     pub(super) fn from_mlp(mlp: &Mlp) -> Self {
         let (w, b) = mlp.layers().map(|(w, b)| (w.clone(), b.clone())).unzip();
-        Self { w, b }
+        Self {
+            w,
+            b,
+            softplus: mlp.softplus,
+        }
     }
 
     pub(super) fn zeros_like(&self) -> Self {
@@ -33,6 +39,7 @@ impl Params {
                 .map(|w| DMatrix::zeros(w.nrows(), w.ncols()))
                 .collect(),
             b: self.b.iter().map(|b| DVector::zeros(b.len())).collect(),
+            softplus: self.softplus,
         }
     }
 
@@ -47,7 +54,9 @@ impl Params {
                 b0[r] -= w0[(r, c)] * mean[c];
             }
         }
-        Mlp::new(layers, LEAKY_SLOPE)
+        let mut mlp = Mlp::new(layers, LEAKY_SLOPE)?;
+        mlp.softplus = self.softplus;
+        Ok(mlp)
     }
 }
 
@@ -112,8 +121,13 @@ pub(super) fn batch_loss_and_grad(
         sc.pre.push(z);
     }
 
-    // dL/df per batch column.
-    let out = &sc.pre[n_layers - 1];
+    // dL/df per batch column; f is the head's output (softplus or linear).
+    let pre_out = &sc.pre[n_layers - 1];
+    let out = if params.softplus {
+        pre_out.map(softplus)
+    } else {
+        pre_out.clone()
+    };
     let mut delta = DMatrix::zeros(1, n);
     let mut loss = 0.0;
     let inv = 1.0 / pairs.len() as f64;
@@ -127,6 +141,11 @@ pub(super) fn batch_loss_and_grad(
     }
     for &s in &sc.states {
         sc.column_of[s] = usize::MAX;
+    }
+    if params.softplus {
+        for (d, z) in delta.iter_mut().zip(pre_out.iter()) {
+            *d *= sigmoid(*z);
+        }
     }
 
     // delta is dL/d(pre-activation of layer l), one column per state.

@@ -1,6 +1,8 @@
 //! FERL's training pairs from the traces (each state ranked above the ones
 //! after it) and the logistic loss pieces.
 
+pub(super) use crate::mlp::{sigmoid, softplus};
+
 /// One comparison: logit `f(states[b]) - f(states[a])`, label `label`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Pair {
@@ -43,21 +45,7 @@ pub(super) fn build_pairs(offsets: &[std::ops::Range<usize>], equal_ends: bool) 
 
 /// `softplus(z) - y z` without overflow.
 pub(super) fn bce_with_logits(z: f64, y: f64) -> f64 {
-    let softplus = if z > 0.0 {
-        z + (-z).exp().ln_1p()
-    } else {
-        z.exp().ln_1p()
-    };
-    softplus - y * z
-}
-
-pub(super) fn sigmoid(z: f64) -> f64 {
-    if z >= 0.0 {
-        1.0 / (1.0 + (-z).exp())
-    } else {
-        let e = z.exp();
-        e / (1.0 + e)
-    }
+    softplus(z) - y * z
 }
 
 #[cfg(test)]

@@ -69,15 +69,18 @@ impl PyFeature {
         }
     }
     /// A network feature from its layers [(W (out, in), b (out,)), ...]; the
-    /// last layer has one output. Hidden layers use LeakyReLU.
+    /// last layer has one output. Hidden layers use LeakyReLU. `softplus`:
+    /// the output unit is softplus, unclamped (FERL's head), instead of
+    /// linear and clamped to [0, 1].
     #[staticmethod]
-    #[pyo3(signature = (name, layers, leaky_slope=0.01, output_range=(0.0, 1.0)))]
+    #[pyo3(signature = (name, layers, leaky_slope=0.01, output_range=(0.0, 1.0), softplus=false))]
     fn learned(
         py: Python<'_>,
         name: &str,
         layers: &Bound<'_, PyList>,
         leaky_slope: f64,
         output_range: (f64, f64),
+        softplus: bool,
     ) -> PyResult<Self> {
         let mut weights = Vec::new();
         for item in layers.iter() {
@@ -89,6 +92,7 @@ impl PyFeature {
         let mut mlp = Mlp::new(weights, leaky_slope).or_raise(py)?;
         mlp.set_normalization(output_range.0, output_range.1)
             .or_raise(py)?;
+        mlp.softplus = softplus;
         Ok(Self {
             inner: features::Feature::learned(name, mlp),
         })
