@@ -327,6 +327,34 @@ def test_templates_leave_out_what_the_robot_already_has(panda):
     assert len(templates(now)) == 1 + 2 * len(now) * len(TEMPLATE_WIDTHS)
 
 
+@pytest.mark.parametrize(
+    "name, covered_labels, open_labels",
+    [
+        ("vase", {"proximity to vase", "proximity to laptop"}, {"height"}),
+        # The stale learned laptop does not cover the laptop where it is now.
+        ("laptop_moved", {"proximity to vase"}, {"proximity to laptop", "height"}),
+        ("missing_feature", {"proximity to vase"}, {"height"}),
+    ],
+)
+def test_a_template_that_is_a_learned_feature_does_not_compete(name, covered_labels, open_labels):
+    """A learned feature has no place to cover templates by: a template whose
+    values along the plan correlate with a learned feature's by the share
+    threshold is that feature (robots learned from traces, bundled scenes)."""
+    from corrigible.diagnosis import hypothesis_sets, learned_templates
+
+    scene = dataclasses.replace(sc.load(name), learner_model="learned")
+    robot = cg.Robot.from_urdf(scene.urdf, scene.ee_link)
+    learner = runner.make_learner(scene, robot)
+    xi = learner.plan(*sc.endpoints(scene, robot), scene.waypoints).xi
+    sets = hypothesis_sets(learner.feature_set, [], scene.positions("test"))
+    known = learned_templates(sets, xi, ShareModel())
+    assert covered_labels <= known and not (open_labels & known)
+    # Analytic features cover by place, not by values: nothing here.
+    frozen = runner.make_learner(sc.load(name), robot)
+    sets = hypothesis_sets(frozen.feature_set, [], scene.positions("test"))
+    assert learned_templates(sets, xi, ShareModel()) == set()
+
+
 def test_only_features_that_read_an_object_may_follow_it(panda):
     """Eq. 14 realigns phi(R, o) as phi(R, o - Delta): a feature that does not
     read the moved object is unchanged by it, so it has no "moved" hypothesis

@@ -16,7 +16,10 @@ Hypotheses, scored with the same measure (:mod:`corrigible.explain`):
   :func:`templates`) explains the push better than its features as they are.
   A template at the place of one of the robot's own features of that kind
   (where it is, or where a candidate would take it) is that feature at
-  another width, not a missing one, and does not compete.
+  another width, not a missing one, and does not compete. A learned feature
+  has no place: a template whose values along the plan correlate with its
+  values (as it is or realigned) by the share threshold is that feature
+  (:func:`learned_templates`).
 
 A hypothesis *explains* the push when its feature is touched by the push
 (its value near the push is at least ``min_relative_activity`` of its largest
@@ -771,14 +774,58 @@ def judge(
     weights, which tell apart near-tied explanations by different features
     (Hypothesis.strength); None treats every feature alike."""
     weights = dict(zip(feature_set.names, np.ones(len(feature_set)) if theta is None else theta))
+    sets = hypothesis_sets(feature_set, candidates, objects_now)
+    known = learned_templates(sets, xi_r, model)
     hyps = []
-    for fs, meta in hypothesis_sets(feature_set, candidates, objects_now):
+    for fs, meta in sets:
         shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
-        found = _hypotheses(meta, shares, model, weights)
+        found = [h for h in _hypotheses(meta, shares, model, weights) if h.feature not in known]
         if PROFILE_WIDTHS and any(h.kind == "missing" for h in found):
             found += _profiled(fs, found, (xi_r, u_h, deformation, index, basis), model)
         hyps += found
     return decide(hyps, model, shares)
+
+
+def is_learned(feature: Feature) -> bool:
+    """A network feature (realigned or not)."""
+    d = feature.to_dict()
+    while d["kind"] == "shifted":
+        d = d["inner"]
+    return d["kind"] == "learned"
+
+
+def learned_templates(sets: list, xi_r, model: ShareModel) -> set:
+    """Labels of the templates that are one of the robot's learned features (as
+    it is or realigned) measured more finely: at some width, the template's
+    values along xi_r have a centred cosine (a correlation) of at least the
+    share threshold with that feature's. :func:`covered` leaves out a template
+    at the place of a proximity the robot has; a learned feature has no
+    place, only its values, and it would otherwise always lose to the exact
+    template of the object it was learned for (its gradient is an estimate
+    from a few traces), so that every push about it would be "missing"."""
+    learned, missing = [], {}
+    for fs, meta in sets:
+        values = None
+        for j, (name, kind, _c) in enumerate(meta):
+            f = fs.features[j]
+            if kind == "missing" or is_learned(f):
+                if values is None:
+                    values = np.asarray(fs.waypoint_values(np.asarray(xi_r, float)))
+                v = values[:, j] - values[:, j].mean()
+                n = np.linalg.norm(v)
+                if n > 0.0:
+                    if kind == "missing":
+                        missing.setdefault(name, []).append(v / n)
+                    else:
+                        learned.append(v / n)
+    if not learned:
+        return set()
+    a = np.array(learned)
+    return {
+        label
+        for label, profiles in missing.items()
+        if np.max(a @ np.array(profiles).T) >= model.threshold
+    }
 
 
 def decide(hyps: list, model: ShareModel, shares) -> Verdict:

@@ -469,6 +469,20 @@ fn normal_step(gram: &Gram, ja: &DMatrix<f64>, ga: &DVector<f64>, radius: f64) -
 /// (H + nu I) x = -c is at least -lambda_min(H); in the hard case a multiple
 /// of the lowest eigenvector takes x to the boundary.
 fn tangent_minimiser(h: &DMatrix<f64>, c: &DVector<f64>, r: f64) -> DVector<f64> {
+    // The common case near the answer: H positive definite and its Newton
+    // step inside the radius, which is then the minimiser (nu = 0). A
+    // Cholesky factor settles it at a fraction of an eigendecomposition.
+    if let Some(ch) = h.clone().cholesky() {
+        let x = -ch.solve(c);
+        let diag = ch.l_dirty().diagonal();
+        let (lo, hi) = (diag.min(), diag.max());
+        // Not for a nearly singular factor (a pivot below 1e-5 of the
+        // largest): there the eigen path's floor decides whether the model is
+        // flat or curved the wrong way.
+        if lo * lo > 1e-10 * hi * hi && x.norm() <= r && x.iter().all(|v| v.is_finite()) {
+            return x;
+        }
+    }
     let eig = h.clone().symmetric_eigen();
     let k = c.len();
     let a: Vec<f64> = (0..k).map(|i| eig.eigenvectors.column(i).dot(c)).collect();
