@@ -91,6 +91,29 @@ def test_near_a_joint_limit_the_estimate_holds_and_at_it_the_push_is_flagged():
         assert "panda_joint4" in ex.sensing["reasons"][0]
 
 
+def test_a_limit_the_force_estimate_cannot_feel_leaves_a_force_push_usable():
+    """The iiwa's last joint turns about the end effector's own axis: its J_v
+    column is 0, so its limit's reaction (on that joint alone) cannot bend the
+    least-squares force behind the sensed torques. The limit is reported, the
+    push stays usable, and the force is the human's."""
+    with sim.Scene("kuka_iiwa/model.urdf", "lbr_iiwa_link_7") as scene:
+        r = scene.robot
+        lo, hi = r.joint_limits().T
+        q = np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.8, hi[6]])
+        assert np.linalg.norm(r.jacobian(q)[:3, 6]) < 1e-12
+        force = np.array([10.0, 0.0, -10.0])
+        ex = scene.execute(np.array([q, q]), 0.1, push=sim.Push(0, force, 0.3))
+        assert ex.sensing["joints_at_limit"] == [r.joint_names[6]]
+        assert ex.sensing["usable"] and ex.sensing["reasons"] == [], ex.sensing
+        assert rel_err(ex.force, force) < REL_TOL
+        # A limit the estimate does feel (the elbow) still makes it unusable.
+        at = q.copy()
+        at[3] = hi[3]
+        ex = scene.execute(np.array([at, at]), 0.1, push=sim.Push(0, force, 0.3))
+        assert not ex.sensing["usable"]
+        assert r.joint_names[3] in ex.sensing["joints_at_limit"]
+
+
 def test_the_loop_does_not_learn_from_a_flagged_push():
     import corrigible
     from corrigible import Deformation

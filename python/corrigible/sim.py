@@ -398,29 +398,40 @@ def _vector(x, n: int, what: str) -> np.ndarray:
     return a
 
 
-def _sensing(scene, raw_mean, world, touched: dict, limited: set) -> dict:
+def _sensing(scene, raw_mean, world, touched: dict, limited: set, qs=None) -> dict:
     """What separating the human from the world did during a push: the contacts
     whose torque was removed from u_h, the joints at a limit, and whether the
     push can be learned from. Not with a joint at a limit (its reaction is in
     the estimate and cannot be removed), and not after a contact: the removal
     uses PyBullet's reported contact forces, which came out 1-9 % off J^T F at
     1 mm of penetration and 30-80 % at 5 mm (tests/test_sensing.py), so the
-    estimate is better than the raw one but not the human's push."""
+    estimate is better than the raw one but not the human's push.
+
+    ``qs``: for a push read as an end-effector force (:func:`estimate_force`),
+    the configurations it was sensed at. A limit's reaction acts on its own
+    joint only, so a joint whose J_v column is zero at all of them (the iiwa's
+    last joint turns about the end effector's own axis) cannot bend the force
+    estimate: it is reported, and the push stays usable."""
     names = scene.robot.joint_names
+    felt = set(limited)
+    if qs is not None and len(qs):
+        cols = np.array([np.linalg.norm(scene.robot.jacobian(q)[:3], axis=0) for q in qs])
+        blind = cols.max(axis=0) <= 1e-9 * max(cols.max(), 1e-300)
+        felt = {j for j in limited if not blind[j]}
     reasons = []
     for (obstacle, link), f in sorted(touched.items()):
         reasons.append(
             f"{link} touched {obstacle} during the push (normal force up to {f:.1f} N): "
             "its torque was removed from u_h only approximately"
         )
-    if limited:
+    if felt:
         reasons.append(
             "joint at its limit during the push ("
-            + ", ".join(names[j] for j in sorted(limited))
+            + ", ".join(names[j] for j in sorted(felt))
             + "): its reaction is in the torque estimate"
         )
     return {
-        "usable": not limited and not touched,
+        "usable": not felt and not touched,
         "reasons": reasons,
         "u_h_raw_norm": float(np.linalg.norm(raw_mean)),
         "contact_torque_norm": float(np.linalg.norm(world.mean(axis=0))),
@@ -1120,9 +1131,9 @@ class Scene:
             ex.u_h = raw.mean(axis=0)
             ex.u_h_peak = raw[int(np.argmax(np.linalg.norm(raw, axis=1)))]
             raw_mean = ex.tau_raw[ex.push_mask].mean(axis=0)
-            ex.sensing = _sensing(self, raw_mean, world, touched, limited)
+            qs = np.array(log_qs)[ex.push_mask] if push.link is None else None
+            ex.sensing = _sensing(self, raw_mean, world, touched, limited, qs)
             if push.link is None:
-                qs = np.array(log_qs)[ex.push_mask]
                 ex.u_h_model = np.mean(
                     [jacobian_transpose_force(self.robot, q, force) for q in qs], axis=0
                 )
@@ -1377,7 +1388,7 @@ class Scene:
                     break
                 index = min(offset + det.index, len(full) - 1)
                 # How the push was told from the world, for on_push to read.
-                self.last_push_sensing = det.sensing(self)
+                self.last_push_sensing = det.sensing(self, force=push == "force")
                 u_h = det.u_h
                 if push == "force":
                     force = estimate_force(self.robot, det.configurations, det.samples)
@@ -1459,11 +1470,13 @@ class _PushDetector:
             self.touched[(obstacle, link)] = max(self.touched.get((obstacle, link), 0.0), normal)
         self.limited.update(info.joints_at_limit)
 
-    def sensing(self, scene) -> dict:
-        """Execution.sensing for the push this detector saw."""
+    def sensing(self, scene, force: bool = False) -> dict:
+        """Execution.sensing for the push this detector saw; ``force``: it is
+        read as an end-effector force (at :attr:`configurations`)."""
         raw = np.mean(self.samples, axis=0) if self.samples else np.zeros(scene.dof)
         zero = np.zeros((1, scene.dof))
-        return _sensing(scene, raw, zero, self.touched, self.limited)
+        qs = self.configurations if force else None
+        return _sensing(scene, raw, zero, self.touched, self.limited, qs)
 
 
 def _demo() -> None:  # pragma: no cover - needs a display
