@@ -373,3 +373,20 @@ def test_targets_are_measured_and_judged(tmp_path):
     assert rows["median regret against the baselines"].endswith("| met |")
     assert "750 s per 1,000 scenes" in rows["sweep time"]
     assert "**missed**" in rows["sweep time"]
+
+
+def test_scenes_without_a_usable_push_are_named_and_left_out_of_the_shares(tmp_path):
+    results = make_results()
+    before = aggregate(results)["overall"]["repair"]
+    assert aggregate(results)["no_usable_push"] == {"repair": [], "beta_adaptive": []}
+    # Sensing rejected every push of one scene: the method recorded no correction.
+    r = next(r for r in results if r["methods"]["repair"]["right"] is True)
+    r["methods"]["repair"].update(verdict=None, right=None, n_corrections=0)
+    agg = aggregate(results)
+    assert agg["no_usable_push"]["repair"] == [r["scene"]["id"]]
+    after = agg["overall"]["repair"]
+    assert after["right_known"] == before["right_known"] - 1
+    assert after["right"] == before["right"] - 1
+    write_report(results, tmp_path, meta=META)
+    text = (tmp_path / "report.md").read_text()
+    assert "no usable push** for repair in 1 scene(s)" in text and r["scene"]["id"] in text

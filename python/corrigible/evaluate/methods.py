@@ -228,12 +228,9 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     if scene is not None:
 
         def execute(xi, push):
-            # u_H only: the sensing flags are not applied here (unlike `run`).
-            # Applied, they drop 13 sensed test scenes whose every push has iiwa
-            # joint 7 at its limit, a flag that cannot matter to the force
-            # estimate (that joint's J_v column is 0); see the issue notes.
-            out = runner.sensed_push(scene, xi, push)
-            return out[0] if isinstance(out, tuple) else out
+            # As `run`: u_H and how it was told from the world, so that a push
+            # the arm's contacts or a felt joint limit bent is not learned from.
+            return runner.sensed_push(scene, xi, push)
 
         kw["execute"] = execute
     n0 = len(learner.feature_set)

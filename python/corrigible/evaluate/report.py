@@ -117,6 +117,17 @@ def aggregate(results: list[dict]) -> dict:
         "confusion": {m: _confusion([(s, e) for s, mm, e in ok if mm == m]) for m in diagnosing},
         "targets": _targets(ok, methods),
         "growth": {m: _growth([e for _, mm, e in ok if mm == m]) for m in methods},
+        # Scenes where a diagnosing method got no push it could learn from
+        # (simulated sensing rejected every one: the arm touched the world or
+        # a joint it feels sat at a limit); their verdict is unknown, not wrong.
+        "no_usable_push": {
+            m: sorted(
+                _str(s.get("id"))
+                for s, mm, e in ok
+                if mm == m and e.get("n_corrections") == 0 and e.get("right") is None
+            )
+            for m in diagnosing
+        },
         "errors": {
             "count": len(errors),
             "by_method": _count(m for _, m, _ in errors),
@@ -453,6 +464,12 @@ def _run_section(agg: dict, meta: dict) -> list[str]:
     ]
     if isinstance(n_meta, int) and n_meta != agg["n_results"]:
         lines.append(f"- **note:** {n_meta - agg['n_results']} scene(s) of the run have no result")
+    for m, ids in (agg.get("no_usable_push") or {}).items():
+        if ids:
+            lines.append(
+                f"- **no usable push** for {m} in {len(ids)} scene(s) (sensing rejected every "
+                f"push: a contact or a felt joint limit; left out of its shares): {', '.join(ids)}"
+            )
     splits = agg["counts"]["split"]
     other = sum(v for k, v in splits.items() if k != str(meta.get("split")))
     if other:
