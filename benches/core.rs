@@ -11,7 +11,7 @@ use corrigible::deformation::Deformation;
 use corrigible::diagnosis::{diagnose, DiagnosisOptions};
 use corrigible::features::{Feature, FeatureSet};
 use corrigible::kinematics::{IkOptions, Robot};
-use corrigible::planner::{plan, plan_with_collisions, Plan, PlannerOptions};
+use corrigible::planner::{plan, plan_with_collisions, Plan, PlannerOptions, SEGMENT_SUBSTEPS};
 use corrigible::trajectory::Trajectory;
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{DMatrix, Matrix6xX, Vector3};
@@ -361,7 +361,7 @@ fn bench_plan_collision(c: &mut Criterion) {
     for (label, th) in [("bench_plan's", theta), ("attracted", attracted)] {
         let free = plan(&fs, &th, &qa, &qb, t, None, &opts).expect("valid problem");
         let before = cs
-            .clearance(fs.robot(), &free.xi, 2)
+            .clearance(fs.robot(), &free.xi, SEGMENT_SUBSTEPS)
             .expect("valid")
             .expect("obstacles");
         eprintln!(

@@ -10,7 +10,8 @@ than 0.3 m): 965 separated pairs, PyBullet's distance minus the model's median
 1.2 cm, 90th percentile 3.7 cm, largest 6.5 cm (link6 to the table), smallest
 -0.44 mm (link6 to the ball: PyBullet below the model, see PB_TOL); in all 33
 penetrating pairs the model saw the contact too. Bundled scenarios, every plan
-and replan at waypoints and segment midpoints: smallest link-table distance
+and replan at waypoints and segment midpoints (as the constraints were then):
+smallest link-table distance
 -0.041 m without the constraints (missing_feature's replan, the right finger
 4 cm into the table), 0.023 m with them (margin 0.02 m).
 """
@@ -38,15 +39,21 @@ SEED = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 PB_TOL = 1e-3
 
 
-def _points(xi):
-    """Waypoints and segment midpoints: where the planner's constraints hold."""
+def _points(xi, substeps: int = corrigible._core.SEGMENT_SUBSTEPS):
+    """Waypoints and k / substeps of every segment; by default where the
+    planner's constraints hold."""
     xi = np.asarray(xi, float)
-    return [xi[t] for t in range(len(xi))] + [(xi[t] + xi[t + 1]) / 2 for t in range(len(xi) - 1)]
+    inner = [
+        xi[t] + (k / substeps) * (xi[t + 1] - xi[t])
+        for t in range(len(xi) - 1)
+        for k in range(1, substeps)
+    ]
+    return [xi[t] for t in range(len(xi))] + inner
 
 
-def _truth_min(scene, xi) -> tuple[float, str, str]:
+def _truth_min(scene, xi, substeps: int = corrigible._core.SEGMENT_SUBSTEPS):
     best = (np.inf, "", "")
-    for q in _points(xi):
+    for q in _points(xi, substeps):
         for name, (d, link) in scene.closest(q, 2.0).items():
             if d < best[0]:
                 best = (d, link, name)
@@ -198,6 +205,38 @@ def test_random_reachable_tasks_keep_the_margin():
             assert np.all(inner >= lo + cs.joint_margin - 1e-9)
             assert np.all(inner <= hi - cs.joint_margin + 1e-9)
     assert solved >= 6, (solved, infeasible)
+
+
+@pytest.mark.parametrize("scene_id", ["aligned-dev-00002", "multi_object-dev-00224"])
+def test_generated_plans_do_not_pass_through_objects_between_waypoints(scene_id):
+    """With constraints at the waypoints and segment midpoints only, these first
+    plans sat on the margin there and swung through an object in between. The
+    sphere model put aligned-dev-00002's arm 2.1 cm into obj0 between a
+    waypoint and the next midpoint. PyBullet put multi_object-dev-00224's hand
+    1.7 cm into obj0 a fifth of a segment past waypoint 4; the simulated arm hit
+    it as it followed the plan (contact torques up to 489 Nm), and pressed on it
+    with about 1,200 N during every push. Checked densely (40 points per
+    segment) against PyBullet's own distances, and by running the plan in the
+    simulator: no contact."""
+    from corrigible import runner
+    from corrigible.evaluate import methods as M
+    from corrigible.evaluate.scenes import generate
+    from corrigible.scenario import endpoints
+
+    family, split, seed = scene_id.rsplit("-", 2)
+    spec = generate(family, int(seed), split)
+    sc = spec.scenario()
+    robot = corrigible.Robot.from_urdf(sc.urdf, sc.ee_link)
+    plan = M.base_learner(spec).plan(*endpoints(sc, robot), sc.waypoints)
+    assert plan.status == "converged" and plan.min_distance >= sc.margin - 1e-4
+    scene = runner.make_scene(sc)
+    try:
+        d, link, obstacle = _truth_min(scene, plan.xi, 40)
+        assert d > 0.0, f"{link} {d:.4f} m into {obstacle}"
+        run = scene.execute(plan.xi)
+        assert np.abs(run.tau_contact).max() == 0.0
+    finally:
+        scene.close()
 
 
 def test_bad_obstacles_are_clear_errors():

@@ -35,6 +35,7 @@ __all__ = [
     "Plan",
     "plan",
     "CollisionScene",
+    "SEGMENT_SUBSTEPS",
     "trajectory_cost",
     "HumanCorrection",
     "human_correction",
@@ -53,6 +54,11 @@ __all__ = [
 #: The core's documented bounds (rust/limits.rs): sizes by name, and
 #: "magnitude" for weights, cost scales and pushes.
 LIMITS: dict[str, int | float]
+
+#: The planner keeps its collision margin at the waypoints and at k /
+#: SEGMENT_SUBSTEPS of every segment between them (CollisionScene.clearance's
+#: default substeps).
+SEGMENT_SUBSTEPS: int
 
 @final
 class Robot:
@@ -378,7 +384,7 @@ class CollisionScene:
         """(chain link, a, b, radius) of each modelled link's bounding capsule."""
     def link_distances(self, robot: Robot, q: _ArrayLike) -> _F64:
         """(links, obstacles) smallest signed distances (m) at configuration q."""
-    def clearance(self, robot: Robot, xi: _ArrayLike, substeps: int = 2) -> dict[str, Any] | None:
+    def clearance(self, robot: Robot, xi: _ArrayLike, substeps: int = 8) -> dict[str, Any] | None:
         """{distance, at, link, obstacle, margin, clear}: xi's closest approach."""
 
 def plan(

@@ -1,5 +1,6 @@
 //! The planner's collision constraints: link-obstacle distances at the
-//! waypoints and segment midpoints, linearised at x_k into QP rows, and the
+//! waypoints and at [`SEGMENT_SUBSTEPS`] - 1 evenly spaced points of every
+//! joint-space segment between them, linearised at x_k into QP rows, and the
 //! exact l1 violation of the merit.
 
 use crate::collision::CollisionScene;
@@ -12,6 +13,13 @@ use crate::trajectory::Trajectory;
 /// gave 380 rows in the first QP of the benchmark's attracted replan, 0.03 m
 /// gives 38, ending at the same clearance (20.0 mm).
 pub(super) const ACTIVE_DISTANCE: f64 = 0.03;
+/// Each segment between waypoints is checked at s = k / SEGMENT_SUBSTEPS,
+/// k = 1 .. SEGMENT_SUBSTEPS - 1. With its midpoint alone (2), plans sat on
+/// the margin at a waypoint and at the midpoint and swung through the object
+/// between them: on 60 generated dev scenes, 5 first plans were inside an
+/// object at a tenth of a segment (by 2 cm at worst, the simulated arm
+/// pressing on it with 1,200 N) and 27 below the margin.
+pub const SEGMENT_SUBSTEPS: usize = 8;
 /// The largest collision violation (m) a plan may keep and still meet its
 /// constraints.
 pub const COLLISION_TOLERANCE: f64 = 1e-4;
@@ -25,7 +33,7 @@ pub(super) struct Row {
     pub(super) value: f64,
     pub(super) grad: Vec<f64>,
     /// (interior waypoint index, weight): the configuration is
-    /// sum weight * q, the midpoint of a segment or a waypoint.
+    /// sum weight * q, a point of a segment or a waypoint.
     pub(super) parts: Vec<(usize, f64)>,
 }
 
@@ -52,10 +60,11 @@ pub(super) struct Collide<'a> {
     pub(super) frames: Frames,
     pub(super) q: Vec<f64>,
     pub(super) d: Vec<f64>,
-    /// Where distances are taken: (a, b) is the midpoint of waypoints a and
-    /// b (a == b: the waypoint itself). Every waypoint and every segment; the
-    /// fixed endpoints only count towards the plan's clearance.
-    pub(super) points: Vec<(usize, usize)>,
+    /// Where distances are taken: (a, b, s) is (1 - s) q_a + s q_b (a == b:
+    /// the waypoint itself). Every waypoint and the inner points of every
+    /// segment ([`SEGMENT_SUBSTEPS`]); the fixed endpoints only count towards
+    /// the plan's clearance.
+    pub(super) points: Vec<(usize, usize, f64)>,
     pub(super) rows: Vec<Row>,
     /// Per (capsule, obstacle): the closest sphere's pair index and distance.
     pub(super) closest: Vec<(usize, f64)>,
@@ -65,8 +74,10 @@ pub(super) struct Collide<'a> {
 impl<'a> Collide<'a> {
     pub(super) fn new(scene: &'a CollisionScene, robot: &'a Robot, n_waypoints: usize) -> Self {
         let points = (0..n_waypoints)
-            .map(|t| (t, t))
-            .chain((0..n_waypoints - 1).map(|t| (t, t + 1)))
+            .map(|t| (t, t, 0.0))
+            .chain((0..n_waypoints - 1).flat_map(|t| {
+                (1..SEGMENT_SUBSTEPS).map(move |k| (t, t + 1, k as f64 / SEGMENT_SUBSTEPS as f64))
+            }))
             .collect();
         Self {
             scene,
@@ -97,10 +108,10 @@ impl<'a> Collide<'a> {
         }
     }
 
-    pub(super) fn forward(&mut self, xi: &Trajectory, (a, b): (usize, usize)) {
+    pub(super) fn forward(&mut self, xi: &Trajectory, (a, b, s): (usize, usize, f64)) {
         let (qa, qb) = (xi.waypoint(a), xi.waypoint(b));
         for (v, (x, y)) in self.q.iter_mut().zip(qa.iter().zip(qb)) {
-            *v = if a == b { *x } else { 0.5 * (x + y) };
+            *v = if a == b { *x } else { (1.0 - s) * x + s * y };
         }
         self.robot.forward(&self.q, &mut self.frames);
     }
@@ -112,9 +123,9 @@ impl<'a> Collide<'a> {
         let last = xi.n_waypoints() - 1;
         let (mut sum, mut least, mut free) = (0.0, f64::INFINITY, f64::INFINITY);
         for k in 0..self.points.len() {
-            let (a, b) = self.points[k];
+            let (a, b, s) = self.points[k];
             let fixed = a == b && (a == 0 || a == last);
-            self.forward(xi, (a, b));
+            self.forward(xi, (a, b, s));
             self.scene
                 .distances_into(self.robot, &self.frames, &mut self.d, None);
             self.reduce();
@@ -136,11 +147,11 @@ impl<'a> Collide<'a> {
         let reach = self.scene.margin() + ACTIVE_DISTANCE;
         self.rows.clear();
         for k in 0..self.points.len() {
-            let (a, b) = self.points[k];
+            let (a, b, s) = self.points[k];
             let parts: Vec<(usize, f64)> = if a == b {
                 vec![(a, 1.0)]
             } else {
-                vec![(a, 0.5), (b, 0.5)]
+                vec![(a, 1.0 - s), (b, s)]
             }
             .into_iter()
             .filter(|&(w, _)| 0 < w && w < n - 1)
@@ -149,7 +160,7 @@ impl<'a> Collide<'a> {
             if parts.is_empty() {
                 continue;
             }
-            self.forward(xi, (a, b));
+            self.forward(xi, (a, b, s));
             self.scene
                 .distances_into(self.robot, &self.frames, &mut self.d, None);
             self.reduce();
@@ -212,15 +223,15 @@ mod tests {
         let p = robot.ee_pose(free.xi.waypoint(10)).unwrap().translation.vector;
         let obstacles = vec![sphere_at("ball", [p.x, p.y, p.z - 0.04], 0.05)];
         let cs = CollisionScene::from_urdf(robot, &panda_urdf(), obstacles, 0.02, 0.05).unwrap();
-        let before = cs.clearance(robot, &free.xi, 2).unwrap().unwrap();
+        let before = cs.clearance(robot, &free.xi, SEGMENT_SUBSTEPS).unwrap().unwrap();
         assert!(
             before.distance < 0.0,
             "the unconstrained plan should hit the ball: {before:?}"
         );
         let p = plan_with_collisions(&fs, &theta, &PANDA_HOME, &goal(), T, None, &opts, Some(&cs)).unwrap();
         assert_eq!(p.status, PlanStatus::Converged, "{p:?}");
-        // Waypoints and segment midpoints: what the constraints cover.
-        let after = cs.clearance(robot, &p.xi, 2).unwrap().unwrap();
+        // Waypoints and the segments' inner points: what the constraints cover.
+        let after = cs.clearance(robot, &p.xi, SEGMENT_SUBSTEPS).unwrap().unwrap();
         assert!(after.distance >= 0.02 - COLLISION_TOLERANCE, "{after:?}");
         assert!((p.min_distance.unwrap() - after.distance).abs() < 1e-12);
         // Some pair sits on the margin: the constraint is what bends the plan.

@@ -50,7 +50,9 @@
 //!
 //! With a `CollisionScene` (`plan_with_collisions`), as in TrajOpt, every link
 //! sphere keeps `margin` from every obstacle at each interior waypoint and at
-//! the midpoint of each segment, and the joint limits are pulled in by
+//! `SEGMENT_SUBSTEPS - 1` evenly spaced points of each segment (the quarter
+//! points; the midpoint alone let plans swing through objects between it and
+//! a waypoint), and the joint limits are pulled in by
 //! `joint_margin`. The distance of a link to an obstacle is that of its
 //! closest sphere (as TrajOpt takes one distance per link and object). Each
 //! QP carries these distances linearised at x_k where they are below
@@ -78,7 +80,7 @@ mod sqp;
 mod tridiagonal;
 
 use collisions::Collide;
-pub use collisions::COLLISION_TOLERANCE;
+pub use collisions::{COLLISION_TOLERANCE, SEGMENT_SUBSTEPS};
 use problem::Problem;
 
 use crate::collision::CollisionScene;
@@ -165,7 +167,8 @@ pub struct Plan {
     pub smoothness_cost: f64,
     /// With a collision scene: the smallest model distance between a link
     /// sphere and an obstacle over the waypoints (start and goal included)
-    /// and the segment midpoints (None without one, or without obstacles).
+    /// and the segments' inner points at k / [`SEGMENT_SUBSTEPS`] (None
+    /// without one, or without obstacles).
     pub min_distance: Option<f64>,
 }
 

@@ -115,8 +115,9 @@ impl PyCollisionScene {
     /// The closest approach of xi (T, dof) to any obstacle, at the waypoints and
     /// `substeps - 1` points of each joint-space segment between them: a dict
     /// {distance, at (fractional waypoint), link, obstacle, margin, clear}, or
-    /// None without obstacles.
-    #[pyo3(signature = (robot, xi, substeps=2))]
+    /// None without obstacles. The default is where the planner keeps its
+    /// margin (planner::SEGMENT_SUBSTEPS, the quarter points).
+    #[pyo3(signature = (robot, xi, substeps=crate::planner::SEGMENT_SUBSTEPS))]
     fn clearance<'py>(
         &self,
         py: Python<'py>,
@@ -171,5 +172,8 @@ fn prefix(e: crate::error::Error, name: &str) -> crate::error::Error {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyCollisionScene>()?;
+    // The planner keeps its margin at the waypoints and at k / SEGMENT_SUBSTEPS
+    // of every segment: what `clearance` checks by default.
+    m.add("SEGMENT_SUBSTEPS", crate::planner::SEGMENT_SUBSTEPS)?;
     Ok(())
 }
