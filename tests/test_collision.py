@@ -239,6 +239,16 @@ def test_generated_plans_do_not_pass_through_objects_between_waypoints(scene_id)
         scene.close()
 
 
+def test_clearance_checks_where_the_planner_keeps_its_margin_by_default():
+    sc = S.load("vase")
+    robot = corrigible.Robot.from_urdf(sc.urdf, sc.ee_link)
+    cs = C.scene_for(sc, robot)
+    xi = np.linspace(robot.ik([0.4, -0.3, 0.2], SEED), robot.ik([0.6, 0.3, 0.2], SEED), 10)
+    n = corrigible._core.SEGMENT_SUBSTEPS
+    assert cs.clearance(robot, xi) == cs.clearance(robot, xi, n)
+    assert f"substeps={n}" in corrigible.CollisionScene.clearance.__text_signature__
+
+
 def test_bad_obstacles_are_clear_errors():
     robot = corrigible.Robot.from_urdf("franka_panda/panda.urdf", "panda_grasptarget")
     urdf = "franka_panda/panda.urdf"

@@ -117,7 +117,10 @@ impl PyCollisionScene {
     /// {distance, at (fractional waypoint), link, obstacle, margin, clear}, or
     /// None without obstacles. The default is where the planner keeps its
     /// margin (planner::SEGMENT_SUBSTEPS, the quarter points).
-    #[pyo3(signature = (robot, xi, substeps=crate::planner::SEGMENT_SUBSTEPS))]
+    // The text signature spells the constant's value out (stubtest checks it
+    // against _core.pyi).
+    #[pyo3(signature = (robot, xi, substeps=crate::planner::SEGMENT_SUBSTEPS),
+           text_signature = "(self, robot, xi, substeps=8)")]
     fn clearance<'py>(
         &self,
         py: Python<'py>,
