@@ -164,6 +164,25 @@ def test_share_model_files_round_trip_and_foreign_files_are_refused(tmp_path):
         load_model(tmp_path / "missing.json")
 
 
+@pytest.mark.parametrize("family, seed, split", [("missing", 201, "test"), ("new_object", 19, "dev")])
+def test_a_scene_whose_first_plan_cannot_keep_clear_of_the_objects_is_drawn_again(
+    family, seed, split
+):
+    """These seeds' first draws put the arm inside an object (missing-test-00201
+    started 3 cm into obj0, and every push was sensed through the contact):
+    such a draw is rejected with its reason and the next sub-seed is used."""
+    from corrigible import Robot
+    from corrigible.evaluate import methods as M
+    from corrigible.evaluate.scenes import generate
+    from corrigible.scenario import endpoints
+
+    spec = generate(family, seed, split)
+    assert spec.rejections.get("the first plan cannot keep clear of the objects", 0) >= 1
+    sc = spec.scenario()
+    plan = M.base_learner(spec).plan(*endpoints(sc, Robot.from_urdf(sc.urdf, sc.ee_link)), 20)
+    assert plan.status != "infeasible" and plan.min_distance >= 0.0
+
+
 def test_every_method_plans_around_the_obstacles_the_scene_was_checked_with():
     """The generator checks a scene's label on plans that keep clear of the
     table and objects; a method's learner that dropped them would plan another

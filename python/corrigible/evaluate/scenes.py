@@ -10,7 +10,8 @@ rejection is counted with its reason:
 * objects stand on the table (their centre at half their height) and inside
   the arm's reach, apart from each other;
 * start and goal are reachable with the gripper down, above the table;
-* the robot's first plan stays above the table;
+* the robot's first plan keeps its collision margin from the table and the
+  objects (it is not `infeasible`) and stays above the table;
 * the human's first push is about the feature the label says (for Assumption
   1 humans by construction; otherwise that feature's weighted change must be
   the largest of the push) and really lowers the human's cost.
@@ -341,6 +342,11 @@ def _check(spec_doc: dict, label: dict, noisy: bool, rng) -> dict:
         plan = learner.plan(start, goal, sc.waypoints)
     except Error:
         raise Rejected("the first plan failed") from None
+    if plan.status == "infeasible" or (plan.min_distance is not None and plan.min_distance < 0):
+        # Its collision constraints cannot be met (an endpoint inside an
+        # object, or no way past one): the simulated arm would be in contact
+        # and its torques not the human's alone.
+        raise Rejected("the first plan cannot keep clear of the objects")
     z = np.array([robot.fk(q)[2] for q in plan.xi])
     if z.min() < 0.05:
         raise Rejected("the first plan goes within 5 cm of the table")
