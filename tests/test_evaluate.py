@@ -164,7 +164,9 @@ def test_share_model_files_round_trip_and_foreign_files_are_refused(tmp_path):
         load_model(tmp_path / "missing.json")
 
 
-@pytest.mark.parametrize("family, seed, split", [("missing", 201, "test"), ("new_object", 19, "dev")])
+@pytest.mark.parametrize(
+    "family, seed, split", [("missing", 201, "test"), ("new_object", 19, "dev")]
+)
 def test_a_scene_whose_first_plan_cannot_keep_clear_of_the_objects_is_drawn_again(
     family, seed, split
 ):
