@@ -143,8 +143,8 @@ def _demo(args: argparse.Namespace) -> int:
     _writable_folder(args.out)
     # The robot's features are the scenario's (frozen analytic copies in the
     # bundled ones), as `run` has them; --model learned trains them from traces
-    # in the training layout first (FERL), which the vase case does not survive
-    # (README, known limits).
+    # in the training layout first (FERL), which the moved-laptop case does not
+    # survive (README, known limits).
     scenarios = [load(name) for name in DEMO_SCENARIOS]
     if args.model is not None:
         scenarios = [dataclasses.replace(s, learner_model=args.model) for s in scenarios]

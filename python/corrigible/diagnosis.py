@@ -786,14 +786,6 @@ def judge(
     return decide(hyps, model, shares)
 
 
-def is_learned(feature: Feature) -> bool:
-    """A network feature (realigned or not)."""
-    d = feature.to_dict()
-    while d["kind"] == "shifted":
-        d = d["inner"]
-    return d["kind"] == "learned"
-
-
 def learned_templates(sets: list, xi_r, model: ShareModel) -> set:
     """Labels of the templates that are one of the robot's learned features (as
     it is or realigned) measured more finely: at some width, the template's
@@ -803,6 +795,14 @@ def learned_templates(sets: list, xi_r, model: ShareModel) -> set:
     place, only its values, and it would otherwise always lose to the exact
     template of the object it was learned for (its gradient is an estimate
     from a few traces), so that every push about it would be "missing"."""
+
+    def is_learned(f: Feature) -> bool:
+        # objects_read unwraps realignments; a network reads no object by name.
+        return f.kind in ("learned", "shifted") and objects_read(f) is None
+
+    # Nothing to compare with (analytic features only): no values to compute.
+    if not any(is_learned(f) for fs, _ in sets[:1] for f in fs.features):
+        return set()
     learned, missing = [], {}
     for fs, meta in sets:
         values = None
