@@ -330,6 +330,141 @@ impl CorrectionProblem<'_> {
 }
 
 impl CorrectionProblem<'_> {
+    /// Newton's method on the KKT conditions of min ||u||^2 s.t. g(u) = 0
+    /// (2u + J^T lambda = 0, g = 0), from a given start: near a regular
+    /// solution it converges quadratically, meeting the constraints and
+    /// optimality together, where the feasible path first restores g = 0
+    /// and then steps along it (the criterion diagnosis: 3 + 4 and 3 + 7
+    /// iterations). Its answer is kept only when it is what the feasible path
+    /// would accept: the constraints met to the tolerance, u in J's row space
+    /// to [`KKT_TOLERANCE`], a strict local minimum (the Lagrangian Hessian
+    /// positive definite on J's null space) and no longer than the start.
+    /// Anything else (a residual that does not shrink fast, a flat
+    /// constraint, a longer or saddle answer) returns None with the
+    /// iterations it spent, and the caller runs the feasible path. Analytic
+    /// features only (it needs their Hessians).
+    pub(super) fn newton_kkt(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        u0: &DVector<f64>,
+        phi0: &[f64],
+        jac0: &DMatrix<f64>,
+    ) -> (Option<Correction>, usize) {
+        let (m, n) = (self.n_constraints(), self.dof());
+        if !self.fs.has_hessian(&self.subset) || m == 0 || m >= n {
+            return (None, 0);
+        }
+        let mut jac = jac0.clone();
+        let mut phi = vec![0.0; m];
+        let mut g = DVector::from_iterator(m, phi0.iter().zip(target).map(|(p, t)| p - t));
+        let mut hess = DMatrix::zeros(n, n);
+        // The first step ignores the constraints' curvature: the least-norm
+        // point of their linearisation at the start, J^T (J J^T)^-1 (J u0 - g).
+        // The start's multipliers would weigh that curvature by the push's
+        // length, not the answer's (a push nine times longer than u* sent
+        // the full Newton step off).
+        let Some(gram) = (&jac * jac.transpose()).cholesky() else {
+            return (None, 0);
+        };
+        let mut u = jac.transpose() * gram.solve(&(&jac * u0 - &g));
+        if !self.evaluate_trial(&u, target, None, &mut phi, &mut jac, &mut g) {
+            return (None, 1);
+        }
+        // Least-squares multipliers there (J^T lambda ~ -2u), and the
+        // Lagrangian Hessian with them (from the poses just computed).
+        let Some(mut lambda) = (&jac * jac.transpose())
+            .cholesky()
+            .map(|c| c.solve(&(&jac * &u * -2.0)))
+        else {
+            return (None, 1);
+        };
+        let mut scratch_jac = jac.clone();
+        let mut scratch_g = g.clone();
+        self.exact_hessian(
+            &u,
+            target,
+            lambda.as_slice(),
+            &mut hess,
+            &mut phi,
+            &mut scratch_jac,
+            &mut scratch_g,
+        );
+        let kkt_residual = |u: &DVector<f64>, jac: &DMatrix<f64>, lambda: &DVector<f64>, g: &DVector<f64>| {
+            (u * 2.0 + jac.transpose() * lambda).norm() + g.norm()
+        };
+        let mut last = kkt_residual(&u, &jac, &lambda, &g);
+        let mut kkt = DMatrix::zeros(n + m, n + m);
+        let mut rhs = DVector::zeros(n + m);
+        let max_steps = NEWTON_STEPS.min(opts.max_iterations);
+        for step in 2..=max_steps {
+            if interrupt::requested() {
+                return (None, step - 1);
+            }
+            kkt.view_mut((0, 0), (n, n)).copy_from(&hess);
+            kkt.view_mut((0, n), (n, m)).copy_from(&jac.transpose());
+            kkt.view_mut((n, 0), (m, n)).copy_from(&jac);
+            kkt.view_mut((n, n), (m, m)).fill(0.0);
+            rhs.rows_mut(0, n).copy_from(&(&u * -2.0));
+            rhs.rows_mut(n, m).copy_from(&(-&g));
+            let Some(x) = kkt.clone().lu().solve(&rhs) else {
+                return (None, step);
+            };
+            if !x.iter().all(|v| v.is_finite()) {
+                return (None, step);
+            }
+            u += x.rows(0, n);
+            lambda.copy_from(&x.rows(n, m));
+            if !self.evaluate_trial(
+                &u,
+                target,
+                Some((lambda.as_slice(), &mut hess)),
+                &mut phi,
+                &mut jac,
+                &mut g,
+            ) {
+                return (None, step);
+            }
+            let now = kkt_residual(&u, &jac, &lambda, &g);
+            if g.amax() <= opts.tolerance {
+                let (active, _) = active_rows(&jac, &g, opts);
+                if active.len() != m {
+                    return (None, step); // a flat constraint: the feasible path decides
+                }
+                let (ja, _, _) = scaled_rows(&jac, &g, &active);
+                let Some(tangent) = Tangent::new(&ja, &u) else {
+                    return (None, step);
+                };
+                if tangent.off_row_space(&u) <= KKT_TOLERANCE * (1.0 + u.norm()) {
+                    let z = &tangent.null;
+                    let minimum = (z.transpose() * &hess * z).cholesky().is_some();
+                    let no_longer = u.norm_squared() <= u0.norm_squared();
+                    let c = Correction {
+                        residual: g.amax(),
+                        u: u.iter().copied().collect(),
+                        status: Status::Converged,
+                        iterations: step,
+                    };
+                    return ((minimum && no_longer).then_some(c), step);
+                }
+            }
+            // Outside Newton's quadratic neighbourhood (or not finite): leave
+            // it to the globalised method.
+            if now.is_nan() || now > 0.5 * last {
+                return (None, step);
+            }
+            last = now;
+        }
+        (None, max_steps)
+    }
+}
+
+/// At most this many Newton steps on the KKT conditions before the feasible
+/// path takes over ([`CorrectionProblem::newton_kkt`]): quadratic convergence
+/// from a start whose residual halves at each step needs about five.
+const NEWTON_STEPS: usize = 6;
+
+impl CorrectionProblem<'_> {
     /// The analytic Lagrangian Hessian at u for `weights` (multipliers),
     /// exactly symmetric as assembled (no symmetrising); phi, jac and g are
     /// scratch.
@@ -725,6 +860,51 @@ mod tests {
                 kkt_check(&fs, &xi, &d, *index, &[0, 1], &c);
             }
         }
+    }
+
+    /// From the human's push, Newton's method on the KKT conditions settles
+    /// most of the batch bench's problems in a few steps, at the answer the
+    /// feasible path reaches alone from the same start (an independent
+    /// check: the two methods share no step), and every answer it keeps is
+    /// a KKT point no longer than u_H.
+    #[test]
+    fn newton_from_u_h_agrees_with_the_feasible_path() {
+        let (fs, xi, d, pushes) = batch_bench_problems();
+        let opts = CorrectionOptions::default();
+        let mut by_newton = 0;
+        for (k, (u_h, index)) in pushes.iter().enumerate() {
+            let target = fs.phi(&d.apply(&xi, u_h, *index).unwrap()).unwrap();
+            let mut p = CorrectionProblem::new(&fs, &xi, &d, *index, &[0, 1]).unwrap();
+            let u0 = DVector::from_column_slice(u_h);
+            let mut phi = vec![0.0; 2];
+            let mut jac = DMatrix::zeros(2, 7);
+            p.evaluate(u_h, &mut phi, &mut jac);
+            let (newton, spent) = p.newton_kkt(&target, &opts, &u0, &phi, &jac);
+            assert!(spent <= NEWTON_STEPS, "push {k}: {spent} steps");
+            let Some(c) = newton else { continue };
+            by_newton += 1;
+            assert_eq!(c.status, Status::Converged);
+            assert!(
+                c.iterations <= NEWTON_STEPS && c.residual <= opts.tolerance,
+                "push {k}: {c:?}"
+            );
+            assert!(c.norm() <= u0.norm(), "push {k}: {} > {}", c.norm(), u0.norm());
+            kkt_check(&fs, &xi, &d, *index, &[0, 1], &c);
+            let path = p.solve_equalities(&target, &opts, u0.clone(), phi.clone(), jac.clone());
+            assert!(path.converged(), "push {k}: {path:?}");
+            let gap =
+                c.u.iter()
+                    .zip(&path.u)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+            assert!(
+                gap <= 1e-6 * (1.0 + c.norm()),
+                "push {k}: answers differ by {gap:e}"
+            );
+        }
+        // Not a tuned share: the test fails only if the fast path never runs.
+        assert!(by_newton > 0, "Newton's method settled none of the 64 pushes");
+        eprintln!("newton_kkt settled {by_newton} of {} pushes", pushes.len());
     }
 
     /// Efficiency on a straight line has a zero gradient at u = 0, which makes

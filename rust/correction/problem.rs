@@ -398,7 +398,25 @@ impl<'a> CorrectionProblem<'a> {
                 problem: "Phi_S or its gradient is not finite on xi_base".into(),
             });
         }
-        let free = self.solve_equalities(target, opts, u.clone(), phi.clone(), jac.clone());
+        // From a given start (the human's push), Newton's method on the KKT
+        // conditions first; the feasible path when it does not settle fast.
+        let (newton, spent) = match initial {
+            Some(_) => self.newton_kkt(target, opts, &u, &phi, &jac),
+            None => (None, 0),
+        };
+        let free = match newton {
+            Some(c) => c,
+            None => {
+                // The same budget in all.
+                let rest = CorrectionOptions {
+                    max_iterations: opts.max_iterations.saturating_sub(spent),
+                    ..opts.clone()
+                };
+                let mut c = self.solve_equalities(target, &rest, u.clone(), phi.clone(), jac.clone());
+                c.iterations += spent;
+                c
+            }
+        };
         if !constrained {
             return Ok(free);
         }
