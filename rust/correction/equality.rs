@@ -348,6 +348,7 @@ impl CorrectionProblem<'_> {
         target: &[f64],
         opts: &CorrectionOptions,
         u0: &DVector<f64>,
+        at: &DVector<f64>,
         phi0: &[f64],
         jac0: &DMatrix<f64>,
     ) -> (Option<Correction>, usize) {
@@ -367,7 +368,7 @@ impl CorrectionProblem<'_> {
         let Some(gram) = (&jac * jac.transpose()).cholesky() else {
             return (None, 0);
         };
-        let mut u = jac.transpose() * gram.solve(&(&jac * u0 - &g));
+        let mut u = jac.transpose() * gram.solve(&(&jac * at - &g));
         if !self.evaluate_trial(&u, target, None, &mut phi, &mut jac, &mut g) {
             return (None, 1);
         }
@@ -862,25 +863,42 @@ mod tests {
         }
     }
 
-    /// From the human's push, Newton's method on the KKT conditions settles
+    /// From the human's push (or, where that fails, from the linearisation at
+    /// 0, as `solve_from` does), Newton's method on the KKT conditions settles
     /// most of the batch bench's problems in a few steps, at the answer the
-    /// feasible path reaches alone from the same start (an independent
-    /// check: the two methods share no step), and every answer it keeps is
-    /// a KKT point no longer than u_H.
+    /// feasible path reaches alone from the same start or at a shorter local
+    /// minimum (an independent check: the two methods share no step), and
+    /// every answer it keeps is a KKT point no longer than u_H.
     #[test]
     fn newton_from_u_h_agrees_with_the_feasible_path() {
         let (fs, xi, d, pushes) = batch_bench_problems();
         let opts = CorrectionOptions::default();
-        let mut by_newton = 0;
-        for (k, (u_h, index)) in pushes.iter().enumerate() {
-            let target = fs.phi(&d.apply(&xi, u_h, *index).unwrap()).unwrap();
+        let (mut by_newton, mut by_zero, mut shorter) = (0, 0, 0);
+        // Targets of the pushes themselves, and of a tenth of them started at
+        // the whole push (an answer much shorter than the start, as u*_Delta
+        // of a feature the shifted push barely changes).
+        let problems = pushes.iter().flat_map(|(u, i)| {
+            let tenth: Vec<f64> = u.iter().map(|v| 0.1 * v).collect();
+            [(u.clone(), u.clone(), *i), (u.clone(), tenth, *i)]
+        });
+        for (k, (u_h, u_target, index)) in problems.enumerate() {
+            let (u_h, index) = (&u_h, &index);
+            let target = fs.phi(&d.apply(&xi, &u_target, *index).unwrap()).unwrap();
             let mut p = CorrectionProblem::new(&fs, &xi, &d, *index, &[0, 1]).unwrap();
             let u0 = DVector::from_column_slice(u_h);
             let mut phi = vec![0.0; 2];
             let mut jac = DMatrix::zeros(2, 7);
             p.evaluate(u_h, &mut phi, &mut jac);
-            let (newton, spent) = p.newton_kkt(&target, &opts, &u0, &phi, &jac);
+            let (mut newton, spent) = p.newton_kkt(&target, &opts, &u0, &u0, &phi, &jac);
             assert!(spent <= NEWTON_STEPS, "push {k}: {spent} steps");
+            if newton.is_none() {
+                // The second start of `solve_from`: the linearisation at 0.
+                let zero = DVector::zeros(7);
+                let (mut phi_z, mut jac_z) = (vec![0.0; 2], DMatrix::zeros(2, 7));
+                p.evaluate(zero.as_slice(), &mut phi_z, &mut jac_z);
+                newton = p.newton_kkt(&target, &opts, &u0, &zero, &phi_z, &jac_z).0;
+                by_zero += usize::from(newton.is_some());
+            }
             let Some(c) = newton else { continue };
             by_newton += 1;
             assert_eq!(c.status, Status::Converged);
@@ -892,19 +910,34 @@ mod tests {
             kkt_check(&fs, &xi, &d, *index, &[0, 1], &c);
             let path = p.solve_equalities(&target, &opts, u0.clone(), phi.clone(), jac.clone());
             assert!(path.converged(), "push {k}: {path:?}");
+            // The same KKT point, or (two local minima) one no longer than
+            // the feasible path's.
             let gap =
                 c.u.iter()
                     .zip(&path.u)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f64::max);
-            assert!(
-                gap <= 1e-6 * (1.0 + c.norm()),
-                "push {k}: answers differ by {gap:e}"
-            );
+            if gap > 1e-6 * (1.0 + c.norm()) {
+                assert!(
+                    c.norm() <= path.norm() * (1.0 + 1e-9),
+                    "push {k}: Newton {} is longer than the feasible path's {}",
+                    c.norm(),
+                    path.norm()
+                );
+                shorter += 1;
+            }
         }
-        // Not a tuned share: the test fails only if the fast path never runs.
-        assert!(by_newton > 0, "Newton's method settled none of the 64 pushes");
-        eprintln!("newton_kkt settled {by_newton} of {} pushes", pushes.len());
+        // Not tuned shares: the test fails only if a start never settles one.
+        assert!(by_newton > by_zero, "Newton's method from u_H settled none");
+        assert!(
+            by_zero > 0,
+            "Newton's method from the linearisation at 0 settled none"
+        );
+        eprintln!(
+            "newton_kkt settled {by_newton} of {} problems ({by_zero} from the linearisation at 0; \
+             {shorter} at a shorter local minimum than the feasible path's)",
+            2 * pushes.len()
+        );
     }
 
     /// Efficiency on a straight line has a zero gradient at u = 0, which makes
