@@ -14,8 +14,9 @@
 //!    (`hessian`); [`mlp`] for learned features.
 //! 3. [`deformation`]: xi_H = xi_R + mu A^-1 U_H (the push bends the plan).
 //! 4. [`correction`] and [`confidence`]: u* (eq. 5 and 13), the correction the
-//!    features explain: Phi_S(u) (`problem`), the trust-region method for
-//!    equalities (`equality`), the QP-step SQP with bounds (`bounded`); and
+//!    features explain: Phi_S(u) (`problem`), Newton on the KKT conditions
+//!    and the trust-region method for equalities (`equality`), the QP-step
+//!    SQP with bounds (`bounded`); and
 //!    beta-hat (eq. 7, Algorithm 1).
 //! 5. [`update`]: the confidence-weighted weight update (eq. 10-11), with
 //!    P(E = 1 | beta-hat) (`relevance`) from chi-square densities

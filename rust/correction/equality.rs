@@ -330,6 +330,52 @@ impl CorrectionProblem<'_> {
 }
 
 impl CorrectionProblem<'_> {
+    /// The equality-only solve from u (phi and jac its values there). From a
+    /// given start (`given`: the human's push), Newton's method on the KKT
+    /// conditions first, from the start's linearisation and then from 0's
+    /// (closer for an answer much shorter than the start); the feasible path
+    /// when neither settles, with the iterations left: `max_iterations` is
+    /// one budget for all of them, and `iterations` counts every step.
+    pub(super) fn solve_free(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        u: &DVector<f64>,
+        phi: &[f64],
+        jac: &DMatrix<f64>,
+        given: bool,
+    ) -> Correction {
+        let budget = |used: usize| CorrectionOptions {
+            max_iterations: opts.max_iterations.saturating_sub(used),
+            ..opts.clone()
+        };
+        let mut spent = 0;
+        if given {
+            let (found, used) = self.newton_kkt(target, opts, u, u, phi, jac);
+            if let Some(c) = found {
+                return c;
+            }
+            spent = used;
+            // used == 0: Newton did not apply (learned features have no
+            // Hessian) or J is singular at the start; no second try then.
+            if used > 0 && used < opts.max_iterations {
+                let (n, m) = (self.dof(), self.n_constraints());
+                let zero = DVector::zeros(n);
+                let (mut phi_z, mut jac_z) = (vec![0.0; m], DMatrix::zeros(m, n));
+                self.evaluate(zero.as_slice(), &mut phi_z, &mut jac_z);
+                let (found, more) = self.newton_kkt(target, &budget(spent), u, &zero, &phi_z, &jac_z);
+                if let Some(mut c) = found {
+                    c.iterations += spent;
+                    return c;
+                }
+                spent += more;
+            }
+        }
+        let mut c = self.solve_equalities(target, &budget(spent), u.clone(), phi.to_vec(), jac.clone());
+        c.iterations += spent;
+        c
+    }
+
     /// Newton's method on the KKT conditions of min ||u||^2 s.t. g(u) = 0
     /// (2u + J^T lambda = 0, g = 0), from a given start: near a regular
     /// solution it converges quadratically, meeting the constraints and
@@ -342,7 +388,10 @@ impl CorrectionProblem<'_> {
     /// Anything else (a residual that does not shrink fast, a flat
     /// constraint, a longer or saddle answer) returns None with the
     /// iterations it spent, and the caller runs the feasible path. Analytic
-    /// features only (it needs their Hessians).
+    /// features only (it needs their Hessians). `u0` is the start that bounds
+    /// the answer's length; `at` is where the constraints are linearised for
+    /// the first step, with `phi0` and `jac0` their values and Jacobian
+    /// there (the start itself, or 0 for an answer much shorter than it).
     pub(super) fn newton_kkt(
         &mut self,
         target: &[f64],
@@ -361,7 +410,7 @@ impl CorrectionProblem<'_> {
         let mut g = DVector::from_iterator(m, phi0.iter().zip(target).map(|(p, t)| p - t));
         let mut hess = DMatrix::zeros(n, n);
         // The first step ignores the constraints' curvature: the least-norm
-        // point of their linearisation at the start, J^T (J J^T)^-1 (J u0 - g).
+        // point of their linearisation at `at`, J^T (J J^T)^-1 (J at - g).
         // The start's multipliers would weigh that curvature by the push's
         // length, not the answer's (a push nine times longer than u* sent
         // the full Newton step off).

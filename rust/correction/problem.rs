@@ -398,42 +398,7 @@ impl<'a> CorrectionProblem<'a> {
                 problem: "Phi_S or its gradient is not finite on xi_base".into(),
             });
         }
-        // From a given start (the human's push), Newton's method on the KKT
-        // conditions first; the feasible path when it does not settle fast.
-        let (mut newton, mut spent) = match initial {
-            Some(_) => self.newton_kkt(target, opts, &u, &u, &phi, &jac),
-            None => (None, 0),
-        };
-        if newton.is_none() && initial.is_some() && spent < opts.max_iterations {
-            // The linearisation at 0 instead: for an answer much shorter
-            // than the start, it is the closer one.
-            let zero = DVector::zeros(n);
-            let (mut phi_z, mut jac_z) = (vec![0.0; m], DMatrix::zeros(m, n));
-            self.evaluate(zero.as_slice(), &mut phi_z, &mut jac_z);
-            let rest = CorrectionOptions {
-                max_iterations: opts.max_iterations - spent,
-                ..opts.clone()
-            };
-            let (again, more) = self.newton_kkt(target, &rest, &u, &zero, &phi_z, &jac_z);
-            newton = again.map(|mut c| {
-                c.iterations += spent;
-                c
-            });
-            spent += more;
-        }
-        let free = match newton {
-            Some(c) => c,
-            None => {
-                // The same budget in all.
-                let rest = CorrectionOptions {
-                    max_iterations: opts.max_iterations.saturating_sub(spent),
-                    ..opts.clone()
-                };
-                let mut c = self.solve_equalities(target, &rest, u.clone(), phi.clone(), jac.clone());
-                c.iterations += spent;
-                c
-            }
-        };
+        let free = self.solve_free(target, opts, &u, &phi, &jac, initial.is_some());
         if !constrained {
             return Ok(free);
         }
