@@ -14,6 +14,7 @@ human's push on it.
 Stages:
   1. Phi and dPhi/dxi               reference: PyBullet FK + calculateJacobian per waypoint
   2. one u* solve                   reference: scipy SLSQP, numpy windowed deformation
+     (2b: the same from u_H, as explain_push and diagnose start it; SLSQP from u_H too)
   3. IK of xi_R shifted by Delta    reference: pybullet.calculateInverseKinematics per waypoint
   4. one Algorithm 2 diagnosis      reference: 3 twice (xi_R, xi_H) + 2 per changed feature
   5. Python overhead of tiny calls  against the Rust (criterion) medians in benches/README.md
@@ -262,10 +263,11 @@ def window_shape(n_waypoints: int, mu: float, window: int, index: int) -> np.nda
     return out
 
 
-def ref_u_star(arm, xi_base, target, objects, sigmas, shape) -> dict:
+def ref_u_star(arm, xi_base, target, objects, sigmas, shape, initial=None) -> dict:
     """argmin |u|^2 s.t. Phi_S(xi_base + shape u^T) = target, by SLSQP, with the
-    analytic gradients; rows whose gradient vanishes are left out of SLSQP (they make
-    its least-squares subproblem singular) and only checked at the end."""
+    analytic gradients, from 0 or `initial`; rows whose gradient vanishes there are
+    left out of SLSQP (they make its least-squares subproblem singular) and only
+    checked at the end."""
     T, n = xi_base.shape
     target = np.asarray(target, dtype=float)
     cache: dict = {}
@@ -278,7 +280,7 @@ def ref_u_star(arm, xi_base, target, objects, sigmas, shape) -> dict:
             cache[key] = (phi - target, np.einsum("mtj,t->mj", jac.reshape(-1, T, n), shape))
         return cache[key]
 
-    u0 = np.zeros(n)
+    u0 = np.zeros(n) if initial is None else np.asarray(initial, dtype=float)
     keep = np.linalg.norm(evaluate(u0)[1], axis=1) > GRADIENT_TOLERANCE
     if keep.any():
         res = minimize(
@@ -465,6 +467,33 @@ def main() -> None:
         )
     )
     print(f"SLSQP with the flat 'vase' row kept instead: {kept}")
+
+    # 2b. The same u* from the human's push, as explain_push and diagnose solve it --
+    c2b = corrigible.optimal_correction(fs, xi, target_c, D, index, initial=u_h)
+    r2b = ref_u_star(arm, xi, target_r, objects, sigmas, shape, initial=u_h)
+    rel2b = abs(c2b.norm - np.linalg.norm(r2b["u"])) / max(c2b.norm, 1e-300)
+    ok2b = c2b.converged and r2b["converged"] and rel2b <= U_TOLERANCE
+    tc = statistics.median(
+        timed(
+            lambda: corrigible.optimal_correction(fs, xi, target_c, D, index, initial=u_h),
+            1000,
+            20,
+        )
+    )
+    tr = statistics.median(
+        timed(lambda: ref_u_star(arm, xi, target_r, objects, sigmas, shape, u_h), 15, 1)
+    )
+    rows.append(
+        (
+            "2b u* solve from u_H (T=20, S=both)",
+            tc,
+            tr,
+            ok2b,
+            f"|u*| {c2b.norm:.6f} vs {np.linalg.norm(r2b['u']):.6f} (rel {rel2b:.0e}); "
+            f"{c2b.status} in {c2b.iterations} it / SLSQP {r2b['iterations']} it, "
+            f"{r2b['dropped']} flat row dropped",
+        )
+    )
 
     # 3. IK of the whole trajectory shifted by Delta ---------------------------------
     xs_c, unreachable = corrigible.shift_trajectory(robot, xi, delta)
