@@ -11,7 +11,10 @@ when u_H meets the bounds). A tenth of the problems ask for an unreachable targe
 (a proximity sum beyond what the moved waypoints can give: must be `infeasible`) or
 move a flat feature (an object 100 m away: must be `degenerate`).
 
-For each feasible problem u* is solved from 0 and from u_H (`initial`), and checked
+For each feasible problem u* is solved from 0 and from u_H (`initial`), and, for the
+unbounded ones, from a start that misses the targets (u_H moved by a fifth of its
+length in a random direction: Algorithm 2 solves from u_H against shifted targets,
+where Newton's method on the KKT conditions runs first), and checked
 independently of the solver: the residual by `FeatureSet.phi` of the deformed
 trajectory, KKT stationarity (u in the row space of dPhi_S/du, the Jacobian chained
 through `Deformation.shape`, its rows scaled to unit norm; bounded problems are
@@ -250,6 +253,7 @@ def main() -> None:
     ratios, iters, solve_time = [], [], 0.0
     failures = []
     ref_rng = np.random.default_rng(args.seed + 1)
+    miss_rng = np.random.default_rng(args.seed + 2)
     for i, p in enumerate(problems):
         args_c = (p["fs"], p["xi"], p["target"], p["D"], p["index"])
         t = time.perf_counter()
@@ -273,7 +277,19 @@ def main() -> None:
         stats["feasible"] += 1
         mag = float(np.linalg.norm(p["u_h"]))
         c1 = corrigible.optimal_correction(*args_c, **p["opts"], initial=p["u_h"])
-        for tag, c in (("from 0", c0), ("from u_H", c1)):
+        solved = [("from 0", c0), ("from u_H", c1)]
+        # A start that misses the targets, as Algorithm 2's u_H against its
+        # shifted ones: u_H moved by a fifth of its length in a random
+        # direction (unbounded problems; the start must not break a bound).
+        w = miss_rng.normal(size=len(p["u_h"]))
+        if not p["bounded"]:
+            stats["feasible and unbounded"] += 1
+            u_miss = p["u_h"] + 0.2 * mag * w / np.linalg.norm(w)
+            c2 = corrigible.optimal_correction(*args_c, **p["opts"], initial=u_miss)
+            solved.append(("from a missed start", c2))
+            if c2.converged and c1.converged and c2.norm > c1.norm * (1 + 1e-6):
+                stats["from a missed start longer than from u_H (other local minimum)"] += 1
+        for tag, c in solved:
             if c.status == "infeasible":
                 # A local method's `infeasible` is a stationary least-squares
                 # fit; here u_H shows that the targets are reachable.
@@ -319,6 +335,12 @@ def main() -> None:
         f"from u_H {stats['converged from u_H'] / n:.4%}; converged and passing the "
         f"checks: from 0 {stats['converged and checked from 0'] / n:.4%}, "
         f"from u_H {stats['converged and checked from u_H'] / n:.4%}"
+    )
+    m = max(stats["feasible and unbounded"], 1)
+    print(
+        f"  from a missed start (unbounded feasible ones, {stats['feasible and unbounded']}): "
+        f"converged {stats['converged from a missed start'] / m:.4%}, converged and passing "
+        f"the checks {stats['converged and checked from a missed start'] / m:.4%}"
     )
     print(
         f"  worst residual of a converged answer {worst_res:.1e}, "

@@ -331,11 +331,13 @@ impl CorrectionProblem<'_> {
 
 impl CorrectionProblem<'_> {
     /// The equality-only solve from u (phi and jac its values there). From a
-    /// given start (`given`: the human's push), Newton's method on the KKT
-    /// conditions first, from the start's linearisation and then from 0's
-    /// (closer for an answer much shorter than the start); the feasible path
-    /// when neither settles, with the iterations left: `max_iterations` is
-    /// one budget for all of them, and `iterations` counts every step.
+    /// given start (`given`: the human's push) that misses the targets,
+    /// Newton's method on the KKT conditions first, from the start's
+    /// linearisation and then from 0's (closer for an answer much shorter
+    /// than the start); the feasible path when neither settles, with its
+    /// whole `max_iterations` (Newton's at most 2 x [`NEWTON_STEPS`] steps
+    /// come on top: sharing the budget lost 18 of the sweep's 6,306 missed
+    /// starts that the trust region alone solves); `iterations` counts all.
     pub(super) fn solve_free(
         &mut self,
         target: &[f64],
@@ -350,7 +352,18 @@ impl CorrectionProblem<'_> {
             ..opts.clone()
         };
         let mut spent = 0;
-        if given {
+        // Only from a start that misses the targets (Algorithm 2's u_H
+        // against the shifted targets). From one that meets them (Algorithm
+        // 1's u_H) the feasible path's first step is already an optimality
+        // step, and Newton's least-norm first step throws the start away:
+        // over the reliability sweep's 2,494 feasible problems from u_H the
+        // two took the same time, and on the bundled laptop_moved push
+        // Newton first took 8 iterations and 57 us against 4 and 40 us.
+        let met = phi
+            .iter()
+            .zip(target)
+            .all(|(p, t)| (p - t).abs() <= opts.tolerance);
+        if given && !met {
             let (found, used) = self.newton_kkt(target, opts, u, u, phi, jac);
             if let Some(c) = found {
                 return c;
@@ -371,7 +384,7 @@ impl CorrectionProblem<'_> {
                 spent += more;
             }
         }
-        let mut c = self.solve_equalities(target, &budget(spent), u.clone(), phi.to_vec(), jac.clone());
+        let mut c = self.solve_equalities(target, opts, u.clone(), phi.to_vec(), jac.clone());
         c.iterations += spent;
         c
     }
@@ -913,7 +926,7 @@ mod tests {
     }
 
     /// From the human's push (or, where that fails, from the linearisation at
-    /// 0, as `solve_from` does), Newton's method on the KKT conditions settles
+    /// 0, as `solve_free` does), Newton's method on the KKT conditions settles
     /// most of the batch bench's problems in a few steps, at the answer the
     /// feasible path reaches alone from the same start or at a shorter local
     /// minimum (an independent check: the two methods share no step), and
@@ -938,6 +951,17 @@ mod tests {
             let mut phi = vec![0.0; 2];
             let mut jac = DMatrix::zeros(2, 7);
             p.evaluate(u_h, &mut phi, &mut jac);
+            if u_target == *u_h {
+                // A start that meets its targets: `solve_from` runs the
+                // feasible path alone, as before Newton.
+                let free = p.solve_from(&target, &opts, Some(u_h)).unwrap();
+                let path = p.solve_equalities(&target, &opts, u0.clone(), phi.clone(), jac.clone());
+                assert_eq!(
+                    (free.u.clone(), free.iterations),
+                    (path.u, path.iterations),
+                    "push {k}"
+                );
+            }
             let (mut newton, spent) = p.newton_kkt(&target, &opts, &u0, &u0, &phi, &jac);
             assert!(spent <= NEWTON_STEPS, "push {k}: {spent} steps");
             if newton.is_none() {

@@ -9,10 +9,13 @@
 //! back onto the constraints and accepted only if ||u|| shrank. From a
 //! feasible start (the human's own push) the answer is thus never longer than
 //! the start. A stationary least-squares fit that misses the targets is
-//! `Infeasible`. From a given start, Newton's method on the KKT conditions
-//! is tried first (from the start's linearisation, then from 0's) and kept
-//! only when its answer passes the same tests and is no longer than the
-//! start; the trust-region method runs otherwise, within the same budget.
+//! `Infeasible`. From a given start that misses the targets (Algorithm 2's
+//! shifted ones), Newton's method on the KKT conditions is tried first (from
+//! the start's linearisation, then from 0's) and kept only when its answer
+//! passes the same tests and is no longer than the start; the trust-region
+//! method runs otherwise, with its whole `max_iterations` (Newton's steps
+//! come on top: sharing the budget cost 18 of 6,306 such problems of the
+//! reliability sweep that the trust region alone solves).
 //! With a bound on ||u|| or the joint limits of the deformed
 //! trajectory, the free solve is tried first (a free local minimum inside the
 //! bounds is a bounded one); otherwise each step is a small QP solved by
@@ -72,6 +75,9 @@ impl Status {
 
 #[derive(Debug, Clone)]
 pub struct CorrectionOptions {
+    /// Iterations of the trust-region method. From a start that misses the
+    /// targets, Newton's method on the KKT conditions takes at most 2 x 6
+    /// steps before it; `Correction::iterations` counts both.
     pub max_iterations: usize,
     /// Largest allowed |Phi_S_i - target_i| at a solution.
     pub tolerance: f64,
@@ -258,14 +264,13 @@ pub struct PushExplanation {
 /// changed by more than `feature_tolerance` are the constraints (a feature it
 /// left unchanged needs no correction: chasing a 1e-9 wobble of a far-away
 /// feature along its vanishing gradient could take an absurd u). The solve
-/// starts at u_H, which meets these targets by construction, so u* is never
-/// longer than the push: Newton's method on the KKT conditions keeps only an
-/// answer no longer than u_H, and the feasible-path solver, when Newton does
-/// not settle, only takes steps that stay on the targets and shorten u (from
-/// 0 the restoration may land on a farther branch of the constraints: 68 of
-/// 2,494 feasible problems of benches/reliability.py ended longer than u_H).
-/// On the criterion scene that is 4 Newton steps, against 12 iterations from
-/// 0. With no feature changed, u* = 0 over all features.
+/// starts at u_H, which meets these targets by construction: the feasible-path
+/// solver then only takes steps that stay on them and shorten u, so u* is never
+/// longer than the push (from 0 the restoration may land on a farther branch
+/// of the constraints: 68 of 2,494 feasible problems of benches/reliability.py
+/// ended longer than u_H), and it skips the restoration phase (3 iterations
+/// instead of 12 on the criterion scene). With no feature changed, u* = 0 over
+/// all features.
 ///
 /// # Errors
 /// As [`Deformation::apply`], [`FeatureSet::phi`] and [`optimal_correction`];

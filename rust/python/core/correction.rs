@@ -66,10 +66,12 @@ impl PyCorrection {
 
 /// u* = argmin ||u||^2 s.t. Phi_S(xi_base + deform(u, index)) = target, S the
 /// named `features` (all when None). `target` has one value per feature of S.
-/// `initial` starts the solve elsewhere than u = 0 (e.g. at the human's push):
-/// Newton's method on the KKT conditions first, the trust region if it does
-/// not settle; the answer is then never longer than `initial` when `initial`
-/// meets the targets. `iterations` counts the steps of both.
+/// `initial` starts the solve elsewhere than u = 0 (e.g. at the human's push);
+/// the answer is then never longer than `initial` when `initial` meets the
+/// targets. From an `initial` that misses them, Newton's method on the KKT
+/// conditions runs first (at most 12 steps) and the trust region, with its
+/// whole `max_iterations`, if Newton does not settle; `iterations` counts
+/// the steps of both.
 #[pyfunction]
 #[pyo3(signature = (feature_set, xi_base, target, deformation, index, features=None, *,
                     max_iterations=50, tolerance=1e-10, gradient_tolerance=1e-12,
