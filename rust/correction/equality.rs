@@ -358,7 +358,7 @@ impl CorrectionProblem<'_> {
         // step, and Newton's least-norm first step throws the start away:
         // over the reliability sweep's 2,494 feasible problems from u_H the
         // two took the same time, and on the bundled laptop_moved push
-        // Newton first took 8 iterations and 57 us against 4 and 40 us.
+        // Newton first took 8 iterations against 4.
         let met = phi
             .iter()
             .zip(target)
