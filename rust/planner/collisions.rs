@@ -18,7 +18,13 @@ pub(super) const ACTIVE_DISTANCE: f64 = 0.03;
 /// the margin at a waypoint and at the midpoint and swung through the object
 /// between them: on 60 generated dev scenes, 5 first plans were inside an
 /// object at a tenth of a segment (by 2 cm at worst, the simulated arm
-/// pressing on it with 1,200 N) and 27 below the margin.
+/// pressing on it with 1,200 N) and 27 below the margin. Quarters (4) still
+/// left 2 of those 60 inside an object (by 3.6 mm). With eighths, of 150 dev
+/// first plans scanned at 40 points per segment none went inside an object
+/// between its constraint points (4 `infeasible` ones missed the margin at
+/// the points themselves). The value is the coarsest that passed that scan,
+/// so plans can still dip a few mm under the margin between eighths (29 of
+/// the 150 by more than 1 mm).
 pub const SEGMENT_SUBSTEPS: usize = 8;
 /// The largest collision violation (m) a plan may keep and still meet its
 /// constraints.

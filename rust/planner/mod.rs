@@ -50,9 +50,9 @@
 //!
 //! With a `CollisionScene` (`plan_with_collisions`), as in TrajOpt, every link
 //! sphere keeps `margin` from every obstacle at each interior waypoint and at
-//! `SEGMENT_SUBSTEPS - 1` evenly spaced points of each segment (the quarter
-//! points; the midpoint alone let plans swing through objects between it and
-//! a waypoint), and the joint limits are pulled in by
+//! `SEGMENT_SUBSTEPS - 1` evenly spaced points of each segment (the eighths;
+//! the midpoint alone let plans swing through objects between it and a
+//! waypoint), and the joint limits are pulled in by
 //! `joint_margin`. The distance of a link to an obstacle is that of its
 //! closest sphere (as TrajOpt takes one distance per link and object). Each
 //! QP carries these distances linearised at x_k where they are below

@@ -116,7 +116,7 @@ impl PyCollisionScene {
     /// `substeps - 1` points of each joint-space segment between them: a dict
     /// {distance, at (fractional waypoint), link, obstacle, margin, clear}, or
     /// None without obstacles. The default is where the planner keeps its
-    /// margin (planner::SEGMENT_SUBSTEPS, the quarter points).
+    /// margin (planner::SEGMENT_SUBSTEPS, the eighths).
     // The text signature spells the constant's value out (stubtest checks it
     // against _core.pyi).
     #[pyo3(signature = (robot, xi, substeps=crate::planner::SEGMENT_SUBSTEPS),
