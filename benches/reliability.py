@@ -281,6 +281,8 @@ def main() -> None:
         # A start that misses the targets, as Algorithm 2's u_H against its
         # shifted ones: u_H moved by a fifth of its length in a random
         # direction (unbounded problems; the start must not break a bound).
+        # Drawn for every feasible problem, so each problem's direction does
+        # not depend on which others are bounded.
         w = miss_rng.normal(size=len(p["u_h"]))
         if not p["bounded"]:
             stats["feasible and unbounded"] += 1

@@ -347,10 +347,6 @@ impl CorrectionProblem<'_> {
         jac: &DMatrix<f64>,
         given: bool,
     ) -> Correction {
-        let budget = |used: usize| CorrectionOptions {
-            max_iterations: opts.max_iterations.saturating_sub(used),
-            ..opts.clone()
-        };
         let mut spent = 0;
         // Only from a start that misses the targets (Algorithm 2's u_H
         // against the shifted targets). From one that meets them (Algorithm
@@ -372,11 +368,11 @@ impl CorrectionProblem<'_> {
             // used == 0: Newton did not apply (learned features have no
             // Hessian) or J is singular at the start; no second try then.
             if used > 0 && used < opts.max_iterations {
-                let (n, m) = (self.dof(), self.n_constraints());
-                let zero = DVector::zeros(n);
-                let (mut phi_z, mut jac_z) = (vec![0.0; m], DMatrix::zeros(m, n));
-                self.evaluate(zero.as_slice(), &mut phi_z, &mut jac_z);
-                let (found, more) = self.newton_kkt(target, &budget(spent), u, &zero, &phi_z, &jac_z);
+                let rest = CorrectionOptions {
+                    max_iterations: opts.max_iterations - used,
+                    ..opts.clone()
+                };
+                let (found, more) = self.newton_from_zero(target, &rest, u);
                 if let Some(mut c) = found {
                     c.iterations += spent;
                     return c;
@@ -387,6 +383,21 @@ impl CorrectionProblem<'_> {
         let mut c = self.solve_equalities(target, opts, u.clone(), phi.to_vec(), jac.clone());
         c.iterations += spent;
         c
+    }
+
+    /// [`Self::newton_kkt`] with its first step from the constraints'
+    /// linearisation at 0, the start `u0` still bounding the answer's length.
+    fn newton_from_zero(
+        &mut self,
+        target: &[f64],
+        opts: &CorrectionOptions,
+        u0: &DVector<f64>,
+    ) -> (Option<Correction>, usize) {
+        let (n, m) = (self.dof(), self.n_constraints());
+        let zero = DVector::zeros(n);
+        let (mut phi, mut jac) = (vec![0.0; m], DMatrix::zeros(m, n));
+        self.evaluate(zero.as_slice(), &mut phi, &mut jac);
+        self.newton_kkt(target, opts, u0, &zero, &phi, &jac)
     }
 
     /// Newton's method on the KKT conditions of min ||u||^2 s.t. g(u) = 0
@@ -454,7 +465,7 @@ impl CorrectionProblem<'_> {
             &mut scratch_g,
         );
         let kkt_residual = |u: &DVector<f64>, jac: &DMatrix<f64>, lambda: &DVector<f64>, g: &DVector<f64>| {
-            (u * 2.0 + jac.transpose() * lambda).norm() + g.norm()
+            (jac.tr_mul(lambda) + u * 2.0).norm() + g.norm()
         };
         let mut last = kkt_residual(&u, &jac, &lambda, &g);
         let mut kkt = DMatrix::zeros(n + m, n + m);
@@ -464,12 +475,18 @@ impl CorrectionProblem<'_> {
             if interrupt::requested() {
                 return (None, step - 1);
             }
+            // [W J^T; J 0] [d; lambda] = [-2u; -g]. The blocks are refilled
+            // in place; only the factorisation takes a copy.
             kkt.view_mut((0, 0), (n, n)).copy_from(&hess);
-            kkt.view_mut((0, n), (n, m)).copy_from(&jac.transpose());
+            kkt.view_mut((0, n), (n, m)).tr_copy_from(&jac);
             kkt.view_mut((n, 0), (m, n)).copy_from(&jac);
             kkt.view_mut((n, n), (m, m)).fill(0.0);
-            rhs.rows_mut(0, n).copy_from(&(&u * -2.0));
-            rhs.rows_mut(n, m).copy_from(&(-&g));
+            for j in 0..n {
+                rhs[j] = -2.0 * u[j];
+            }
+            for k in 0..m {
+                rhs[n + k] = -g[k];
+            }
             let Some(x) = kkt.clone().lu().solve(&rhs) else {
                 return (None, step);
             };
@@ -965,14 +982,16 @@ mod tests {
             let (mut newton, spent) = p.newton_kkt(&target, &opts, &u0, &u0, &phi, &jac);
             assert!(spent <= NEWTON_STEPS, "push {k}: {spent} steps");
             if newton.is_none() {
-                // The second start of `solve_from`: the linearisation at 0.
-                let zero = DVector::zeros(7);
-                let (mut phi_z, mut jac_z) = (vec![0.0; 2], DMatrix::zeros(2, 7));
-                p.evaluate(zero.as_slice(), &mut phi_z, &mut jac_z);
-                newton = p.newton_kkt(&target, &opts, &u0, &zero, &phi_z, &jac_z).0;
+                // The second start of `solve_free`: the linearisation at 0.
+                newton = p.newton_from_zero(&target, &opts, &u0).0;
                 by_zero += usize::from(newton.is_some());
             }
             let Some(c) = newton else { continue };
+            if u_target != *u_h {
+                // A missed start: `solve_from` returns Newton's answer.
+                let free = p.solve_from(&target, &opts, Some(u_h)).unwrap();
+                assert_eq!(free.u, c.u, "push {k}: solve_from did not take Newton's answer");
+            }
             by_newton += 1;
             assert_eq!(c.status, Status::Converged);
             assert!(
