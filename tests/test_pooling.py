@@ -143,6 +143,27 @@ def test_a_missing_feature_counts_its_likelihood_over_the_unknown_width():
     assert margin(_verdict(as_is, hyps), ShareModel()) == pytest.approx(-want)
 
 
+def test_pooled_pushes_pick_the_winner_by_their_pooled_likelihood():
+    """The winner is the most likely explanation: strength (a prior, counted
+    once) plus the likelihood of every pooled push. One push leaves a factor
+    2.5 between two residuals to the stronger feature; five pushes that agree
+    make that factor decisive for the better fit, five that scatter widely do
+    not (their mean's residuals are within the noise)."""
+    from dataclasses import replace
+
+    from corrigible.diagnosis import ShareModel, _pick
+
+    strong = replace(_hyp("as-is", "cup", 0.990), weight=3.0)
+    better = _hyp("as-is", "vase", 0.996)
+    model = ShareModel()
+    assert strong.explains and better.explains
+    assert _pick([strong, better], model, 3)[0] is strong
+    assert _pick([strong, better], model, 3, n=5, scatter=1e-3)[0] is better
+    assert _pick([strong, better], model, 3, n=5, scatter=1.0)[0] is strong
+    # One push is scored as before: n = 1 ignores the scatter.
+    assert _pick([strong, better], model, 3, n=1, scatter=1.0)[0] is strong
+
+
 def _posterior_by_quadrature(d_a, d_b, low_a, low_b, y, k):
     """P(c_a low_a >= c_b low_b | y) for y = c_a d_a + c_b d_b + noise, by
     numerical integration over c >= 0 of ||y - D c||^-k (flat c; noise sigma

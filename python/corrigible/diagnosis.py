@@ -64,7 +64,11 @@ pushes: repeats that agree make a residual difference decisive (a precise
 human settles it at the second push), repeats that scatter do not. Dev split,
 250 scenes per family, the verdict acted on: noisy humans 88.9 -> 91.3 %,
 rational unchanged at 97.8 %, all 93.3 -> 94.5 % (test split, reported only:
-90.7 -> 93.6 %, noisy 84.7 -> 90.3 %).
+90.7 -> 93.6 %, noisy 84.7 -> 90.3 %). The winner among pooled pushes is
+the most likely one given all of them (:func:`evidence` with the pooled
+likelihood; the strength, a prior, counts once), no longer the mean push's
+as if it were one push: dev, full preset, 96.2 -> 96.5 % (noisy 94.2 ->
+94.6 %, rational 98.2 -> 98.4 %; 6 verdicts fixed, 2 broken).
 
 When no single feature of the robot's explains the push (a human who weighs
 several features at once: the paper's Assumption 1 off), every hypothesis is
@@ -418,14 +422,24 @@ def log_likelihood(cosine: float, k: int) -> float:
 _LEGENDRE = np.polynomial.legendre.leggauss(64)
 
 
-def evidence(h: Hypothesis, k: int) -> float:
+def evidence(h: Hypothesis, k: int, n: int = 1, scatter: float = 0.0) -> float:
     """How well `h` accounts for the push: log of its strength (weight x
     lowering, the module doc: a push that takes more cost off through a
     feature is more likely about it) plus the push's :func:`log_likelihood`
     under it. Between two hypotheses the likelihood counts the ratio of their
     residuals (to the power (k-1)/2), not the difference of their shares. No
-    constant is chosen here."""
-    return math.log(max(h.strength, 1e-300)) + log_likelihood(h.score.cosine, k)
+    constant is chosen here.
+
+    From n > 1 pushes pooled at one waypoint (their mean scored, `scatter`
+    their spread as in :func:`margin`), the likelihood is the pooled one,
+    :func:`pooled_log_likelihood`: n pushes that agree weigh a residual
+    difference n times as much as one push, while the strength, a prior
+    about what a push is about, counts once."""
+    prior = math.log(max(h.strength, 1e-300))
+    if n <= 1:
+        return prior + log_likelihood(h.score.cosine, k)
+    r = max(1.0 - h.score.share, RESIDUAL_FLOOR)
+    return prior + pooled_log_likelihood(r, n, k, scatter)
 
 
 #: How sure a verdict must be, against every different outcome, before the
@@ -579,7 +593,9 @@ def log_odds(r_win: float, r_rival: float, n: int, k: int, scatter: float = 0.0)
     )
 
 
-def _pick(explaining: list[Hypothesis], model: ShareModel, k: int = 3):
+def _pick(
+    explaining: list[Hypothesis], model: ShareModel, k: int = 3, n: int = 1, scatter: float = 0.0
+):
     """(winner, runner-up, ambiguous) among the explaining hypotheses (module doc)."""
     if not explaining:
         return None, None, False, []
@@ -587,7 +603,7 @@ def _pick(explaining: list[Hypothesis], model: ShareModel, k: int = 3):
     near = [h for h in explaining if model.tied(h.score.share, top)]
     # The most likely explanation given its strength (:func:`evidence`); as-is
     # first on exact ties. The others within the tie make the verdict ambiguous.
-    best = max(explaining, key=lambda h: (evidence(h, k), h.kind == "as-is"))
+    best = max(explaining, key=lambda h: (evidence(h, k, n, scatter), h.kind == "as-is"))
     if best not in near:
         near = [best, *near]
     if best.kind == "as-is":
@@ -765,6 +781,7 @@ def judge(
     basis: np.ndarray | None = None,
     objects_now: dict | None = None,
     theta=None,
+    pooled: tuple = (1, 0.0),
 ) -> Verdict:
     """Score every hypothesis (module doc) for the push u_h at `index` of xi_r
     and pick the verdict. With `objects_now`, missing features of known kinds
@@ -772,7 +789,8 @@ def judge(
     explains it better, by more than the tie, than the robot's features as
     they are (a realigned feature keeps its verdict). `theta`: the robot's
     weights, which tell apart near-tied explanations by different features
-    (Hypothesis.strength); None treats every feature alike."""
+    (Hypothesis.strength); None treats every feature alike. `pooled`: (n,
+    scatter) when u_h is the mean of n pushes at one waypoint (:func:`evidence`)."""
     weights = dict(zip(feature_set.names, np.ones(len(feature_set)) if theta is None else theta))
     sets = hypothesis_sets(feature_set, candidates, objects_now)
     known = learned_templates(sets, xi_r, model)
@@ -783,7 +801,7 @@ def judge(
         if PROFILE_WIDTHS and any(h.kind == "missing" for h in found):
             found += _profiled(fs, found, (xi_r, u_h, deformation, index, basis), model)
         hyps += found
-    return decide(hyps, model, shares)
+    return decide(hyps, model, shares, pooled)
 
 
 def learned_templates(sets: list, xi_r, model: ShareModel) -> set:
@@ -828,17 +846,17 @@ def learned_templates(sets: list, xi_r, model: ShareModel) -> set:
     }
 
 
-def decide(hyps: list, model: ShareModel, shares) -> Verdict:
+def decide(hyps: list, model: ShareModel, shares, pooled: tuple = (1, 0.0)) -> Verdict:
     """The verdict from scored hypotheses (:func:`judge`'s second half: the
     rules of the module doc). `shares`: the push's PushShares (its size, rank
     and coordinates y)."""
-    v = _verdict(hyps, model, shares)
+    v = _verdict(hyps, model, shares, pooled)
     if v.best is None:
         # No single feature explains the push: a human who weighs several at
         # once (the paper's Assumption 1 off) pushes along a combination.
         joint = _joint_hypotheses(hyps, model, shares.y)
         if joint:
-            jv = _verdict(joint, model, shares)
+            jv = _verdict(joint, model, shares, pooled)
             if jv.best is not None or jv.suggested is not None:
                 jv.hypotheses = hyps + joint
                 jv.joint = True
@@ -1101,9 +1119,9 @@ def _hypotheses(meta, shares, model, weights: dict) -> list:
     return hyps
 
 
-def _verdict(hyps, model, shares) -> Verdict:
+def _verdict(hyps, model, shares, pooled: tuple = (1, 0.0)) -> Verdict:
     mine = [h for h in hyps if h.kind != "missing"]
-    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model, shares.k)
+    best, runner, ambiguous, near = _pick([h for h in mine if h.explains], model, shares.k, *pooled)
     unknown = max(
         (h for h in hyps if h.kind == "missing" and h.explains),
         key=lambda h: h.score.share,

@@ -741,6 +741,7 @@ class Diagnoser:
         cands = self.candidates(fs0)
         pooled = self._pool(xi_r, np.asarray(u_h, float), index)
         u_h = np.mean(pooled, axis=0)
+        n, scatter = len(pooled), _scatter(pooled, basis)
         v = judge(
             fs0,
             xi_r,
@@ -752,8 +753,8 @@ class Diagnoser:
             basis,
             objects_now=self.objects_now if self.templates else None,
             theta=theta0,
+            pooled=(n, scatter),
         )
-        n, scatter = len(pooled), _scatter(pooled, basis)
         info = {"threshold": self.model.threshold, "pooled": n}
         m = margin(v, self.model, n, scatter)
         info["margin"] = m if math.isfinite(m) else None
