@@ -301,6 +301,45 @@ def test_an_ambiguous_verdict_can_ask_the_human_and_the_answer_is_recorded():
     assert sorted(out.realigned) == sorted([label["feature"], label["object"]])
 
 
+def test_an_unsure_verdict_asks_when_the_pushes_run_out_and_may_show_a_template():
+    """missing dev seed 9: a noisy human's one push (max_pooled=1, so no
+    repeat) leaves the robot at odds under 19:1 and not tied, naming another
+    object's proximity as it is. Asking, the robot shows its winner and the
+    most likely different explanation, here a missing proximity to obj0 (as
+    its template); the human names the template and the verdict is missing."""
+    from corrigible.diagnosis import SURE_LOG_ODDS
+    from corrigible.repair import HumanChoice
+
+    spec = generate("missing", 9)
+    assert spec.human == "noisy" and spec.label == {
+        "decision": "missing",
+        "object": None,
+        "feature": "obj0",
+    }
+    s = spec.scenario()
+    fp = runner.first_push(s)
+    args = (fp.learner, fp.xi, fp.push.u, fp.index)
+    plain = Diagnoser(s.positions("test"), appearance=runner.appearance(s), max_pooled=1)(*args)
+    assert plain.decision == "aligned" and not plain.verdict.ambiguous
+    assert plain.info["margin"] < SURE_LOG_ODDS and "asked" not in plain.info
+    choice = HumanChoice(fp.human)
+    d = Diagnoser(s.positions("test"), appearance=runner.appearance(s), ask=choice, max_pooled=1)
+    out = d(*args)
+    assert choice.queries == 1
+    assert out.info["asked"][0] == plain.verdict.best.key
+    assert out.info["answer"] in out.info["asked"][1:]
+    assert out.info["answer"].endswith("proximity to obj0@None")
+    assert out.decision == "missing"
+    # A verdict sure at 19:1 asks nothing.
+    sure = next(seed for seed in range(20) if generate("missing", seed).human == "rational")
+    s2 = generate("missing", sure).scenario()
+    fp2 = runner.first_push(s2)
+    d2 = Diagnoser(s2.positions("test"), ask=HumanChoice(fp2.human), max_pooled=1)
+    out2 = d2(fp2.learner, fp2.xi, fp2.push.u, fp2.index)
+    assert out2.info["margin"] is None or out2.info["margin"] >= SURE_LOG_ODDS
+    assert "asked" not in out2.info
+
+
 def test_templates_leave_out_what_the_robot_already_has(panda):
     """A missing proximity at the place of one of the robot's own (or where a
     candidate object would take it) is the robot's feature at another width,

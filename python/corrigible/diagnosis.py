@@ -217,6 +217,9 @@ class Hypothesis:
     gradient: np.ndarray | None = field(default=None, repr=False, compare=False)
     #: A missing proximity at the width refined beyond the grid (:func:`_profiled`).
     profiled: bool = False
+    #: For a missing feature of a known kind: (the template Feature, the
+    #: objects it reads), what the robot would show when it asks.
+    template: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def strength(self) -> float:
@@ -461,6 +464,13 @@ def outcome_of(h: Hypothesis) -> tuple:
 
 
 def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> float:
+    """:func:`margin_and_rival`'s margin."""
+    return margin_and_rival(v, model, n, scatter)[0]
+
+
+def margin_and_rival(
+    v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0
+) -> tuple[float, Hypothesis | None]:
     """Log posterior odds of the verdict's outcome against the most likely
     different one (any hypothesis the push touches that would have the robot
     act otherwise), from n pushes pooled at one waypoint of one plan.
@@ -499,13 +509,17 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
     in their cone is explained exactly, so its residual is no evidence (dev,
     first pushes: 21 of 116 confident joint verdicts on noisy pushes wrong,
     against 5 of 260 single ones), unless its outcome explains the push alone:
-    then the hypotheses scored alone give the odds."""
+    then the hypotheses scored alone give the odds.
+
+    Also returns the most likely different explanation (None when there is
+    no likelihood to compare, or the other follower of the credit decides):
+    what the robot would ask the human about when the odds stay low."""
     if v.joint:
         win = v.best if v.best is not None else v.suggested
         key = ("missing",) if v.best is None else outcome_of(win) if win else None
         alone = [h for h in v.single if h.explains and outcome_of(h) == key]
         if not alone:
-            return 0.0
+            return 0.0, None
         best = max(alone, key=lambda h: h.score.share)
         v = Verdict(
             decision=v.decision,
@@ -523,7 +537,7 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
         hopeful = any(
             model.touched(h.score) and h.score.share > RESIDUAL_FLOOR for h in v.hypotheses
         )
-        return 0.0 if hopeful else math.inf
+        return (0.0 if hopeful else math.inf), None
     k = max(int(v.k), 1)
     mine = outcome_of(win) if v.best is not None else ("missing",)
 
@@ -550,7 +564,7 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
             p_win = min(max(p_win, 1e-300), 1.0 - 1e-16)
             credit_odds = math.log(p_win / (1.0 - p_win))
     if not rivals:
-        return credit_odds
+        return credit_odds, None
 
     def log_p(share: float) -> float:
         return pooled_log_likelihood(model.residual(share), n, k, scatter)
@@ -571,7 +585,9 @@ def margin(v: Verdict, model: ShareModel, n: int = 1, scatter: float = 0.0) -> f
         top = float(logs.max())
         return top + math.log(float(np.mean(np.exp(logs - top))))
 
-    return min(evidence_of(win) - max(evidence_of(h) for h in rivals), credit_odds)
+    rival = max(rivals, key=evidence_of)
+    odds = evidence_of(win) - evidence_of(rival)
+    return (odds, rival) if odds <= credit_odds else (credit_odds, None)
 
 
 def pooled_log_likelihood(r: float, n: int, k: int, scatter: float = 0.0) -> float:
@@ -791,13 +807,19 @@ def judge(
     weights, which tell apart near-tied explanations by different features
     (Hypothesis.strength); None treats every feature alike. `pooled`: (n,
     scatter) when u_h is the mean of n pushes at one waypoint (:func:`evidence`)."""
+    from dataclasses import replace
+
     weights = dict(zip(feature_set.names, np.ones(len(feature_set)) if theta is None else theta))
     sets = hypothesis_sets(feature_set, candidates, objects_now)
     known = learned_templates(sets, xi_r, model)
     hyps = []
     for fs, meta in sets:
         shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
-        found = [h for h in _hypotheses(meta, shares, model, weights) if h.feature not in known]
+        found = [
+            h if h.kind != "missing" else replace(h, template=(fs.features[j], fs.objects))
+            for j, h in enumerate(_hypotheses(meta, shares, model, weights))
+        ]
+        found = [h for h in found if h.feature not in known]
         if PROFILE_WIDTHS and any(h.kind == "missing" for h in found):
             found += _profiled(fs, found, (xi_r, u_h, deformation, index, basis), model)
         hyps += found

@@ -608,12 +608,18 @@ class Diagnoser:
     templates: let missing features of known kinds (the proximity to each
         object seen, the height) compete with the robot's own
         (corrigible.diagnosis.templates).
-    ask: when the verdict is ambiguous, who chooses between the near-tied
-        explanations (the paper's future work: query the human). Called as
+    ask: who chooses when the verdict is ambiguous, or still under
+        :data:`corrigible.diagnosis.CONFIDENCE` when the robot may pool no
+        more pushes (the paper's future work: query the human). Shown are the
+        near-tied explanations, and when unsure also the most likely
+        different one (:func:`corrigible.diagnosis.margin_and_rival`; a
+        missing feature of a known kind as its template); an unsure
+        "missing" verdict asks for the feature (the teacher) instead. Called as
         ask(options, xi_r, xi_h, index) with options a list of (Hypothesis,
         FeatureSet holding that explanation's feature alone); returns the index
         of the chosen one, or None to keep the robot's pick. :class:`HumanChoice`
-        answers for a simulated human. None: never ask.
+        answers for a simulated human. None: never ask. An ambiguous verdict
+        asks at once instead of pooling repeats.
     max_pooled: how many pushes at one waypoint of one plan the robot may pool
         before it acts. While the verdict on their mean is not
         :data:`corrigible.diagnosis.CONFIDENCE` sure (diagnosis.margin), the
@@ -699,14 +705,20 @@ class Diagnoser:
                     out.append(Candidate(key, "new", src, o_train - pos, pos))
         return out
 
-    def _asked(self, learner, xi_r, u_h, index, v, cands, out):
-        """The explanation the human chose among the near-tied ones."""
+    def _asked(self, learner, xi_r, u_h, index, shown: list, cands, out):
+        """The explanation the human chose among those shown (a missing
+        feature of a known kind shown as its template)."""
         from ._core import FeatureSet
         from .diagnosis import follow
 
         fs = learner.feature_set
         options = []
-        for h in v.near:
+        for h in shown:
+            if h.kind == "missing":
+                if h.template is None:
+                    continue  # nothing to show
+                options.append((h, FeatureSet(fs.robot, [h.template[0]], h.template[1])))
+                continue
             inner = fs.features[fs.names.index(h.feature)]
             objects = dict(fs.objects)
             if h.kind == "as-is":
@@ -719,9 +731,9 @@ class Diagnoser:
             options.append((h, FeatureSet(fs.robot, [f], objects)))
         xi_h = learner.deformation.apply(xi_r, u_h, index)
         pick = self.ask(options, xi_r, xi_h, index)
-        out.info["asked"] = [h.key for h in v.near]
+        out.info["asked"] = [h.key for h, _ in options]
         if pick is None or not 0 <= int(pick) < len(options):
-            return v.best
+            return shown[0]
         out.info["answer"] = options[int(pick)][0].key
         return options[int(pick)][0]
 
@@ -732,7 +744,7 @@ class Diagnoser:
 
     def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
         from ._core import Feature, FeatureSet
-        from .diagnosis import RESIDUAL_FLOOR, SURE_LOG_ODDS, follow, judge, margin
+        from .diagnosis import RESIDUAL_FLOOR, SURE_LOG_ODDS, follow, judge, margin_and_rival
         from .errors import Error
         from .explain import explained_shares, push_basis
 
@@ -756,7 +768,7 @@ class Diagnoser:
             pooled=(n, scatter),
         )
         info = {"threshold": self.model.threshold, "pooled": n}
-        m = margin(v, self.model, n, scatter)
+        m, rival = margin_and_rival(v, self.model, n, scatter)
         info["margin"] = m if math.isfinite(m) else None
         out = Outcome(v.decision, v, fs0, theta0, 0.0, info=info, pooled=pooled)
         settled = m >= SURE_LOG_ODDS or (n > 1 and scatter < RESIDUAL_FLOOR)
@@ -766,9 +778,20 @@ class Diagnoser:
             return out
         self.pending = None
         best = v.best
-        if v.ambiguous and self.ask is not None:
-            best = self._asked(learner, xi_r, u_h, index, v, cands, out)
-            out.decision = "aligned" if best.kind == "as-is" else "misaligned"
+        if self.ask is not None and (v.ambiguous or not settled):
+            # Near-tied, or still unsure when the pushes ran out: the human
+            # chooses, shown the near-tied explanations and the most likely
+            # different one. Not for a missing feature: teaching it is the
+            # question (dev: asking there turned 9 right "missing" verdicts
+            # into another object's proximity as it is, and fixed 2).
+            shown = list(v.near) or ([v.best] if v.best is not None else [])
+            if not settled and rival is not None and rival.key not in {h.key for h in shown}:
+                shown.append(rival)
+            if len(shown) > 1:
+                best = self._asked(learner, xi_r, u_h, index, shown, cands, out)
+                out.decision = {"as-is": "aligned", "missing": "missing"}.get(
+                    best.kind, "misaligned"
+                )
         if out.decision == "aligned":
             out.gamma = self.model.gamma(best.score)
             return out

@@ -13,7 +13,8 @@ human (the same random stream, so the first push is the same push).
 * ``repair``: this project's diagnosis: every hypothesis scored by the
   explained share on every push (corrigible.repair.Diagnoser).
 * ``repair_ask``: the same, asking the human to choose when the verdict is
-  ambiguous (corrigible.repair.HumanChoice; every answer is a query).
+  ambiguous, or still unsure when the pushes ran out
+  (corrigible.repair.HumanChoice; every answer is a query).
 * ``oracle``: a robot with the human's true features at the true positions,
   learning the weights with the plain update; regret is measured against it.
 
@@ -91,9 +92,13 @@ def verdict_of(method: str, record) -> dict | None:
         if v is None:
             return None
         best = v.get("best") or {}
-        if e.get("answer"):  # the human chose among the near-tied explanations
+        if e.get("answer"):  # the human chose among the explanations shown
             best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), best)
-            v = {**v, "decision": "aligned" if best.get("kind") == "as-is" else "misaligned"}
+            kind = best.get("kind")
+            v = {
+                **v,
+                "decision": {"as-is": "aligned", "missing": "missing"}.get(kind, "misaligned"),
+            }
         obj = best.get("object")
         if obj is not None and obj.startswith("unnamed@"):
             obj = best.get("source")
