@@ -729,6 +729,8 @@ class Diagnoser:
                 if reads_now:
                     objects[c.alias] = np.asarray(c.position, float)
             options.append((h, FeatureSet(fs.robot, [f], objects)))
+        if len(options) < 2:
+            return shown[0]  # nothing to choose between
         xi_h = learner.deformation.apply(xi_r, u_h, index)
         pick = self.ask(options, xi_r, xi_h, index)
         out.info["asked"] = [h.key for h, _ in options]
