@@ -271,22 +271,49 @@ def test_the_replay_counts_each_stored_push_once_for_the_new_weight_only():
     assert out.theta[m] > 0  # the stored pushes were about it: its weight grew
 
 
-def test_an_ambiguous_verdict_can_ask_the_human_and_the_answer_is_recorded():
-    """A scene whose first verdict is ambiguous: with ask=HumanChoice the
-    simulated human chooses, the choice is the explanation that behaves like
-    its true feature, and the outcome records the question and the answer."""
-    from corrigible.repair import HumanChoice
-
-    found = None
+def _ambiguous_multi_object():
+    """The first multi-object dev scene whose first verdict is ambiguous:
+    (spec, scenario, first push)."""
     for seed in range(40):
         spec = generate("multi_object", seed)
         s = spec.scenario()
         fp = runner.first_push(s)
         plain = Diagnoser(s.positions("test"), appearance=runner.appearance(s))
         if plain(fp.learner, fp.xi, fp.push.u, fp.index).verdict.ambiguous:
-            found = fp
-            break
-    assert found, "no ambiguous first push in 40 multi-object dev scenes"
+            return spec, s, fp
+    raise AssertionError("no ambiguous first push in 40 multi-object dev scenes")
+
+
+def test_run_with_ask_reports_the_question_and_the_answer():
+    """`corrigible run --ask` (run_scenario(ask=True)): the ambiguous first
+    verdict asks the simulated human, and the text report shows the options
+    and the answer; without ask nothing is asked. Asking needs the share
+    diagnosis."""
+    from corrigible.errors import ParameterError
+
+    spec, s, _ = _ambiguous_multi_object()
+    s = dataclasses.replace(s, corrections=1)
+    asked = runner.run_scenario(s, simulate=False, repair=True, ask=True)
+    extra = asked.corrections[0].extra
+    assert len(extra["asked"]) >= 2 and extra["answer"] in extra["asked"]
+    text = runner.format_report(s, asked)
+    assert (
+        f"asked the human to choose: {', '.join(extra['asked'])}; answer: {extra['answer']}" in text
+    )
+    plain = runner.run_scenario(s, simulate=False, repair=True)
+    assert "asked" not in plain.corrections[0].extra
+    assert "asked the human" not in runner.format_report(s, plain)
+    with pytest.raises(ParameterError, match="ask: needs the share diagnosis"):
+        runner.run_scenario(s, simulate=False, repair=True, diagnosis="beta", ask=True)
+
+
+def test_an_ambiguous_verdict_can_ask_the_human_and_the_answer_is_recorded():
+    """A scene whose first verdict is ambiguous: with ask=HumanChoice the
+    simulated human chooses, the choice is the explanation that behaves like
+    its true feature, and the outcome records the question and the answer."""
+    from corrigible.repair import HumanChoice
+
+    spec, s, fp = _ambiguous_multi_object()
     learner, human, xi, index, u = fp.learner, fp.human, fp.xi, fp.index, fp.push.u
     choice = HumanChoice(human)
     d = Diagnoser(s.positions("test"), appearance=runner.appearance(s), ask=choice)

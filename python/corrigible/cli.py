@@ -112,6 +112,7 @@ def _run(args: argparse.Namespace) -> int:
         diagnosis=args.diagnosis,
         model=_share_model(args),
         gui_hold=args.gui_hold,
+        ask=args.ask,
     )
     if args.save is not None:
         from . import persist
@@ -418,6 +419,12 @@ def main(argv: list[str] | None = None) -> int:
         "--share-model",
         metavar="FILE",
         help="the share model fitted by `corrigible calibrate --share` (default: built in)",
+    )
+    run.add_argument(
+        "--ask",
+        action="store_true",
+        help="when a verdict is ambiguous, or still unsure once the pushes run out, the "
+        "simulated human chooses among the explanations (share diagnosis only)",
     )
     run.set_defaults(func=_run)
     demo = sub.add_parser("demo", help="the paper's experiment on the bundled scenarios (headless)")

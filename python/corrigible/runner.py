@@ -216,6 +216,7 @@ def run_scenario(
     model=None,
     teacher=None,
     gui_hold: float | None = None,
+    ask: bool = False,
 ) -> RunResult:
     """Algorithm 1 on a scenario. With `simulate`, each plan is executed in
     PyBullet and u_H is what the arm's torque sensing measured during the push;
@@ -226,11 +227,18 @@ def run_scenario(
     ShareModel); `diagnosis="beta"` is the paper's rule (beta-hat and
     beta_Delta against the relevance densities, run only after a low-confidence
     push), with `policy`. `teacher` answers requests for a missing feature
-    (default: FERL from the simulated human's traces)."""
+    (default: FERL from the simulated human's traces). `ask` (share
+    diagnosis only): when a verdict is ambiguous, or still unsure once the
+    pushes may pool no more, the simulated human chooses among the
+    explanations (corrigible.repair.HumanChoice; `evaluate`'s repair_ask)."""
     if diagnosis not in ("share", "beta"):
         from .errors import ParameterError
 
         raise ParameterError(f"diagnosis: must be 'share' or 'beta', got {diagnosis!r}")
+    if ask and not (repair and diagnosis == "share" and on_low_confidence is None):
+        from .errors import ParameterError
+
+        raise ParameterError("ask: needs the share diagnosis (repair=True, diagnosis='share')")
     say = progress or (lambda s: None)
     rng = np.random.default_rng(scenario.seed)
     robot = Robot.from_urdf(scenario.urdf, scenario.ee_link)
@@ -244,7 +252,7 @@ def run_scenario(
     scene = make_scene(scenario, gui=gui) if simulate else None
     diagnoser = None
     if repair and on_low_confidence is None:
-        from .repair import Diagnoser, Repairer, Teacher
+        from .repair import Diagnoser, HumanChoice, Repairer, Teacher
 
         # Algorithm 2: the robot sees where the objects are now; the simulated
         # human teaches a missing feature when asked.
@@ -263,6 +271,7 @@ def run_scenario(
                 identities_known=scenario.learner_identities == "known",
                 appearance=appearance(scenario),
                 max_pooled=max_pooled(scenario.corrections),
+                ask=HumanChoice(human, seed=scenario.seed) if ask else None,
             )
         elif policy is None:
             from .repair import AlignmentPolicy
@@ -549,6 +558,11 @@ def _diagnosis_lines(extra: dict) -> list[str]:
             out.append(
                 f"  credit between the features that follow {best['object']}: {a} {p:.2f}, "
                 f"{b} {1.0 - p:.2f} (posterior over how this push splits between them)"
+            )
+        if extra.get("asked"):
+            out.append(
+                f"  asked the human to choose: {', '.join(extra['asked'])}; "
+                f"answer: {extra.get('answer') or 'none (the robot kept its pick)'}"
             )
         if extra.get("reason"):
             out.append(f"  repair failed: {extra['reason']}")
