@@ -786,7 +786,7 @@ class Diagnoser:
             # different one. Not for a missing feature: teaching it is the
             # question (dev: asking there turned 9 right "missing" verdicts
             # into another object's proximity as it is, and fixed 2; showing
-            # every template within the tie as well, 4 and 2).
+            # every template within the tie as well: 4 broken, 2 fixed).
             shown = list(v.near) or ([v.best] if v.best is not None else [])
             if not settled and rival is not None and rival.key not in {h.key for h in shown}:
                 shown.append(rival)
