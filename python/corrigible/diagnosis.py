@@ -815,8 +815,11 @@ def judge(
     hyps = []
     for fs, meta in sets:
         shares = explained_shares(fs, xi_r, u_h, deformation, index, basis)
+        # What an asking robot shows for a missing feature (each read of
+        # fs.features builds every Feature again, so once per set).
+        features, objects = fs.features, fs.objects
         found = [
-            h if h.kind != "missing" else replace(h, template=(fs.features[j], fs.objects))
+            h if h.kind != "missing" else replace(h, template=(features[j], objects))
             for j, h in enumerate(_hypotheses(meta, shares, model, weights))
         ]
         found = [h for h in found if h.feature not in known]

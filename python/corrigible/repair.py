@@ -746,7 +746,14 @@ class Diagnoser:
 
     def __call__(self, learner, xi_r, u_h, index: int, history=()) -> Outcome:
         from ._core import Feature, FeatureSet
-        from .diagnosis import RESIDUAL_FLOOR, SURE_LOG_ODDS, follow, judge, margin_and_rival
+        from .diagnosis import (
+            RESIDUAL_FLOOR,
+            SURE_LOG_ODDS,
+            follow,
+            judge,
+            margin_and_rival,
+            outcome_of,
+        )
         from .errors import Error
         from .explain import explained_shares, push_basis
 
@@ -792,9 +799,7 @@ class Diagnoser:
                 shown.append(rival)
             if len(shown) > 1:
                 best = self._asked(learner, xi_r, u_h, index, shown, cands, out)
-                out.decision = {"as-is": "aligned", "missing": "missing"}.get(
-                    best.kind, "misaligned"
-                )
+                out.decision = outcome_of(best)[0]
         if out.decision == "aligned":
             out.gamma = self.model.gamma(best.score)
             return out
