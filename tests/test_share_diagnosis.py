@@ -367,6 +367,67 @@ def test_an_unsure_verdict_asks_when_the_pushes_run_out_and_may_show_a_template(
     assert "asked" not in out2.info
 
 
+def test_a_taught_feature_the_robot_has_makes_the_verdict_that_feature():
+    """aligned dev seed 207: a noisy push at one waypoint (max_pooled=1) is
+    "missing" by the templates (a 3-D proximity to obj0 at some width beats
+    the robot's planar one). The exact teacher then teaches obj0, which is the
+    robot's own feature: the verdict becomes "aligned" on it and nothing is
+    learned. A missing feature the robot does not have is still learned
+    (missing dev seed 1)."""
+    from corrigible.diagnosis import Candidate, known_as
+
+    spec = generate("aligned", 207)
+    assert spec.human == "noisy" and spec.label["feature"] == "obj0"
+    s = spec.scenario()
+    fp = runner.first_push(s)
+    args = (fp.learner, fp.xi, fp.push.u, fp.index)
+    kw = dict(appearance=runner.appearance(s), max_pooled=1)
+    assert Diagnoser(s.positions("test"), **kw)(*args).decision == "missing"
+    out = Diagnoser(s.positions("test"), teacher=ExactTeacher(fp.human), **kw)(*args)
+    assert out.decision == "aligned" and out.verdict.decision == "aligned"
+    assert out.verdict.best.feature == "obj0" and out.info["taught_is_known"] == "obj0"
+    assert out.learned == [] and out.feature_set.names == fp.learner.feature_set.names
+    assert 0.0 < out.gamma <= 1.0
+    assert any(
+        "taught: obj0, the same function" in line
+        for line in runner._diagnosis_lines(
+            {
+                **out.to_json(),
+                "threshold": out.info["threshold"],
+                "beta_detected": 1.0,
+                "beta_repaired": 1.0,
+            }
+        )
+    )
+
+    spec = generate("missing", 1)
+    s = spec.scenario()
+    fp = runner.first_push(s)
+    out = Diagnoser(s.positions("test"), teacher=ExactTeacher(fp.human), **kw)(
+        fp.learner, fp.xi, fp.push.u, fp.index
+    )
+    assert out.decision == "missing" and out.learned == ["learned_1"]
+    assert "taught_is_known" not in out.info
+
+    # known_as: the same function (as it is, or following a moved object) is
+    # found; another object's proximity and a constant feature are not.
+    fs = fp.learner.feature_set
+    name = fs.names[0]
+    inner = fs.features[0]
+    states = fp.xi
+    assert known_as(fs, [], inner, {}, states) == (name, "as-is", None)
+    obj = inner.to_dict()["object"]
+    delta = np.array([0.0, 0.2, 0.0])
+    moved = Candidate(obj, "moved", obj, delta, np.asarray(fs.objects[obj]) - delta)
+    shifted = cg.Feature.shifted("taught", inner, delta)
+    found = known_as(fs, [moved], shifted, {}, states)
+    assert found[:2] == (name, "moved") and found[2] is moved
+    assert known_as(fs, [], shifted, {}, states) is None
+    other = cg.features.Proximity("other", "elsewhere", 0.2)
+    assert known_as(fs, [], other, {"elsewhere": [0.3, -0.4, 0.1]}, states) is None
+    assert known_as(fs, [], cg.features.Height("flat", -50.0, 0.1), {}, states) is None
+
+
 def test_templates_leave_out_what_the_robot_already_has(panda):
     """A missing proximity at the place of one of the robot's own (or where a
     candidate object would take it) is the robot's feature at another width,

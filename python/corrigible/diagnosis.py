@@ -786,6 +786,49 @@ def hypothesis_sets(
     return out
 
 
+def known_as(
+    feature_set: FeatureSet,
+    candidates: list[Candidate],
+    taught: Feature,
+    objects: dict,
+    states,
+) -> tuple | None:
+    """Which of the robot's hypotheses a feature the human taught already is:
+    the meta (name, kind, Candidate or None) of the robot's feature, as it is or
+    following a candidate object, whose values over `states` (configurations,
+    e.g. the waypoints of xi_R and xi_H) are those of the taught feature up to
+    scale and offset: a centred cosine within :data:`RESIDUAL_FLOOR` of 1, the
+    same function to rounding. None when the taught feature is new, or when it
+    is constant over the states. `objects`: positions the taught feature reads
+    that the robot has none for.
+
+    Only the same function counts: a feature learned from traces is never
+    exactly one the robot has, so this is no test of nearness. On dev, a
+    looser test was no sameness at all: the proximity to the missing object
+    correlated up to 0.9995 along xi_R with another object's (a centred
+    cosine of at least the share threshold along xi_R, as
+    :func:`learned_templates` uses, matched 38 of the 243 taught features that
+    were right to be new)."""
+    states = np.asarray(states, float)
+
+    def centred(values):
+        v = values - values.mean(axis=0)
+        n = np.linalg.norm(v, axis=0)
+        return np.divide(v, n, out=np.zeros_like(v), where=n > 0.0)
+
+    robot = feature_set.robot
+    mine = FeatureSet(robot, [taught], {**feature_set.objects, **objects})
+    mine = centred(np.asarray(mine.waypoint_values(states)))[:, 0]
+    if not np.any(mine):
+        return None
+    for fs, meta in hypothesis_sets(feature_set, candidates):
+        cos = mine @ centred(np.asarray(fs.waypoint_values(states)))
+        j = int(np.argmax(cos))
+        if cos[j] >= 1.0 - RESIDUAL_FLOOR:
+            return meta[j]
+    return None
+
+
 def judge(
     feature_set: FeatureSet,
     xi_r,

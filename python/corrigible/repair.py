@@ -23,7 +23,7 @@ Two ways to decide, one module:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -489,6 +489,25 @@ def _scatter(pushes: list, basis) -> float:
     return float(np.sum((y - mean) ** 2)) / size if size > 0.0 else math.inf
 
 
+def _hypothesis_of(v, meta):
+    """The verdict's hypothesis for the robot's feature `meta` = (name, kind,
+    Candidate or None), as :func:`corrigible.diagnosis.known_as` names it: for
+    a joint verdict the one scored with the others (its features as they are
+    form one hypothesis, named after this feature here); None if the push
+    does not touch that feature."""
+    name, kind, c = meta
+    joint = v.hypotheses[len(v.single) :] if v.joint else []
+    for h in [*joint, *(v.single if v.joint else v.hypotheses)]:
+        if h.kind != kind:
+            continue
+        if kind == "as-is":
+            if h.feature == name or any(h is j for j in joint):
+                return replace(h, feature=name)
+        elif h.feature == name and h.object == c.object and h.source == c.source:
+            return h
+    return None
+
+
 def _reads_every_object(feature) -> bool:
     """A learned feature (possibly shifted) reads the whole task state."""
     return objects_read(feature) is None
@@ -597,6 +616,10 @@ class Diagnoser:
         in the span of J_v^T) or "torque" (any joint torque).
     teacher: asked for a feature when none explains the push (Teacher: FERL
         from traces; ExactTeacher: the true feature); None leaves it missing.
+        A taught feature that is one the robot has, as it is or following an
+        object (the same function: :func:`corrigible.diagnosis.known_as`),
+        makes the verdict that feature's and adds nothing (info
+        "taught_is_known" names what was taught).
     identities_known: False when the robot sees positions but not which object
         is which (the paper's object-uncertainty remark): every unexplained
         position is paired with every training object no longer at its place
@@ -751,6 +774,7 @@ class Diagnoser:
             SURE_LOG_ODDS,
             follow,
             judge,
+            known_as,
             margin_and_rival,
             outcome_of,
         )
@@ -800,6 +824,28 @@ class Diagnoser:
             if len(shown) > 1:
                 best = self._asked(learner, xi_r, u_h, index, shown, cands, out)
                 out.decision = outcome_of(best)[0]
+        taught = None
+        if out.decision == "missing" and self.teacher is not None:
+            xi_h = learner.deformation.apply(xi_r, u_h, index)
+            name = f"learned_{self.learned_count + 1}"
+            try:
+                feature, taught_info = self.teacher.teach(learner, xi_r, xi_h, index, name)
+            except Error as e:  # the teacher could not teach: say so, change nothing
+                out.decision, out.reason = "repair_failed", f"the teacher could not teach: {e}"
+                return out
+            extra = taught_info.pop("objects", {})
+            # A feature the robot has (as it is, or following an object),
+            # taught again, says the push was about that one: no new feature.
+            meta = known_as(fs0, cands, feature, extra, np.vstack([xi_r, xi_h]))
+            h = None if meta is None else _hypothesis_of(v, meta)
+            if h is None:
+                taught = (name, feature, taught_info, extra)
+            else:
+                best, out.decision = h, outcome_of(h)[0]
+                out.verdict = v = replace(
+                    v, decision=out.decision, best=h, suggested=None, ambiguous=False, near=[]
+                )
+                out.info["taught_is_known"] = taught_info.get("taught_feature", name)
         if out.decision == "aligned":
             out.gamma = self.model.gamma(best.score)
             return out
@@ -846,18 +892,12 @@ class Diagnoser:
                     objects[cand.alias] = np.asarray(cand.position, float)
             fs = FeatureSet(fs.robot, feats, objects)
             mark = (best.object, cand.position)
-        elif self.teacher is not None:
-            xi_h = learner.deformation.apply(xi_r, u_h, index)
-            name = f"learned_{self.learned_count + 1}"
-            try:
-                feature, info = self.teacher.teach(learner, xi_r, xi_h, index, name)
-            except Error as e:  # the teacher could not teach: say so, change nothing
-                out.decision, out.reason = "repair_failed", f"the teacher could not teach: {e}"
-                return out
-            fs = with_feature(fs, feature, info.pop("objects", {}))
+        elif taught is not None:
+            name, feature, taught_info, extra = taught
+            fs = with_feature(fs, feature, extra)
             theta = np.append(theta, 0.0)
             out.learned.append(name)
-            out.info.update(info)
+            out.info.update(taught_info)
             mark = None
         else:
             return out  # missing, and nobody to ask: nothing is learned
@@ -874,8 +914,6 @@ class Diagnoser:
             key=lambda f: (self.model.explains(f), f.share),
         )
         if v.joint and pushed.gradients is not None and self.model.touched(after):
-            from dataclasses import replace
-
             from .explain import joint_share
 
             rows = [

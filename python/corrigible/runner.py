@@ -564,6 +564,11 @@ def _diagnosis_lines(extra: dict) -> list[str]:
                 f"  asked the human to choose: {', '.join(extra['asked'])}; "
                 f"answer: {extra.get('answer') or 'none (the robot kept its pick)'}"
             )
+        if extra.get("taught_is_known"):
+            out.append(
+                f"  taught: {extra['taught_is_known']}, the same function as a feature the robot "
+                "has: the verdict is that feature's, nothing is learned"
+            )
         if extra.get("reason"):
             out.append(f"  repair failed: {extra['reason']}")
         pooled, odds = extra.get("pooled", 1), extra.get("margin")
