@@ -10,7 +10,9 @@
 //! each selected path then runs n more times (for `perf stat`).
 
 use corrigible::batch;
-use corrigible::correction::{optimal_correction, CorrectionOptions, CorrectionProblem};
+use corrigible::correction::{
+    optimal_correction, optimal_correction_from, CorrectionOptions, CorrectionProblem,
+};
 use corrigible::deformation::Deformation;
 use corrigible::diagnosis::{diagnose, shift_trajectory, DiagnosisOptions};
 use corrigible::features::{raw_state_dim, Feature, FeatureSet};
@@ -186,6 +188,13 @@ fn main() {
     report(
         "u_star/T=20,M=2",
         count(|| optimal_correction(&fs, &xi, &target, &d, INDEX, &subset, &copts).unwrap()),
+    );
+    report(
+        "u_star/T=20,M=2,from_u_H",
+        count(|| {
+            optimal_correction_from(&fs, &xi, &target, &d, INDEX, &subset, &copts, Some(&u_h[..]))
+                .unwrap()
+        }),
     );
     let target_w = fs.phi(&whole.apply(&xi, &u_h, INDEX).unwrap()).unwrap();
     report(

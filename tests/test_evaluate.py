@@ -62,6 +62,34 @@ def test_right_needs_the_object_and_feature_for_misaligned():
     assert is_right(None, label) is None
 
 
+def test_an_answer_counts_unless_the_feature_then_taught_was_one_the_robot_has():
+    """verdict_of scores the explanation the human chose; when the human then
+    taught a feature the robot has (the Diagnoser made the verdict that one's),
+    the recorded verdict counts, not the answer."""
+    from types import SimpleNamespace
+
+    from corrigible.evaluate.methods import verdict_of
+
+    moved = {"feature": "obj0", "kind": "moved", "object": "obj0", "source": "obj0"}
+    template = {"feature": "proximity to obj0", "kind": "missing", "object": None, "source": None}
+    extra = {
+        "decision": "misaligned",
+        "verdict": {"decision": "misaligned", "best": moved, "hypotheses": [moved, template]},
+        "answer": "proximity to obj0@None",
+    }
+    chosen = verdict_of("repair_ask", SimpleNamespace(extra=extra))
+    assert chosen["decision"] == "missing" and chosen["feature"] == "proximity to obj0"
+    extra["taught_is_known"] = "obj0"
+    kept = verdict_of("repair_ask", SimpleNamespace(extra=extra))
+    assert kept == {
+        "decision": "misaligned",
+        "object": "obj0",
+        "feature": "obj0",
+        "ambiguous": False,
+        "outcome": "misaligned",
+    }
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny")

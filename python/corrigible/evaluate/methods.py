@@ -92,7 +92,9 @@ def verdict_of(method: str, record) -> dict | None:
         if v is None:
             return None
         best = v.get("best") or {}
-        if e.get("answer"):  # the human chose among the explanations shown
+        # The human chose among the explanations shown, unless the feature it
+        # then taught was one the robot has (the verdict was made that one's).
+        if e.get("answer") and not e.get("taught_is_known"):
             best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), best)
             kind = best.get("kind")
             v = {
