@@ -51,6 +51,14 @@ Earlier, weight x lowering against weight x sensitivity: 89.1 -> 89.7 %. Then:
   push is credited to the one with the human's largest weighted change, the
   weights estimated from the push itself (:func:`_credit`).
 
+A "missing" verdict asks the teacher for the feature; a taught feature that is
+one the robot has, as it is or following an object (the same function over
+the push's states, :func:`known_as`), makes the verdict that feature's, and
+nothing is added (:class:`corrigible.repair.Diagnoser`). Dev, full preset:
+96.5 -> 97.1 % (noisy 94.6 -> 95.8 %; 10 fixed, 0 broken), with the exact
+teacher; a network learned from traces is never exactly one of the robot's
+features, so with FERL it does not fire.
+
 When another hypothesis is within the tie, the verdict says ``ambiguous``: the
 robot acts on the winner and reports that it could ask.
 
