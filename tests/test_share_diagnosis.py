@@ -333,9 +333,11 @@ def test_an_unsure_verdict_asks_when_the_pushes_run_out_and_may_show_a_template(
     repeat) leaves the robot at odds under 19:1 and not tied, naming another
     object's proximity as it is. Asking, the robot shows its winner and the
     most likely different explanation, here a missing proximity to obj0 (as
-    its template); the human names the template and the verdict is missing."""
+    its template, at a width that is not the human's). Neither is the human's
+    feature, so it answers "none of these" and the verdict is missing. Shown
+    its own feature among the options, the human names it."""
     from corrigible.diagnosis import SURE_LOG_ODDS
-    from corrigible.repair import HumanChoice
+    from corrigible.repair import NONE_OF_THESE, HumanChoice
 
     spec = generate("missing", 9)
     assert spec.human == "noisy" and spec.label == {
@@ -354,9 +356,17 @@ def test_an_unsure_verdict_asks_when_the_pushes_run_out_and_may_show_a_template(
     out = d(*args)
     assert choice.queries == 1
     assert out.info["asked"][0] == plain.verdict.best.key
-    assert out.info["answer"] in out.info["asked"][1:]
-    assert out.info["answer"].endswith("proximity to obj0@None")
-    assert out.decision == "missing"
+    assert out.info["asked"][1].endswith("proximity to obj0@None")
+    assert out.info["answer"] == "none of these"
+    assert out.decision == "missing" and out.learned == []
+    # The human's own feature among the options is named; without it, none is.
+    hfs = fp.human.feature_set
+    own = cg.FeatureSet(hfs.robot, [hfs.features[hfs.names.index("obj0")]], hfs.objects)
+    other = cg.FeatureSet(hfs.robot, [hfs.features[hfs.names.index("obj1")]], hfs.objects)
+    xi_h = fp.learner.deformation.apply(fp.xi, fp.push.u, fp.index)
+    ask = HumanChoice(fp.human)
+    assert ask([(None, other), (None, own)], fp.xi, xi_h, fp.index) == 1
+    assert ask([(None, other)], fp.xi, xi_h, fp.index) == NONE_OF_THESE
     # A verdict sure at 19:1 asks nothing.
     sure = next(seed for seed in range(20) if generate("missing", seed).human == "rational")
     s2 = generate("missing", sure).scenario()

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ._core import RelevanceModel
-from .diagnosis import objects_read
+from .diagnosis import RESIDUAL_FLOOR, objects_read
 from .errors import Error, ParameterError
 
 
@@ -230,13 +230,20 @@ class ExactTeacher:
         return feature, {**info, "objects": extra} if extra else info
 
 
+#: What an `ask` callback returns when none of the explanations shown is the
+#: one the push was about: the robot then takes the feature to be missing and
+#: asks the teacher for it.
+NONE_OF_THESE = -1
+
+
 @dataclass
 class HumanChoice:
     """A simulated human answering "which of these is it?": shown each candidate
-    explanation, it names the one that behaves most like the feature its push
-    was about (the largest correlation of values over states near the push:
-    the waypoints of xi_R and xi_H and random configurations around the pushed
-    ones). Each call is one query."""
+    explanation, it names the one that is the feature its push was about (its
+    values over states near the push, the waypoints of xi_R and xi_H and random
+    configurations around the pushed ones, those of that feature up to scale
+    and offset: a centred cosine within diagnosis.RESIDUAL_FLOOR of 1), and
+    answers :data:`NONE_OF_THESE` when none is. Each call is one query."""
 
     human: object  # a SimulatedHuman
     n_probes: int = 60
@@ -262,7 +269,8 @@ class HumanChoice:
             vals = fs.waypoint_values(probes)[:, 0]
             ok = np.std(vals) > 0 and np.std(truth) > 0
             scores.append(float(np.corrcoef(vals, truth)[0, 1]) if ok else -1.0)
-        return int(np.argmax(scores))
+        best = int(np.argmax(scores))
+        return best if scores[best] >= 1.0 - RESIDUAL_FLOOR else NONE_OF_THESE
 
 
 class Repairer:
@@ -640,7 +648,8 @@ class Diagnoser:
         "missing" verdict asks for the feature (the teacher) instead. Called as
         ask(options, xi_r, xi_h, index) with options a list of (Hypothesis,
         FeatureSet holding that explanation's feature alone); returns the index
-        of the chosen one, or None to keep the robot's pick. :class:`HumanChoice`
+        of the chosen one, None to keep the robot's pick, or
+        :data:`NONE_OF_THESE` (the feature is missing: the teacher is asked). :class:`HumanChoice`
         answers for a simulated human. None: never ask. An ambiguous verdict
         asks at once instead of pooling repeats.
     max_pooled: how many pushes at one waypoint of one plan the robot may pool
@@ -757,6 +766,9 @@ class Diagnoser:
         xi_h = learner.deformation.apply(xi_r, u_h, index)
         pick = self.ask(options, xi_r, xi_h, index)
         out.info["asked"] = [h.key for h, _ in options]
+        if pick == NONE_OF_THESE:
+            out.info["answer"] = "none of these"
+            return None
         if pick is None or not 0 <= int(pick) < len(options):
             return shown[0]
         out.info["answer"] = options[int(pick)][0].key
@@ -823,7 +835,7 @@ class Diagnoser:
                 shown.append(rival)
             if len(shown) > 1:
                 best = self._asked(learner, xi_r, u_h, index, shown, cands, out)
-                out.decision = outcome_of(best)[0]
+                out.decision = "missing" if best is None else outcome_of(best)[0]
         taught = None
         if out.decision == "missing" and self.teacher is not None:
             xi_h = learner.deformation.apply(xi_r, u_h, index)

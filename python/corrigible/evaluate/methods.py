@@ -95,8 +95,8 @@ def verdict_of(method: str, record) -> dict | None:
         # The human chose among the explanations shown, unless the feature it
         # then taught was one the robot has (the verdict was made that one's).
         if e.get("answer") and not e.get("taught_is_known"):
-            best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), best)
-            kind = best.get("kind")
+            best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), {})
+            kind = best.get("kind", "missing")  # or "none of these"
             v = {
                 **v,
                 "decision": {"as-is": "aligned", "missing": "missing"}.get(kind, "misaligned"),
