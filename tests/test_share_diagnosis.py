@@ -438,6 +438,33 @@ def test_a_taught_feature_the_robot_has_makes_the_verdict_that_feature():
     assert known_as(fs, [], cg.features.Height("flat", -50.0, 0.1), {}, states) is None
 
 
+def test_the_exact_teacher_teaches_a_gap_whose_ends_moved_apart_as_the_human_has_it():
+    """multi_object dev seed 93: obj1, one end of the gap, moved. The exact
+    teacher's gap reads obj1 where it is now and obj0 where it stayed (one
+    shift of the whole feature would move both ends), so it is the human's gap
+    to rounding and the realigned gap (the moved end only) is what it is."""
+    from corrigible.diagnosis import known_as
+
+    spec = generate("multi_object", 93)
+    assert spec.label == {"decision": "misaligned", "object": "obj1", "feature": "gap"}
+    s = spec.scenario()
+    fp = runner.first_push(s)
+    fs, hfs = fp.learner.feature_set, fp.human.feature_set
+    xi_h = fp.learner.deformation.apply(fp.xi, fp.push.u, fp.index)
+    teacher = ExactTeacher(fp.human)
+    assert teacher.feature_to_teach(fp.xi, xi_h) == "gap"
+    feature, info = teacher.teach(fp.learner, fp.xi, xi_h, fp.index, "learned_1")
+    extra = info["objects"]
+    assert list(extra) == ["now:obj1"]
+    states = np.vstack([fp.xi, xi_h])
+    mine = cg.FeatureSet(fs.robot, [feature], {**fs.objects, **extra}).waypoint_values(states)
+    truth = hfs.waypoint_values(states)[:, hfs.names.index("gap")]
+    np.testing.assert_allclose(np.asarray(mine)[:, 0], truth, rtol=0, atol=1e-12)
+    cands = Diagnoser(s.positions("test"), appearance=runner.appearance(s)).candidates(fs)
+    name, kind, cand = known_as(fs, cands, feature, extra, states)
+    assert (name, kind, cand.object) == ("gap", "moved", "obj1")
+
+
 def test_templates_leave_out_what_the_robot_already_has(panda):
     """A missing proximity at the place of one of the robot's own (or where a
     candidate object would take it) is the robot's feature at another width,

@@ -204,6 +204,21 @@ class ExactTeacher:
         # for the objects the feature reads (none for height or upright).
         fs = learner.feature_set
         delta, extra = np.zeros(3), {}
+        if len(inner.objects) > 1 and not any(_reads_every_object(f) for f in fs.features):
+            # A feature of several objects (a gap) cannot be shifted as one
+            # when they moved apart: it reads each moved object where it is
+            # now, by the alias a realignment uses ("now:<object>").
+            from .persist import feature_from_dict
+
+            d, names = inner.to_dict(), {}
+            for obj in inner.objects:
+                now = np.asarray(hfs.objects[obj], float)
+                if obj not in fs.objects or not np.array_equal(fs.objects[obj], now):
+                    names[obj] = obj if obj not in fs.objects else f"now:{obj}"
+                    extra[names[obj]] = now
+            d = {**d, "name": name, "objects": [names.get(o, o) for o in d["objects"]]}
+            info = {"taught_feature": taught, "training_loss": 0.0, "traces": 0}
+            return feature_from_dict(d), {**info, "objects": extra} if extra else info
         for obj in inner.objects:
             now = np.asarray(hfs.objects[obj], float)
             if obj in fs.objects:
