@@ -367,6 +367,16 @@ def test_an_unsure_verdict_asks_when_the_pushes_run_out_and_may_show_a_template(
     ask = HumanChoice(fp.human)
     assert ask([(None, other), (None, own)], fp.xi, xi_h, fp.index) == 1
     assert ask([(None, other)], fp.xi, xi_h, fp.index) == NONE_OF_THESE
+    # An answer that is no option is refused by name.
+    for bad in (2, -2, "obj0", 1.0, True):
+        d = Diagnoser(
+            s.positions("test"),
+            appearance=runner.appearance(s),
+            ask=lambda *a, answer=bad: answer,
+            max_pooled=1,
+        )
+        with pytest.raises(cg.errors.ParameterError, match="ask: returned"):
+            d(*args)
     # A verdict sure at 19:1 asks nothing.
     sure = next(seed for seed in range(20) if generate("missing", seed).human == "rational")
     s2 = generate("missing", sure).scenario()

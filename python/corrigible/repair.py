@@ -781,11 +781,17 @@ class Diagnoser:
         xi_h = learner.deformation.apply(xi_r, u_h, index)
         pick = self.ask(options, xi_r, xi_h, index)
         out.info["asked"] = [h.key for h, _ in options]
+        if pick is None:
+            return shown[0]
+        ok = isinstance(pick, (int, np.integer)) and not isinstance(pick, bool)
+        if not ok or not (pick == NONE_OF_THESE or 0 <= pick < len(options)):
+            raise ParameterError(
+                f"ask: returned {pick!r}; expected the index of one of the {len(options)} "
+                "options, None (keep the robot's pick) or NONE_OF_THESE"
+            )
         if pick == NONE_OF_THESE:
             out.info["answer"] = "none of these"
             return None
-        if pick is None or not 0 <= int(pick) < len(options):
-            return shown[0]
         out.info["answer"] = options[int(pick)][0].key
         return options[int(pick)][0]
 
