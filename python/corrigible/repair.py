@@ -664,8 +664,8 @@ class Diagnoser:
         ask(options, xi_r, xi_h, index) with options a list of (Hypothesis,
         FeatureSet holding that explanation's feature alone); returns the index
         of the chosen one, None to keep the robot's pick, or
-        :data:`NONE_OF_THESE` (the feature is missing: the teacher is asked). :class:`HumanChoice`
-        answers for a simulated human. None: never ask. An ambiguous verdict
+        :data:`NONE_OF_THESE` (the feature is missing: the teacher is asked).
+        :class:`HumanChoice` answers for a simulated human. None: never ask. An ambiguous verdict
         asks at once instead of pooling repeats.
     max_pooled: how many pushes at one waypoint of one plan the robot may pool
         before it acts. While the verdict on their mean is not
