@@ -192,8 +192,7 @@ fn main() {
     report(
         "u_star/T=20,M=2,from_u_H",
         count(|| {
-            optimal_correction_from(&fs, &xi, &target, &d, INDEX, &subset, &copts, Some(&u_h[..]))
-                .unwrap()
+            optimal_correction_from(&fs, &xi, &target, &d, INDEX, &subset, &copts, Some(&u_h[..])).unwrap()
         }),
     );
     let target_w = fs.phi(&whole.apply(&xi, &u_h, INDEX).unwrap()).unwrap();
