@@ -448,53 +448,6 @@ def test_a_taught_feature_the_robot_has_makes_the_verdict_that_feature():
     assert known_as(fs, [], cg.features.Height("flat", -50.0, 0.1), {}, states) is None
 
 
-def test_ferl_traces_of_a_feature_the_robot_has_make_the_verdict_that_feature():
-    """The same cases with FERL's teacher, whose network is never exactly one
-    of the robot's features: its traces are. aligned dev seed 207: the human's
-    traces of obj0 fall at every step in the robot's obj0 alone, so the
-    verdict is obj0's and nothing is learned. missing dev seed 1: the traces
-    are of a feature the robot lacks, and it is learned."""
-    from corrigible.diagnosis import orders_traces
-    from corrigible.repair import Teacher
-
-    kw = dict(max_pooled=1)
-    spec = generate("aligned", 207)
-    s = spec.scenario()
-    fp = runner.first_push(s)
-    robot = fp.learner.feature_set.robot
-    teacher = Teacher(fp.human, robot, epochs=20)
-    d = Diagnoser(s.positions("test"), appearance=runner.appearance(s), teacher=teacher, **kw)
-    out = d(fp.learner, fp.xi, fp.push.u, fp.index)
-    assert out.decision == "aligned" and out.verdict.best.feature == "obj0"
-    assert out.info["taught_is_known"] == "obj0" and out.learned == []
-    assert "trace_configurations" not in out.to_json()
-
-    fs = fp.learner.feature_set
-    traces = fp.human.feature_traces("obj0", 5, 10, robot, fp.xi[fp.index])
-    assert orders_traces(fs, [], traces) == ("obj0", "as-is", None)
-    # Two features that both fall along every trace: the traces do not tell.
-    inner = fs.features[fs.names.index("obj0")].to_dict()
-    twin = cg.FeatureSet(
-        robot,
-        [
-            *fs.features,
-            cg.features.Proximity("twin", inner["object"], inner["sigma"], inner["planar"]),
-        ],
-        fs.objects,
-    )
-    assert orders_traces(twin, [], traces) is None
-    assert orders_traces(fs, [], [traces[0][:1]]) is None
-
-    spec = generate("missing", 1)
-    s = spec.scenario()
-    fp = runner.first_push(s)
-    teacher = Teacher(fp.human, fp.learner.feature_set.robot, epochs=20)
-    d = Diagnoser(s.positions("test"), appearance=runner.appearance(s), teacher=teacher, **kw)
-    out = d(fp.learner, fp.xi, fp.push.u, fp.index)
-    assert out.decision == "missing" and out.learned == ["learned_1"]
-    assert "taught_is_known" not in out.info and "trace_configurations" not in out.info
-
-
 def test_the_exact_teacher_teaches_a_gap_whose_ends_moved_apart_as_the_human_has_it():
     """multi_object dev seed 93: obj1, one end of the gap, moved. The exact
     teacher's gap reads obj1 where it is now and obj0 where it stayed (one

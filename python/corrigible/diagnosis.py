@@ -837,27 +837,6 @@ def known_as(
     return None
 
 
-def orders_traces(feature_set: FeatureSet, candidates: list[Candidate], traces) -> tuple | None:
-    """Which of the robot's hypotheses (as it is, or following a candidate
-    object) the human's FERL traces are about: the one feature whose value
-    falls strictly at every step of every trace, as the taught feature's does
-    by the traces' construction (each runs from high to low). None when no
-    feature does, or when more than one does (the traces do not tell them
-    apart: the robot learns the taught feature). A threshold-free test for a
-    taught network, which is never exactly one of the robot's features
-    (:func:`known_as`). `traces`: arrays (L, dof) of joint configurations."""
-    traces = [np.asarray(t, float) for t in traces if len(t) >= 2]
-    if not traces:
-        return None
-    found = []
-    for fs, meta in hypothesis_sets(feature_set, candidates):
-        falls = np.ones(len(meta), dtype=bool)
-        for t in traces:
-            falls &= np.all(np.diff(np.asarray(fs.waypoint_values(t)), axis=0) < 0.0, axis=0)
-        found += [meta[j] for j in np.flatnonzero(falls)]
-    return found[0] if len(found) == 1 else None
-
-
 def judge(
     feature_set: FeatureSet,
     xi_r,

@@ -179,9 +179,6 @@ class Teacher:
             "taught_feature": taught,
             "training_loss": float(report["losses"][-1]),
             "traces": self.n_traces,
-            # The configurations themselves, for the Diagnoser's test of a
-            # feature it already has (not recorded).
-            "trace_configurations": traces,
         }
 
 
@@ -493,7 +490,6 @@ class Repairer:
             context["extra"]["reason"] = f"the teacher could not teach: {e}"
             return
         self.learned_count += 1
-        info.pop("trace_configurations", None)  # not for the record
         learner.feature_set = with_feature(learner.feature_set, feature, info.pop("objects", {}))
         # The new weight starts at 0; the stored corrections are replayed.
         learner.theta = np.append(learner.theta, 0.0)
@@ -813,7 +809,6 @@ class Diagnoser:
             judge,
             known_as,
             margin_and_rival,
-            orders_traces,
             outcome_of,
         )
         from .errors import Error
@@ -872,14 +867,9 @@ class Diagnoser:
                 out.decision, out.reason = "repair_failed", f"the teacher could not teach: {e}"
                 return out
             extra = taught_info.pop("objects", {})
-            traces = taught_info.pop("trace_configurations", None)
             # A feature the robot has (as it is, or following an object),
             # taught again, says the push was about that one: no new feature.
-            # The same function, or (traces from FERL) the one feature that
-            # falls along every trace as the human's does.
             meta = known_as(fs0, cands, feature, extra, np.vstack([xi_r, xi_h]))
-            if meta is None and traces:
-                meta = orders_traces(fs0, cands, traces)
             h = None if meta is None else _hypothesis_of(v, meta)
             if h is None:
                 taught = (name, feature, taught_info, extra)
