@@ -81,6 +81,12 @@ def test_an_answer_counts_unless_the_feature_then_taught_was_one_the_robot_has()
     assert chosen["decision"] == "missing" and chosen["feature"] == "proximity to obj0"
     extra["taught_is_known"] = "obj0"
     kept = verdict_of("repair_ask", SimpleNamespace(extra=extra))
+    # A taught feature the robot had is a query like any other (aligned dev
+    # seed 207: the teacher is asked once and teaches obj0).
+    from corrigible.evaluate.methods import run_method
+
+    r = run_method("repair", generate("aligned", 207))
+    assert r["right"] and r["verdict"]["feature"] == "obj0" and r["queries"] == 1
     assert kept == {
         "decision": "misaligned",
         "object": "obj0",

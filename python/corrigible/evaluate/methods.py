@@ -255,10 +255,10 @@ def run_method(method: str, spec, *, teacher: str = "exact", model=None, base=No
     at = len(recs) - 1 if acted is None else acted
     verdict = verdict_of(method, recs[at]) if recs else None
     sizes = [len(r.theta_after) for r in recs]
-    # Traces asked for (also those that taught a feature the robot had), and
-    # answers to "which of these is it?"
+    # Features taught (also those the robot had, and those whose repair then
+    # failed), and answers to "which of these is it?"
     queries = sum(
-        1 for r in recs if r.extra.get("learned") or r.extra.get("taught_is_known")
+        1 for r in recs if r.extra.get("taught_feature") or r.extra.get("taught_is_known")
     ) + sum(1 for r in recs if r.extra.get("asked"))
     return {
         "verdict": verdict,
