@@ -794,6 +794,16 @@ def hypothesis_sets(
     return out
 
 
+def centred(values) -> np.ndarray:
+    """Each column of `values` less its mean, scaled to unit length (a constant
+    column stays 0): dot products of such columns are correlations, the
+    centred cosines by which features are compared as functions."""
+    v = np.asarray(values, float)
+    v = v - v.mean(axis=0)
+    n = np.linalg.norm(v, axis=0)
+    return np.divide(v, n, out=np.zeros_like(v), where=n > 0.0)
+
+
 def known_as(
     feature_set: FeatureSet,
     candidates: list[Candidate],
@@ -818,12 +828,6 @@ def known_as(
     :func:`learned_templates` uses, matched 38 of the 243 taught features that
     were right to be new)."""
     states = np.asarray(states, float)
-
-    def centred(values):
-        v = values - values.mean(axis=0)
-        n = np.linalg.norm(v, axis=0)
-        return np.divide(v, n, out=np.zeros_like(v), where=n > 0.0)
-
     robot = feature_set.robot
     mine = FeatureSet(robot, [taught], {**feature_set.objects, **objects})
     mine = centred(np.asarray(mine.waypoint_values(states)))[:, 0]
@@ -904,14 +908,12 @@ def learned_templates(sets: list, xi_r, model: ShareModel) -> set:
             f = fs.features[j]
             if kind == "missing" or is_learned(f):
                 if values is None:
-                    values = np.asarray(fs.waypoint_values(np.asarray(xi_r, float)))
-                v = values[:, j] - values[:, j].mean()
-                n = np.linalg.norm(v)
-                if n > 0.0:
+                    values = centred(fs.waypoint_values(np.asarray(xi_r, float)))
+                if np.any(values[:, j]):
                     if kind == "missing":
-                        missing.setdefault(name, []).append(v / n)
+                        missing.setdefault(name, []).append(values[:, j])
                     else:
-                        learned.append(v / n)
+                        learned.append(values[:, j])
     if not learned:
         return set()
     a = np.array(learned)

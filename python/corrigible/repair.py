@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ._core import RelevanceModel
-from .diagnosis import RESIDUAL_FLOOR, objects_read
+from .diagnosis import RESIDUAL_FLOOR, centred, objects_read
 from .errors import Error, ParameterError
 
 
@@ -206,43 +206,58 @@ class ExactTeacher:
         delta, extra = np.zeros(3), {}
         if len(inner.objects) > 1 and not any(_reads_every_object(f) for f in fs.features):
             # A feature of several objects (a gap) cannot be shifted as one
-            # when they moved apart: it reads each moved object where it is
-            # now, by the alias a realignment uses ("now:<object>").
-            from .persist import feature_from_dict
-
-            d, names = inner.to_dict(), {}
+            # when they moved apart: it reads each moved one where it is now.
+            feature, extra = _reading_where_now(inner, name, fs.objects, hfs.objects)
+        else:
             for obj in inner.objects:
                 now = np.asarray(hfs.objects[obj], float)
-                if obj not in fs.objects or not np.array_equal(fs.objects[obj], now):
-                    names[obj] = obj if obj not in fs.objects else f"now:{obj}"
-                    extra[names[obj]] = now
-            d = {**d, "name": name, "objects": [names.get(o, o) for o in d["objects"]]}
-            info = {"taught_feature": taught, "training_loss": 0.0, "traces": 0}
-            return feature_from_dict(d), {**info, "objects": extra} if extra else info
-        for obj in inner.objects:
-            now = np.asarray(hfs.objects[obj], float)
-            if obj in fs.objects:
-                delta = np.asarray(fs.objects[obj], float) - now
-            elif fs.objects and any(_reads_every_object(f) for f in fs.features):
-                # The robot's learned features read exactly its objects, so no
-                # object may be added: read a proximity to `obj` off one it has,
-                # shifted to where `obj` is (the same function of the pose).
-                from .persist import feature_from_dict
+                if obj in fs.objects:
+                    delta = np.asarray(fs.objects[obj], float) - now
+                elif fs.objects and any(_reads_every_object(f) for f in fs.features):
+                    # The robot's learned features read exactly its objects, so
+                    # no object may be added: read a proximity to `obj` off one
+                    # it has, shifted to where `obj` is (the same function of the
+                    # pose).
+                    from .persist import feature_from_dict
 
-                d = inner.to_dict()
-                if d["kind"] != "proximity":
-                    raise ParameterError(
-                        f"cannot teach '{taught}' beside learned features: it reads "
-                        f"'{obj}', which the robot has no position for"
-                    )
-                ref = next(iter(fs.objects))
-                inner = feature_from_dict({**d, "object": ref})
-                delta = np.asarray(fs.objects[ref], float) - now
-            else:
-                extra[obj] = now  # an object the robot had no feature for
-        feature = Feature.shifted(name, inner, delta) if np.any(delta) else _renamed(inner, name)
+                    d = inner.to_dict()
+                    if d["kind"] != "proximity":
+                        raise ParameterError(
+                            f"cannot teach '{taught}' beside learned features: it reads "
+                            f"'{obj}', which the robot has no position for"
+                        )
+                    ref = next(iter(fs.objects))
+                    inner = feature_from_dict({**d, "object": ref})
+                    delta = np.asarray(fs.objects[ref], float) - now
+                else:
+                    extra[obj] = now  # an object the robot had no feature for
+            feature = (
+                Feature.shifted(name, inner, delta) if np.any(delta) else _renamed(inner, name)
+            )
         info = {"taught_feature": taught, "training_loss": 0.0, "traces": 0}
         return feature, {**info, "objects": extra} if extra else info
+
+
+def _reading_where_now(inner, name: str, robot_objects: dict, objects_now: dict):
+    """`inner` (a feature of several objects, as the human has it) renamed
+    `name`, reading each object the robot has elsewhere by the alias a
+    realignment uses ("now:<object>", diagnosis.Candidate.alias), and each it
+    has none for by its own name; with those positions to add."""
+    from .persist import feature_from_dict
+
+    names, extra = {}, {}
+    for obj in inner.objects:
+        now = np.asarray(objects_now[obj], float)
+        if obj not in robot_objects:
+            names[obj] = obj
+        elif not np.array_equal(robot_objects[obj], now):
+            names[obj] = f"now:{obj}"
+        else:
+            continue
+        extra[names[obj]] = now
+    d = inner.to_dict()
+    d = {**d, "name": name, "objects": [names.get(o, o) for o in d["objects"]]}
+    return feature_from_dict(d), extra
 
 
 #: What an `ask` callback returns when none of the explanations shown is the
@@ -278,12 +293,9 @@ class HumanChoice:
         probes = np.vstack([xi_r, xi_h, picks + rng.normal(0, self.spread, picks.shape)])
         lo, hi = hfs.robot.joint_limits().T
         probes = _trajectory(np.clip(probes, lo, hi), hfs.robot.dof)
-        truth = hfs.waypoint_values(probes)[:, hfs.names.index(taught)]
-        scores = []
-        for _, fs in options:
-            vals = fs.waypoint_values(probes)[:, 0]
-            ok = np.std(vals) > 0 and np.std(truth) > 0
-            scores.append(float(np.corrcoef(vals, truth)[0, 1]) if ok else -1.0)
+        truth = centred(np.asarray(hfs.waypoint_values(probes))[:, [hfs.names.index(taught)]])
+        values = [np.asarray(fs.waypoint_values(probes))[:, 0] for _, fs in options]
+        scores = truth[:, 0] @ centred(np.stack(values, axis=1))
         best = int(np.argmax(scores))
         return best if scores[best] >= 1.0 - RESIDUAL_FLOOR else NONE_OF_THESE
 
@@ -665,8 +677,8 @@ class Diagnoser:
         FeatureSet holding that explanation's feature alone); returns the index
         of the chosen one, None to keep the robot's pick, or
         :data:`NONE_OF_THESE` (the feature is missing: the teacher is asked).
-        :class:`HumanChoice` answers for a simulated human. None: never ask. An ambiguous verdict
-        asks at once instead of pooling repeats.
+        :class:`HumanChoice` answers for a simulated human. None: never ask.
+        An ambiguous verdict asks at once instead of pooling repeats.
     max_pooled: how many pushes at one waypoint of one plan the robot may pool
         before it acts. While the verdict on their mean is not
         :data:`corrigible.diagnosis.CONFIDENCE` sure (diagnosis.margin), the

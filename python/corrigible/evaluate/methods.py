@@ -94,9 +94,13 @@ def verdict_of(method: str, record) -> dict | None:
         best = v.get("best") or {}
         # The human chose among the explanations shown, unless the feature it
         # then taught was one the robot has (the verdict was made that one's).
-        if e.get("answer") and not e.get("taught_is_known"):
-            best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), {})
-            kind = best.get("kind", "missing")  # or "none of these"
+        if e.get("answer") == "none of these" and not e.get("taught_is_known"):
+            best, v = {}, {**v, "decision": "missing"}
+        elif e.get("answer") and not e.get("taught_is_known"):
+            best = next((h for h in v["hypotheses"] if _key(h) == e["answer"]), None)
+            if best is None:
+                raise ValueError(f"the answer {e['answer']!r} is none of the verdict's hypotheses")
+            kind = best["kind"]
             v = {
                 **v,
                 "decision": {"as-is": "aligned", "missing": "missing"}.get(kind, "misaligned"),
