@@ -741,20 +741,57 @@ const RESOLVED_KKT_TOLERANCE: f64 = 1e-8;
 /// space: directions whose squared singular value is below 1e-14 of the
 /// largest count as null (numerically dependent rows: more features than
 /// joints, or nearly parallel gradients).
+///
+/// The eigenvectors come from the SVD of J itself, not from J^T J: forming
+/// J^T J squares J's condition number, and with a singular value near the
+/// null threshold its computed null vector leans into that weak direction by
+/// about 1e-16 / sigma_weak^2 (4e-3 at sigma = 5e-7). The KKT test
+/// ||Z^T u|| then never passes at an answer that is stationary to twelve
+/// digits (the reliability sweep's `max_iterations` from u_H with M > rank).
 struct Gram {
-    eig: nalgebra::SymmetricEigen<f64, nalgebra::Dyn>,
+    eig: Eigen,
     range: Vec<usize>,
     null: Vec<usize>,
 }
 
+/// At most this many QR sweeps in [`Gram::new`]'s SVD before it gives up.
+const SVD_SWEEPS: usize = 1000;
+
+/// The eigen-pairs of J^T J: squared singular values and right singular vectors.
+struct Eigen {
+    eigenvalues: DVector<f64>,
+    eigenvectors: DMatrix<f64>,
+}
+
 impl Gram {
     fn new(ja: &DMatrix<f64>) -> Option<Self> {
-        let eig = (ja.transpose() * ja).symmetric_eigen();
-        let top = eig.eigenvalues.amax();
-        if !(top > 0.0 && top.is_finite()) {
+        let (m, n) = ja.shape();
+        if !ja.iter().all(|v| v.is_finite()) {
             return None;
         }
-        let (range, null) = (0..ja.ncols()).partition(|&i| eig.eigenvalues[i] > 1e-14 * top);
+        // A thin SVD returns min(m, n) right vectors; zero rows below J make
+        // it square, so V spans all of R^n (the zero rows add nothing to J^T J).
+        let square = if m < n {
+            let mut p = DMatrix::zeros(n, n);
+            p.rows_mut(0, m).copy_from(ja);
+            p
+        } else {
+            ja.clone()
+        };
+        // nalgebra's own tolerance, with a bound on the sweeps (its default
+        // has none); a 7 x 7 converges in a handful.
+        let svd = square.try_svd(false, true, 5.0 * f64::EPSILON, SVD_SWEEPS)?;
+        let v_t = svd.v_t?;
+        let top = svd.singular_values.amax();
+        if !(top > 0.0 && top.is_finite()) || v_t.nrows() != n {
+            return None;
+        }
+        let (range, null) = (0..n).partition(|&i| svd.singular_values[i] > 1e-7 * top);
+        let eigenvalues = svd.singular_values.map(|s| s * s);
+        let eig = Eigen {
+            eigenvalues,
+            eigenvectors: v_t.transpose(),
+        };
         Some(Self { eig, range, null })
     }
 
@@ -1081,6 +1118,39 @@ mod tests {
             // lambda solves J J^T lambda = -2 J u.
             let r = (&ja * ja.transpose() * &t.lambda + &ja * &u * 2.0).amax();
             assert!(r < 1e-12 * (1.0 + t.lambda.amax()), "angle {angle}: {r:e}");
+        }
+    }
+
+    /// J = U diag(s) V^T with a weak singular value (5e-7, kept in the row
+    /// space) beside an exact null: a u along the weak right vector lies in
+    /// J's row space, so the KKT test ||Z^T u|| must read 0. The null vectors
+    /// of J^T J's eigendecomposition lean into the weak direction by about
+    /// 1e-16 / 5e-7^2 (4e-4); the SVD of J's by 1e-16 / 5e-7 (2e-10).
+    #[test]
+    fn null_basis_is_exact_beside_a_weak_singular_value() {
+        let mut rng = crate::rng::SplitMix64(11);
+        let mut orthonormal = |r: usize, c: usize| {
+            DMatrix::from_fn(r, c, |_, _| rng.next_normal())
+                .qr()
+                .q()
+                .columns(0, c)
+                .into_owned()
+        };
+        // Gram's path for more rows than joints, and for dependent rows.
+        for (m, s) in [
+            (8, vec![1.0, 0.8, 0.5, 0.3, 0.2, 5e-7, 0.0]),
+            (6, vec![1.0, 0.6, 0.4, 0.2, 5e-7, 0.0]),
+        ] {
+            let k = s.len();
+            let (u_left, v) = (orthonormal(m, k), orthonormal(7, k));
+            let ja = &u_left * DMatrix::from_diagonal(&DVector::from_vec(s.clone())) * v.transpose();
+            let weak = v.column(k - 2).into_owned();
+            let t = Tangent::new(&ja, &weak).unwrap();
+            assert_eq!(t.null.ncols(), 7 - (k - 1), "m = {m}: null space dimension");
+            let off = t.off_row_space(&weak);
+            assert!(off < 1e-8, "m = {m}: ||Z^T u|| = {off:e} for u in J's row space");
+            let along = (&ja * &t.null).amax();
+            assert!(along < 1e-15, "m = {m}: |J Z| = {along:e}");
         }
     }
 
