@@ -89,7 +89,7 @@ impl CorrectionProblem<'_> {
             // The optimality phase's view of the constraints at u: the KKT
             // test here, and the multipliers and null space of its step.
             let tangent = if feasible {
-                let Some(t) = Tangent::new(&ja, &u) else {
+                let Some(t) = Tangent::new(&ja, &row_scale, &u) else {
                     break Status::Infeasible;
                 };
                 Some(t)
@@ -97,7 +97,7 @@ impl CorrectionProblem<'_> {
                 None
             };
             if let Some(t) = &tangent {
-                if t.off_row_space(&u) <= KKT_TOLERANCE * (1.0 + u.norm()) {
+                if t.off_row_space(&u, opts.tolerance) <= KKT_TOLERANCE * (1.0 + u.norm()) {
                     break met;
                 }
             }
@@ -292,7 +292,7 @@ impl CorrectionProblem<'_> {
                 // Refused for rounding, not for a bad model: what is left to
                 // gain is below what the constraints' residual resolves.
                 if below_resolution(&hz, &cz, &t, pred, radius, &weights, &g)
-                    && tangent.off_row_space(&u) <= RESOLVED_KKT_TOLERANCE * (1.0 + u.norm())
+                    && tangent.off_row_space(&u, opts.tolerance) <= RESOLVED_KKT_TOLERANCE * (1.0 + u.norm())
                 {
                     break met;
                 }
@@ -511,11 +511,11 @@ impl CorrectionProblem<'_> {
                 if active.len() != m {
                     return (None, step); // a flat constraint: the feasible path decides
                 }
-                let (ja, _, _) = scaled_rows(&jac, &g, &active);
-                let Some(tangent) = Tangent::new(&ja, &u) else {
+                let (ja, _, row_scale) = scaled_rows(&jac, &g, &active);
+                let Some(tangent) = Tangent::new(&ja, &row_scale, &u) else {
                     return (None, step);
                 };
-                if tangent.off_row_space(&u) <= KKT_TOLERANCE * (1.0 + u.norm()) {
+                if tangent.off_row_space(&u, opts.tolerance) <= KKT_TOLERANCE * (1.0 + u.norm()) {
                     let z = &tangent.null;
                     let minimum = (z.transpose() * &hess * z).cholesky().is_some();
                     let no_longer = u.norm_squared() <= u0.norm_squared();
@@ -812,22 +812,44 @@ impl Gram {
 struct Tangent {
     lambda: DVector<f64>,
     null: DMatrix<f64>,
+    /// Per column of `null`: the largest change of an (unscaled) constraint
+    /// per unit step along it, max_a |row_scale_a (J z)_a|. 1e-16 for an
+    /// exact null direction; larger for a weak one under the rank cut. Empty
+    /// (all 0) for the exact null space of independent rows.
+    binding: Vec<f64>,
 }
 
 impl Tangent {
-    /// How far u is from J's row space, ||Z^T u||: 0 at a KKT point of
-    /// min ||u||^2 s.t. g(u) = 0 (u = J^T lambda).
-    fn off_row_space(&self, u: &DVector<f64>) -> f64 {
-        (self.null.transpose() * u).norm()
+    /// How far u is from J's row space, ||Z^T u|| over the null directions
+    /// along which u's component could be removed while every constraint
+    /// stays within `tolerance` (|z.u| * binding <= tolerance): 0 at a KKT
+    /// point of min ||u||^2 s.t. g(u) = 0 (u = J^T lambda). A direction under
+    /// the rank cut that u cannot leave without breaking the constraints
+    /// binds them at this precision, so u may lie along it: the rank cut
+    /// alone made u's component there look free, and the trust region then
+    /// ran out of iterations at points that are KKT to 1e-11 in J's full rank
+    /// (the reliability sweep's `max_iterations` from u_H).
+    fn off_row_space(&self, u: &DVector<f64>, tolerance: f64) -> f64 {
+        let along = self.null.transpose() * u;
+        along
+            .iter()
+            .enumerate()
+            .filter(|(c, a)| a.abs() * self.binding.get(*c).unwrap_or(&0.0) <= tolerance)
+            .map(|(_, a)| a * a)
+            .sum::<f64>()
+            .sqrt()
     }
 
-    fn new(ja: &DMatrix<f64>, u: &DVector<f64>) -> Option<Self> {
+    /// The tangent space of the scaled rows `ja` (each row divided by
+    /// `row_scale`) at u.
+    fn new(ja: &DMatrix<f64>, row_scale: &[f64], u: &DVector<f64>) -> Option<Self> {
         let (m, n) = ja.shape();
         if m < n {
             // Independent rows (the common case; the rank test of
             // [`projector_of`]): with J^T = QR the null space is the tail of
             // the Householder Q and J J^T = R^T R gives the multipliers, with
-            // no n x n eigendecomposition and J's own condition number.
+            // no n x n eigendecomposition and J's own condition number. That
+            // null space is exact (J Z = 0 to rounding): nothing binds.
             if let Some((qr, r)) = independent_rows(ja) {
                 let rhs = ja * u * -2.0;
                 if let Some(lambda) = r
@@ -837,7 +859,12 @@ impl Tangent {
                     let mut qt = DMatrix::identity(n, n);
                     qr.q_tr_mul(&mut qt);
                     let null = qt.rows(m, n - m).transpose();
-                    return Some(Self { lambda, null });
+                    let binding = vec![0.0; n - m];
+                    return Some(Self {
+                        lambda,
+                        null,
+                        binding,
+                    });
                 }
             }
         }
@@ -847,7 +874,21 @@ impl Tangent {
         for (c, &i) in gram.null.iter().enumerate() {
             null.set_column(c, &gram.eig.eigenvectors.column(i));
         }
-        Some(Self { lambda, null })
+        let along = ja * &null;
+        let binding = (0..null.ncols())
+            .map(|c| {
+                along
+                    .column(c)
+                    .iter()
+                    .zip(row_scale)
+                    .fold(0.0_f64, |m, (v, s)| m.max((v * s).abs()))
+            })
+            .collect();
+        Some(Self {
+            lambda,
+            null,
+            binding,
+        })
     }
 }
 
@@ -1109,7 +1150,7 @@ mod tests {
             let second = (&a * f64::cos(angle) + &b * f64::sin(angle)).transpose();
             let ja = DMatrix::from_rows(&[a.transpose(), second]);
             let u = DVector::from_iterator(7, (0..7).map(|_| rng.next_normal()));
-            let t = Tangent::new(&ja, &u).unwrap();
+            let t = Tangent::new(&ja, &[1.0, 1.0], &u).unwrap();
             assert_eq!(t.null.ncols(), 5);
             let off = (&ja * &t.null).amax();
             assert!(off < 1e-15, "angle {angle}: |J Z| = {off:e}");
@@ -1145,12 +1186,47 @@ mod tests {
             let (u_left, v) = (orthonormal(m, k), orthonormal(7, k));
             let ja = &u_left * DMatrix::from_diagonal(&DVector::from_vec(s.clone())) * v.transpose();
             let weak = v.column(k - 2).into_owned();
-            let t = Tangent::new(&ja, &weak).unwrap();
+            let t = Tangent::new(&ja, &vec![1.0; m], &weak).unwrap();
             assert_eq!(t.null.ncols(), 7 - (k - 1), "m = {m}: null space dimension");
-            let off = t.off_row_space(&weak);
+            let off = t.off_row_space(&weak, 1e-10);
             assert!(off < 1e-8, "m = {m}: ||Z^T u|| = {off:e} for u in J's row space");
             let along = (&ja * &t.null).amax();
             assert!(along < 1e-15, "m = {m}: |J Z| = {along:e}");
+        }
+    }
+
+    /// A direction under the rank cut (singular value 2e-8 of the scaled
+    /// rows) is free for the KKT test only while u's component along it could
+    /// be dropped within the tolerance: a component of 1 changes a constraint
+    /// by 2e-8 x its row scale there, which binds at 1e-10 (u is then KKT),
+    /// and a component of 1e-3 with row scale 1e-2 (2e-13) does not. An exact
+    /// null direction is always free.
+    #[test]
+    fn weak_directions_bind_the_kkt_test_beyond_the_tolerance() {
+        let mut rng = crate::rng::SplitMix64(5);
+        let q = DMatrix::from_fn(7, 7, |_, _| rng.next_normal()).qr().q();
+        // Seven rows (Gram's path), one of them dependent.
+        let u_left = DMatrix::from_fn(7, 6, |_, _| rng.next_normal()).qr().q();
+        let s = [1.0, 0.7, 0.4, 0.3, 0.2, 2e-8];
+        let ja = &u_left * DMatrix::from_diagonal(&DVector::from_row_slice(&s)) * q.columns(0, 6).transpose();
+        let (weak, exact) = (q.column(5).into_owned(), q.column(6).into_owned());
+        for (along, scale, free) in [(1.0, 1.0, false), (1e-3, 1e-2, true)] {
+            let t = Tangent::new(&ja, &[scale; 7], &(&weak * along)).unwrap();
+            assert_eq!(t.null.ncols(), 2, "the weak direction is under the rank cut");
+            let off = t.off_row_space(&(&weak * along), 1e-10);
+            let want = if free { along } else { 0.0 };
+            // The SVD resolves the weak direction to about 1e-16 / 2e-8.
+            assert!(
+                (off - want).abs() < 1e-8,
+                "component {along}: ||Z^T u|| = {off:e}, want {want:e}"
+            );
+            let u = &weak * along + &exact * 0.5;
+            let off = t.off_row_space(&u, 1e-10);
+            let want = (want * want + 0.25_f64).sqrt();
+            assert!(
+                (off - want).abs() < 1e-8,
+                "with an exact-null component: {off:e}, want {want:e}"
+            );
         }
     }
 
