@@ -239,8 +239,8 @@ impl CorrectionProblem<'_> {
             }
             // Not KKT (tested above), so the null space has columns.
             let z = &tangent.null;
-            let hz = z.transpose() * &hess * z;
-            let cz = z.transpose() * (&u * 2.0);
+            let hz = z.tr_mul(&(&hess * z));
+            let cz = z.tr_mul(&u) * 2.0;
             let t = tangent_minimiser(&hz, &cz, radius);
             let pred = -(cz.dot(&t) + 0.5 * t.dot(&(&hz * &t)));
             let d = z * &t;
@@ -830,7 +830,7 @@ impl Tangent {
     /// ran out of iterations at points that are KKT to 1e-11 in J's full rank
     /// (the reliability sweep's `max_iterations` from u_H).
     fn off_row_space(&self, u: &DVector<f64>, tolerance: f64) -> f64 {
-        let along = self.null.transpose() * u;
+        let along = self.null.tr_mul(u);
         along
             .iter()
             .enumerate()
