@@ -189,12 +189,28 @@ impl Mlp {
     /// [`Error::NonFinite`] if `lo` or `hi` is NaN/inf; [`Error::Value`]
     /// (arg `hi`) unless `hi > lo`.
     pub fn set_normalization(&mut self, lo: f64, hi: f64) -> Result<()> {
+        /// The smallest output span, relative to the bounds (or 1).
+        const MIN_SPAN: f64 = 1e-12;
         check_finite("lo", &[lo])?;
         check_finite("hi", &[hi])?;
         if hi <= lo || !(hi - lo).is_finite() {
             return Err(Error::Value {
                 arg: "hi",
                 problem: format!("must exceed lo ({}) by a finite amount, got {}", Num(lo), Num(hi)),
+            });
+        }
+        // Outputs are divided by the span: one of 5e-324 turned every value
+        // into inf. A span under 1e-12 of the bounds' size (or of 1) is a
+        // network that was constant where it was trained.
+        if hi - lo < MIN_SPAN * lo.abs().max(hi.abs()).max(1.0) {
+            return Err(Error::Value {
+                arg: "hi",
+                problem: format!(
+                    "the output range [{}, {}] spans less than {MIN_SPAN:e} of its size: the network \
+                     was constant where it was trained",
+                    Num(lo),
+                    Num(hi)
+                ),
             });
         }
         self.out_lo = lo;

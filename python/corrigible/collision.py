@@ -45,10 +45,19 @@ def scene_for(scenario, robot: Robot, layout: str = "test") -> CollisionScene:
     with the scenario's margins."""
     from ._paths import resolve_urdf
 
-    return CollisionScene(
+    scene = CollisionScene(
         robot,
         resolve_urdf(scenario.urdf),
         obstacles(scenario, layout),
         margin=scenario.margin,
         joint_margin=scenario.joint_margin,
     )
+    if scene.n_spheres == 0:
+        import warnings
+
+        warnings.warn(
+            f"{scenario.urdf}: no collision geometry on the robot's moving links, so plans "
+            "are not checked for collisions (add <collision> elements to the URDF)",
+            stacklevel=2,
+        )
+    return scene

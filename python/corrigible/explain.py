@@ -122,6 +122,8 @@ def explained_shares(
     xi_r = np.asarray(xi_r, dtype=float)
     u_h = np.asarray(u_h, dtype=float)
     dof = feature_set.robot.dof
+    if xi_r.ndim != 2 or xi_r.shape[1] != dof:
+        raise ShapeError(f"xi_r: expected shape (T, {dof}), got {xi_r.shape}")
     if u_h.shape != (dof,):
         raise ShapeError(f"u_h: expected shape ({dof},), got {u_h.shape}")
     if not np.all(np.isfinite(u_h)):
@@ -131,6 +133,16 @@ def explained_shares(
     b = np.eye(dof) if basis is None else np.asarray(basis, dtype=float)
     if b.ndim != 2 or b.shape[0] != dof or b.shape[1] < 1:
         raise ShapeError(f"basis: expected shape ({dof}, k), got {b.shape}")
+    if not np.all(np.isfinite(b)):
+        from .errors import NonFiniteError
+
+        raise NonFiniteError("basis: contains a non-finite value (NaN or infinity)")
+    # Shares are cosines in the push's coordinates: only orthonormal columns
+    # keep them the joint space's.
+    with np.errstate(over="ignore", invalid="ignore"):
+        off = float(np.abs(b.T @ b - np.eye(b.shape[1])).max())
+    if not off <= 1e-8:
+        raise ParameterError(f"basis: columns must be orthonormal (|B^T B - I| = {off:.1e})")
     xi_h = deformation.apply(xi_r, u_h, index)
     w = np.asarray(deformation.shape(index))
     moved = w != 0.0

@@ -71,9 +71,16 @@ def _positive(name: str, value: float) -> float:
     return v
 
 
-def _count(name: str, value: int, minimum: int) -> int:
+#: Most demonstrations one call may ask for: each is a whole (T, dof)
+#: trajectory with its own human solves, and offline IRL needs a handful.
+MAX_DEMONSTRATIONS = 1_000
+
+
+def _count(name: str, value: int, minimum: int, maximum: int | None = None) -> int:
     if isinstance(value, bool) or int(value) != value or value < minimum:
         raise ParameterError(f"{name}: must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ParameterError(f"{name}: must be at most {maximum}, got {value!r}")
     return int(value)
 
 
@@ -300,7 +307,7 @@ class SimulatedHuman:
         ``deformation`` (default: a window of about T/4 waypoints, mu = 0.05,
         which keeps start and goal fixed), one bump after the other.
         """
-        n = _count("n", n, 1)
+        n = _count("n", n, 1, MAX_DEMONSTRATIONS)
         bumps = _count("bumps", bumps, 1)
         n_waypoints = _count("n_waypoints", n_waypoints, 2)
         start = np.asarray(start, dtype=float)

@@ -21,6 +21,7 @@ import numpy as np
 
 from ._core import Feature, feature_kinds
 from .errors import Error, ScenarioError
+from .human import MAX_DEMONSTRATIONS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -428,7 +429,14 @@ def parse(text: str, source: str = "<string>") -> Scenario:
         check=_one_of("given", "irl"),
     )
     demonstrations = learner.get(
-        "demonstrations", int, 5, check=lambda v: None if v >= 1 else "must be >= 1"
+        "demonstrations",
+        int,
+        5,
+        check=lambda v: (
+            None
+            if 1 <= v <= MAX_DEMONSTRATIONS
+            else f"must be between 1 and {MAX_DEMONSTRATIONS}, got {v}"
+        ),
     )
 
     def known_parts(v):
@@ -586,8 +594,9 @@ def endpoints(scenario: Scenario, robot) -> tuple[np.ndarray, np.ndarray]:
     """Start and goal joint configurations (IK for EE positions)."""
     lo, hi = robot.joint_limits().T
     rot = None if scenario.orientation in (None, "free") else ORIENTATIONS[scenario.orientation]
-    seed = np.clip(np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])[: robot.dof], lo, hi)
-    if robot.dof != 7:
+    if robot.dof == 7:
+        seed = np.clip(np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]), lo, hi)
+    else:  # another arm: the middle of its joint ranges
         seed = (lo + hi) / 2
     seed = np.where(np.isfinite(seed), seed, 0.0)
 

@@ -41,6 +41,8 @@ pub fn fit_capsules(robot: &Robot, urdf: &Path) -> Result<Vec<LinkCapsule>> {
     let parent: HashMap<&str, &urdf_rs::Joint> =
         model.joints.iter().map(|j| (j.child.link.as_str(), j)).collect();
     let mut out = Vec::new();
+    // Links with collision geometry that reach none of the robot's links.
+    let mut off_chain = 0;
     for link in &model.links {
         if link.collision.is_empty() {
             continue;
@@ -80,7 +82,10 @@ pub fn fit_capsules(robot: &Robot, urdf: &Path) -> Result<Vec<LinkCapsule>> {
             t = origin * motion * t;
             cur = j.parent.link.as_str();
         };
-        let Some(chain_link) = on else { continue };
+        let Some(chain_link) = on else {
+            off_chain += 1;
+            continue;
+        };
         let mut points: Vec<(Vector3<f64>, f64)> = Vec::new();
         for c in &link.collision {
             let what = format!("link '{}' collision", link.name);
@@ -129,6 +134,16 @@ pub fn fit_capsules(robot: &Robot, urdf: &Path) -> Result<Vec<LinkCapsule>> {
                 radius,
             });
         }
+    }
+    // Geometry on links of another robot only: a scene from it would check
+    // nothing and pass every plan.
+    if out.is_empty() && off_chain > 0 {
+        return Err(Error::Urdf(format!(
+            "URDF file '{}': its collision geometry ({off_chain} links) is on none of the robot's \
+             links ({}): is it the robot's own URDF?",
+            urdf.display(),
+            robot.link_names().join(", ")
+        )));
     }
     Ok(out)
 }

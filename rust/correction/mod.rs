@@ -291,6 +291,9 @@ pub fn explain_push(
             problem: format!("must be finite and >= 0, got {}", Num(feature_tolerance)),
         });
     }
+    // The push is also the solve's start: checked here under its own name.
+    crate::error::check_len("u_h", u_h, fs.robot().dof())?;
+    crate::limits::check_magnitude("u_h", u_h)?;
     let xi_h = deformation.apply(xi_r, u_h, index)?;
     let (phi_r, phi_h) = (fs.phi(xi_r)?, fs.phi(&xi_h)?);
     let changed: Vec<usize> = (0..fs.len())

@@ -154,6 +154,9 @@ pub fn diagnose(
             problem: format!("must be finite and >= 0, got {}", Num(opts.feature_tolerance)),
         });
     }
+    // The push is also every u*_Delta solve's start: checked under its own name.
+    crate::error::check_len("u_h", u_h, fs.robot().dof())?;
+    crate::limits::check_magnitude("u_h", u_h)?;
     let xi_h = deformation.apply(xi_r, u_h, index)?;
     if u_h.iter().all(|v| *v == 0.0) {
         return Err(Error::Value {

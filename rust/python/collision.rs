@@ -86,8 +86,10 @@ impl PyCollisionScene {
     }
     /// Per modelled link: (chain link it rides on, a, b, radius) of its bounding
     /// capsule in that link's frame.
-    fn capsules<'py>(&self, py: Python<'py>, robot: &PyRobot) -> Vec<CapsuleInfo<'py>> {
-        self.inner
+    fn capsules<'py>(&self, py: Python<'py>, robot: &PyRobot) -> PyResult<Vec<CapsuleInfo<'py>>> {
+        self.inner.check_robot(&robot.inner).or_raise(py)?;
+        Ok(self
+            .inner
             .capsules()
             .iter()
             .map(|c| {
@@ -98,7 +100,7 @@ impl PyCollisionScene {
                     c.radius,
                 )
             })
-            .collect()
+            .collect())
     }
     /// (links, obstacles): each modelled link's smallest signed distance (m)
     /// to each obstacle at configuration q; +inf for links no joint moves.

@@ -187,9 +187,23 @@ pub(super) fn update_weights<'py>(
     }
 }
 
-/// Chi-square density exactly as scipy.stats.chi2.pdf(x, df, loc, scale).
+/// Chi-square density exactly as scipy.stats.chi2.pdf(x, df, loc, scale), for
+/// valid parameters; where scipy returns NaN (df or scale not positive and
+/// finite, a non-finite loc, a NaN x) this raises, naming the argument.
 #[pyfunction]
 #[pyo3(signature = (x, df, loc=0.0, scale=1.0))]
-pub(super) fn chi2_pdf(x: f64, df: f64, loc: f64, scale: f64) -> f64 {
-    ChiSquare { df, loc, scale }.pdf(x)
+pub(super) fn chi2_pdf(py: Python<'_>, x: f64, df: f64, loc: f64, scale: f64) -> PyResult<f64> {
+    let bad = |arg: &'static str, problem: String| Err(Error::Value { arg, problem }).or_raise(py);
+    for (arg, v) in [("df", df), ("scale", scale)] {
+        if !(v.is_finite() && v > 0.0) {
+            return bad(arg, format!("must be positive and finite, got {}", Num(v)));
+        }
+    }
+    if !loc.is_finite() {
+        return bad("loc", format!("must be finite, got {}", Num(loc)));
+    }
+    if x.is_nan() {
+        return bad("x", "is NaN".into());
+    }
+    Ok(ChiSquare { df, loc, scale }.pdf(x))
 }
