@@ -118,3 +118,19 @@ def test_demonstrations_are_bounded():
     )
     with pytest.raises(errors.ScenarioError, match="demonstrations: must be between 1 and 1000"):
         parse(text, "demo")
+
+
+def test_weights_and_models_are_checked_where_they_are_given(setup):
+    from corrigible.human import SimulatedHuman
+    from corrigible.loop import Learner
+
+    fs, _, d = setup
+    with pytest.raises(errors.ParameterError, match=r"theta\['h'\]: must be a number"):
+        SimulatedHuman(fs, {"h": "x"})
+    with pytest.raises(
+        errors.ParameterError, match="relevance: must be a corrigible.RelevanceModel"
+    ):
+        Learner(fs, [1.0], d, relevance="x")
+    for bound in ({"theta_min": 1e300}, {"theta_min": -1e301, "theta_max": -1e300}):
+        with pytest.raises(errors.ParameterError, match="beyond the bound"):
+            corrigible.update_weights([1.0], [0.5], [0.4], alpha=1.0, **bound)

@@ -150,9 +150,15 @@ class SimulatedHuman:
                     raise UnknownNameError(
                         f"unknown feature '{name}' in theta (features: {self.names})"
                     )
-                out[self.names.index(name)] = float(w)
+                try:
+                    out[self.names.index(name)] = float(w)
+                except (TypeError, ValueError):
+                    raise ParameterError(f"theta['{name}']: must be a number, got {w!r}") from None
         else:
-            out = np.asarray(theta, dtype=float)
+            try:
+                out = np.asarray(theta, dtype=float)
+            except (TypeError, ValueError):
+                raise ParameterError(f"theta: must be numbers, got {theta!r}") from None
             if out.shape != (len(self.names),):
                 raise ShapeError(
                     f"theta: expected shape ({len(self.names)},) (one weight per feature), "

@@ -125,6 +125,10 @@ class Learner:
         self.alpha = alpha
         self.effort = effort
         self.k = k
+        if relevance is not None and not isinstance(relevance, RelevanceModel):
+            raise ParameterError(
+                f"relevance: must be a corrigible.RelevanceModel or None, got {relevance!r}"
+            )
         self.relevance = relevance or RelevanceModel()
         self.smoothness = smoothness
         self.theta_max = theta_max

@@ -99,6 +99,17 @@ fn validate(theta: &[f64], phi_h: &[f64], phi_r: &[f64], opts: &UpdateOptions) -
             problem: format!("must not exceed theta_max ({}), got {}", Num(hi), Num(lo)),
         });
     }
+    // Clipped into a range beyond the weights' bound, every weight would be
+    // one that the next call refuses.
+    let max = crate::limits::MAX_MAGNITUDE;
+    for (arg, v, beyond) in [("theta_min", lo, lo > max), ("theta_max", hi, hi < -max)] {
+        if beyond {
+            return Err(Error::Value {
+                arg,
+                problem: format!("{} puts every weight beyond the bound of +-{max:e}", Num(v)),
+            });
+        }
+    }
     Ok(())
 }
 
