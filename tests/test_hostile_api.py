@@ -134,3 +134,10 @@ def test_weights_and_models_are_checked_where_they_are_given(setup):
     for bound in ({"theta_min": 1e300}, {"theta_min": -1e301, "theta_max": -1e300}):
         with pytest.raises(errors.ParameterError, match="beyond the bound"):
             corrigible.update_weights([1.0], [0.5], [0.4], alpha=1.0, **bound)
+
+
+def test_relevance_densities_use_the_same_check_as_chi2_pdf():
+    with pytest.raises(errors.ParameterError, match=r"^relevant: .*df: must be finite and > 0"):
+        corrigible.RelevanceModel(relevant=(-1.0, 0.0, 1.0))
+    with pytest.raises(errors.ParameterError, match=r"^irrelevant: .*loc: must be finite"):
+        corrigible.RelevanceModel(irrelevant=(1.0, np.inf, 1.0))

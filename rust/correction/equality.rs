@@ -859,11 +859,10 @@ impl Tangent {
                     let mut qt = DMatrix::identity(n, n);
                     qr.q_tr_mul(&mut qt);
                     let null = qt.rows(m, n - m).transpose();
-                    let binding = vec![0.0; n - m];
                     return Some(Self {
                         lambda,
                         null,
-                        binding,
+                        binding: Vec::new(),
                     });
                 }
             }

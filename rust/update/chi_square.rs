@@ -1,6 +1,8 @@
 //! ln Gamma and the chi-square density, the observation model of beta-hat
 //! under each hypothesis of the confidence-weighted update.
 
+use crate::error::{Error, Num, Result};
+
 /// `ln(2 pi) / 2`.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
 
@@ -124,6 +126,37 @@ pub struct ChiSquare {
 }
 
 impl ChiSquare {
+    /// A density with checked parameters: [`Error::Value`] naming `df`,
+    /// `loc` or `scale` where scipy would answer NaN.
+    pub fn new(df: f64, loc: f64, scale: f64) -> Result<Self> {
+        let bad = |arg, v| Error::Value {
+            arg,
+            problem: format!(
+                "must be finite{}, got {}",
+                if arg == "loc" { "" } else { " and > 0" },
+                Num(v)
+            ),
+        };
+        for (arg, v) in [("df", df), ("scale", scale)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(arg, v));
+            }
+        }
+        if !loc.is_finite() {
+            return Err(bad("loc", loc));
+        }
+        Ok(Self { df, loc, scale })
+    }
+
+    /// Whether the parameters define a density (what [`ChiSquare::new`] checks).
+    fn is_valid(&self) -> bool {
+        self.df.is_finite()
+            && self.df > 0.0
+            && self.loc.is_finite()
+            && self.scale.is_finite()
+            && self.scale > 0.0
+    }
+
     /// Density at `x` (see the type documentation).
     pub fn pdf(&self, x: f64) -> f64 {
         self.ln_pdf(x).exp()
@@ -132,12 +165,7 @@ impl ChiSquare {
     /// Natural log of the density at `x`; `-inf` outside the support and at
     /// `x = +inf`.
     pub fn ln_pdf(&self, x: f64) -> f64 {
-        let valid = self.df.is_finite()
-            && self.df > 0.0
-            && self.loc.is_finite()
-            && self.scale.is_finite()
-            && self.scale > 0.0;
-        if !valid || x.is_nan() {
+        if !self.is_valid() || x.is_nan() {
             return f64::NAN;
         }
         let y = (x - self.loc) / self.scale;

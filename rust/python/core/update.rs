@@ -56,19 +56,15 @@ impl PyRelevanceModel {
     ) -> PyResult<Self> {
         let mut m = RelevanceModel::default();
         let chi = |arg: &'static str, (df, loc, scale): (f64, f64, f64)| {
-            if df > 0.0 && scale > 0.0 && loc.is_finite() && df.is_finite() && scale.is_finite() {
-                Ok(ChiSquare { df, loc, scale })
-            } else {
-                Err(raise(
+            ChiSquare::new(df, loc, scale).map_err(|e| {
+                raise(
                     py,
                     Error::Value {
                         arg,
-                        problem: format!(
-                            "(df, loc, scale) needs df > 0 and scale > 0, got ({df}, {loc}, {scale})"
-                        ),
+                        problem: format!("(df, loc, scale) = ({df}, {loc}, {scale}): {e}"),
                     },
-                ))
-            }
+                )
+            })
         };
         if let Some(r) = relevant {
             m.relevant = chi("relevant", r)?;
@@ -193,17 +189,15 @@ pub(super) fn update_weights<'py>(
 #[pyfunction]
 #[pyo3(signature = (x, df, loc=0.0, scale=1.0))]
 pub(super) fn chi2_pdf(py: Python<'_>, x: f64, df: f64, loc: f64, scale: f64) -> PyResult<f64> {
-    let bad = |arg: &'static str, problem: String| Err(Error::Value { arg, problem }).or_raise(py);
-    for (arg, v) in [("df", df), ("scale", scale)] {
-        if !(v.is_finite() && v > 0.0) {
-            return bad(arg, format!("must be positive and finite, got {}", Num(v)));
-        }
-    }
-    if !loc.is_finite() {
-        return bad("loc", format!("must be finite, got {}", Num(loc)));
-    }
+    let density = ChiSquare::new(df, loc, scale).or_raise(py)?;
     if x.is_nan() {
-        return bad("x", "is NaN".into());
+        return Err(raise(
+            py,
+            Error::Value {
+                arg: "x",
+                problem: "is NaN".into(),
+            },
+        ));
     }
-    Ok(ChiSquare { df, loc, scale }.pdf(x))
+    Ok(density.pdf(x))
 }
